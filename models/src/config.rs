@@ -1,0 +1,270 @@
+//! Training configuration: presets, ablations, loss weights and schedules.
+//!
+//! Every field has a default (the `fast` preset) and serde names, so the pipeline can start from
+//! `TrainConfig::preset(name)` and override fields by name from JSON.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::field::MlpConfig;
+use crate::kernel::KernelConfig;
+
+/// The paper's ablations (Table 2) plus the NSFF-like baseline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Ablation {
+    /// The full method.
+    #[default]
+    Full,
+    /// Kernel weights applied to the final rendered colours of the kernel rays (post-hoc).
+    NoLayered,
+    /// A fixed disk kernel with a learned per-frame bokeh strength instead of the learned kernel.
+    NoKernelOpt,
+    /// No static field: the dynamic field renders everything.
+    NoStatic,
+    /// No cross-time photometric loss (eq. 18).
+    NoCrossTime,
+    /// No blur model at all (NSFF-like baseline).
+    NoDefocus,
+}
+
+impl Ablation {
+    pub fn uses_kernel(self) -> bool {
+        !matches!(self, Ablation::NoDefocus)
+    }
+    pub fn uses_static(self) -> bool {
+        !matches!(self, Ablation::NoStatic)
+    }
+    pub fn uses_cross_time(self) -> bool {
+        !matches!(self, Ablation::NoCrossTime)
+    }
+}
+
+/// Loss weights (D2RF `configs/config.txt`, method-notes §3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LossWeights {
+    pub depth: f64,
+    pub flow: f64,
+    pub smooth: f64,
+    pub sf_reg: f64,
+    pub cycle: f64,
+    pub prob_reg: f64,
+    pub entropy: f64,
+    /// Kernel alignment loss weight, on while `decay_iter < step < align_end · iterations`.
+    pub align: f64,
+    pub align_end: f64,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self { depth: 0.02, flow: 0.01, smooth: 0.1, sf_reg: 0.1, cycle: 1.0, prob_reg: 0.1, entropy: 1e-3, align: 0.1, align_end: 0.8 }
+    }
+}
+
+/// Everything that decides a training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TrainConfig {
+    /// The preset this config started from (informational).
+    pub preset: String,
+    pub iterations: usize,
+    /// The schedule's unit (D2RF's decay_iteration·1000): the kernel switches on, hard mining
+    /// stops and the photometric masks start at `decay_iter`; depth and flow weights are divided
+    /// by 10 every `decay_iter` steps.
+    pub decay_iter: usize,
+    /// Random rays per step before `decay_iter`.
+    pub rays: usize,
+    /// Extra rays hard-mined from the motion mask before `decay_iter`.
+    pub hard_rays: usize,
+    /// Rays (pixels) per step once the kernel is on; each has `kernel.points` kernel rays.
+    pub kernel_rays: usize,
+    /// Rays per step after `2·decay_iter`.
+    pub late_rays: usize,
+    /// Samples per ray (linear in NDC depth).
+    pub samples: usize,
+    /// Adam learning rate, decayed as lr · 0.1^(step / lr_decay_steps).
+    pub lr: f64,
+    pub lr_decay_steps: usize,
+    /// Global gradient-norm clip (0 = off).
+    pub grad_clip: f64,
+    /// Std of the Gaussian noise on raw density in training (NSFF: 1.0).
+    pub raw_noise_std: f64,
+    pub seed: u64,
+    pub ablation: Ablation,
+    pub static_field: MlpConfig,
+    pub dynamic_field: MlpConfig,
+    pub kernel: KernelConfig,
+    /// Render the cross-time terms through the kernel too (the paper's code); off renders them
+    /// from the centre rays (cheaper: 4 instead of 6 field evaluations per kernel sample set).
+    pub kernel_cross_time: bool,
+    /// Scene flow is zeroed for samples beyond this NDC depth (D2RF: 0.95).
+    pub sf_far_cutoff: f32,
+    pub weights: LossWeights,
+    /// Write a checkpoint every this many steps (and at the end).
+    pub checkpoint_every: usize,
+    /// Checkpoints kept on disk.
+    pub keep_checkpoints: usize,
+    /// Log line and progress callback every this many steps.
+    pub log_every: usize,
+    /// The NaN/Inf guard's in-memory snapshot interval.
+    pub snapshot_every: usize,
+    /// Learning-rate factor applied after each rollback.
+    pub rollback_lr_factor: f64,
+    /// Give up after this many rollbacks.
+    pub max_rollbacks: usize,
+    /// Stop (as if interrupted) after this step, leaving a checkpoint; not part of the schedule.
+    pub stop_after: Option<usize>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self::fast()
+    }
+}
+
+impl TrainConfig {
+    /// `smoke` (seconds, tests), `fast` (CPU default), `paper` (the published configuration).
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "smoke" => Ok(Self::smoke()),
+            "fast" => Ok(Self::fast()),
+            "paper" => Ok(Self::paper()),
+            other => Err(Error::InvalidConfig(format!("unknown preset `{other}` (smoke, fast, paper)"))),
+        }
+    }
+
+    /// The published configuration (method-notes §2): 8×256 MLPs, 128 samples, 1024+512 rays,
+    /// then 512 and 384, 300k iterations with decay_iter 32k, lr 5e−4 · 0.1^(step/300k).
+    pub fn paper() -> Self {
+        Self {
+            preset: "paper".into(),
+            iterations: 300_000,
+            decay_iter: 32_000,
+            rays: 1024,
+            hard_rays: 512,
+            kernel_rays: 512,
+            late_rays: 384,
+            samples: 128,
+            lr: 5e-4,
+            lr_decay_steps: 300_000,
+            grad_clip: 0.0,
+            raw_noise_std: 1.0,
+            seed: 0,
+            ablation: Ablation::Full,
+            static_field: MlpConfig::paper(),
+            dynamic_field: MlpConfig::paper(),
+            kernel: KernelConfig::default(),
+            kernel_cross_time: true,
+            sf_far_cutoff: 0.95,
+            weights: LossWeights::default(),
+            checkpoint_every: 5000,
+            keep_checkpoints: 2,
+            log_every: 100,
+            snapshot_every: 500,
+            rollback_lr_factor: 0.5,
+            max_rollbacks: 10,
+            stop_after: None,
+        }
+    }
+
+    /// The CPU default: small MLPs, 32 samples, a few thousand steps (see the crate docs for the
+    /// measured seconds per step).
+    pub fn fast() -> Self {
+        let field = MlpConfig { depth: 4, width: 96, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
+        Self {
+            preset: "fast".into(),
+            iterations: 4000,
+            decay_iter: 400,
+            rays: 256,
+            hard_rays: 128,
+            kernel_rays: 128,
+            late_rays: 128,
+            samples: 32,
+            lr: 1e-3,
+            lr_decay_steps: 4000,
+            grad_clip: 10.0,
+            raw_noise_std: 1.0,
+            kernel: KernelConfig { hidden: 32, depth: 2, embed_dim: 16, ..KernelConfig::default() },
+            kernel_cross_time: false,
+            static_field: field.clone(),
+            dynamic_field: field,
+            checkpoint_every: 250,
+            log_every: 25,
+            snapshot_every: 50,
+            ..Self::paper()
+        }
+    }
+
+    /// Trains in seconds; for tests.
+    pub fn smoke() -> Self {
+        let field = MlpConfig { depth: 2, width: 32, skip: None, pos_freqs: 4, time_freqs: 2, dir_freqs: 2 };
+        Self {
+            preset: "smoke".into(),
+            iterations: 24,
+            decay_iter: 8,
+            rays: 32,
+            hard_rays: 16,
+            kernel_rays: 16,
+            late_rays: 16,
+            samples: 8,
+            lr: 1e-3,
+            lr_decay_steps: 24,
+            grad_clip: 10.0,
+            kernel: KernelConfig { hidden: 16, depth: 1, embed_dim: 4, ..KernelConfig::default() },
+            static_field: field.clone(),
+            dynamic_field: field,
+            checkpoint_every: 8,
+            log_every: 1,
+            snapshot_every: 4,
+            ..Self::fast()
+        }
+    }
+
+    /// The fields that decide the numbers a run produces (what a checkpoint must match).
+    pub(crate) fn schedule_identity(&self) -> serde_json::Value {
+        let mut c = self.clone();
+        c.stop_after = None;
+        c.checkpoint_every = 0;
+        c.keep_checkpoints = 0;
+        c.log_every = 0;
+        c.max_rollbacks = 0;
+        serde_json::to_value(c).expect("config serialises")
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: &str| Err(Error::InvalidConfig(m.to_string()));
+        if self.iterations == 0 {
+            return bad("iterations must be > 0");
+        }
+        if self.samples < 2 {
+            return bad("samples must be >= 2");
+        }
+        if self.rays == 0 || self.kernel_rays == 0 || self.late_rays == 0 {
+            return bad("ray counts must be > 0");
+        }
+        if self.decay_iter == 0 {
+            return bad("decay_iter must be > 0");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad("lr must be positive and finite");
+        }
+        if self.kernel.points == 0 {
+            return bad("kernel.points must be > 0");
+        }
+        if self.static_field.depth == 0 || self.dynamic_field.depth == 0 {
+            return bad("field depth must be > 0");
+        }
+        Ok(())
+    }
+
+    /// The learning rate at `step` (before any rollback factor).
+    pub fn lr_at(&self, step: usize) -> f64 {
+        self.lr * 0.1f64.powf(step as f64 / self.lr_decay_steps.max(1) as f64)
+    }
+
+    /// Whether the blur kernel is used at `step`.
+    pub fn kernel_active(&self, step: usize) -> bool {
+        self.ablation.uses_kernel() && step >= self.decay_iter
+    }
+}

@@ -1,0 +1,202 @@
+//! Radiance fields behind one interface.
+//!
+//! A [`Field`] maps points (and directions, and optionally time) to raw outputs: colour logits,
+//! raw density and `n_aux` auxiliary channels. What the auxiliary channels mean — blend weight for
+//! the static field, scene flow and disocclusion weights for the dynamic one — and their bounded
+//! activations live in [`StaticField`] and [`DynamicField`] (paper eq. 11–12), so a different
+//! representation only has to implement [`Field`].
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::encoding::{encoded_dim, positional_encoding};
+use crate::error::Result;
+use crate::params::{Linear, ParamBuilder};
+
+/// Raw outputs of a field for N points.
+#[derive(Debug, Clone)]
+pub struct FieldRaw {
+    pub rgb: Tensor,   // (N, 3) logits
+    pub sigma: Tensor, // (N, 1) raw density
+    pub aux: Tensor,   // (N, n_aux)
+}
+
+/// A field representation: pts (N, 3), unit dirs (N, 3), time (N, 1) in [−1, 1] if time-varying.
+pub trait Field {
+    fn forward(&self, pts: &Tensor, dirs: &Tensor, time: Option<&Tensor>) -> Result<FieldRaw>;
+}
+
+/// The NeRF/NSFF MLP: `depth` ReLU layers of `width`, the encoded input re-concatenated into
+/// layer `skip`, density and auxiliary heads from the trunk, colour from a view-dependent branch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MlpConfig {
+    pub depth: usize,
+    pub width: usize,
+    /// Index of the layer that receives the input again (paper: 5, i.e. NeRF's `skips=[4]`).
+    pub skip: Option<usize>,
+    /// Frequencies of the position encoding (paper: 10).
+    pub pos_freqs: usize,
+    /// Frequencies of the time encoding for time-varying fields (paper: 10, jointly with xyz).
+    pub time_freqs: usize,
+    /// Frequencies of the direction encoding (paper: 4).
+    pub dir_freqs: usize,
+}
+
+impl Default for MlpConfig {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+impl MlpConfig {
+    pub fn paper() -> Self {
+        Self { depth: 8, width: 256, skip: Some(5), pos_freqs: 10, time_freqs: 10, dir_freqs: 4 }
+    }
+}
+
+pub struct MlpField {
+    cfg: MlpConfig,
+    with_time: bool,
+    layers: Vec<Linear>,
+    sigma: Linear,
+    aux: Linear,
+    feature: Linear,
+    rgb_hidden: Linear,
+    rgb_out: Linear,
+}
+
+impl MlpField {
+    pub fn new(pb: ParamBuilder, cfg: &MlpConfig, with_time: bool, n_aux: usize) -> Result<Self> {
+        let in_dim = encoded_dim(3, cfg.pos_freqs) + if with_time { encoded_dim(1, cfg.time_freqs) } else { 0 };
+        let w = cfg.width;
+        let mut layers = Vec::with_capacity(cfg.depth);
+        for i in 0..cfg.depth {
+            let d_in = if i == 0 {
+                in_dim
+            } else if Some(i) == cfg.skip {
+                w + in_dim
+            } else {
+                w
+            };
+            layers.push(Linear::new(pb.pp(&format!("layers.{i}")), d_in, w)?);
+        }
+        let dir_dim = encoded_dim(3, cfg.dir_freqs);
+        Ok(Self {
+            cfg: cfg.clone(),
+            with_time,
+            layers,
+            sigma: Linear::new(pb.pp("sigma"), w, 1)?,
+            aux: Linear::new(pb.pp("aux"), w, n_aux)?,
+            feature: Linear::new(pb.pp("feature"), w, w)?,
+            rgb_hidden: Linear::new(pb.pp("rgb_hidden"), w + dir_dim, (w / 2).max(8))?,
+            rgb_out: Linear::new(pb.pp("rgb_out"), (w / 2).max(8), 3)?,
+        })
+    }
+}
+
+impl Field for MlpField {
+    fn forward(&self, pts: &Tensor, dirs: &Tensor, time: Option<&Tensor>) -> Result<FieldRaw> {
+        let mut input = positional_encoding(pts, self.cfg.pos_freqs)?;
+        if self.with_time {
+            let t = time.expect("a time-varying field needs time");
+            input = Tensor::cat(&[input, positional_encoding(t, self.cfg.time_freqs)?], 1)?;
+        }
+        let mut h = input.clone(); // (N, in)
+        for (i, layer) in self.layers.iter().enumerate() {
+            if i > 0 && Some(i) == self.cfg.skip {
+                h = Tensor::cat(&[&input, &h], 1)?;
+            }
+            h = layer.forward(&h)?.relu()?; // (N, W)
+        }
+        let sigma = self.sigma.forward(&h)?;
+        let aux = self.aux.forward(&h)?;
+        let feat = self.feature.forward(&h)?;
+        let d = positional_encoding(dirs, self.cfg.dir_freqs)?;
+        let h2 = self.rgb_hidden.forward(&Tensor::cat(&[feat, d], 1)?)?.relu()?;
+        let rgb = self.rgb_out.forward(&h2)?;
+        Ok(FieldRaw { rgb, sigma, aux })
+    }
+}
+
+/// Static samples: colour, density, blend weight b (the dynamic share; NSFF's `w_linear`).
+#[derive(Debug, Clone)]
+pub struct StaticSample {
+    pub rgb: Tensor,   // (N, 3) in (0, 1)
+    pub sigma: Tensor, // (N, 1) ≥ 0
+    pub blend: Tensor, // (N, 1) in (0, 1)
+}
+
+/// Dynamic samples at time t.
+#[derive(Debug, Clone)]
+pub struct DynamicSample {
+    pub rgb: Tensor,      // (N, 3)
+    pub sigma: Tensor,    // (N, 1)
+    pub sf_bwd: Tensor,   // (N, 3) NDC displacement t → t−1, tanh-bounded
+    pub sf_fwd: Tensor,   // (N, 3) NDC displacement t → t+1
+    pub prob_bwd: Tensor, // (N, 1) disocclusion weight toward t−1, sigmoid
+    pub prob_fwd: Tensor, // (N, 1)
+}
+
+/// Density activation: ReLU(raw + noise), as NSFF (no softplus).
+fn density(raw: &Tensor, noise: Option<&Tensor>) -> Result<Tensor> {
+    Ok(match noise {
+        Some(n) => (raw + n)?.relu()?,
+        None => raw.relu()?,
+    })
+}
+
+/// The time-invariant field G_st (eq. 12).
+pub struct StaticField {
+    field: Box<dyn Field>,
+}
+
+impl StaticField {
+    pub fn new(field: Box<dyn Field>) -> Self {
+        Self { field }
+    }
+
+    pub fn mlp(pb: ParamBuilder, cfg: &MlpConfig) -> Result<Self> {
+        Ok(Self::new(Box::new(MlpField::new(pb, cfg, false, 1)?)))
+    }
+
+    /// pts, dirs (N, 3); noise (N, 1) added to raw density in training.
+    pub fn forward(&self, pts: &Tensor, dirs: &Tensor, noise: Option<&Tensor>) -> Result<StaticSample> {
+        let raw = self.field.forward(pts, dirs, None)?;
+        Ok(StaticSample {
+            rgb: candle_nn::ops::sigmoid(&raw.rgb)?,
+            sigma: density(&raw.sigma, noise)?,
+            blend: candle_nn::ops::sigmoid(&raw.aux)?,
+        })
+    }
+}
+
+/// The time-varying field G_dy (eq. 11).
+pub struct DynamicField {
+    field: Box<dyn Field>,
+}
+
+impl DynamicField {
+    pub fn new(field: Box<dyn Field>) -> Self {
+        Self { field }
+    }
+
+    pub fn mlp(pb: ParamBuilder, cfg: &MlpConfig) -> Result<Self> {
+        Ok(Self::new(Box::new(MlpField::new(pb, cfg, true, 8)?)))
+    }
+
+    /// pts, dirs (N, 3); time (N, 1) in [−1, 1]; noise (N, 1).
+    pub fn forward(&self, pts: &Tensor, dirs: &Tensor, time: &Tensor, noise: Option<&Tensor>) -> Result<DynamicSample> {
+        let raw = self.field.forward(pts, dirs, Some(time))?;
+        let sf = raw.aux.narrow(1, 0, 6)?.tanh()?;
+        let prob = candle_nn::ops::sigmoid(&raw.aux.narrow(1, 6, 2)?)?;
+        Ok(DynamicSample {
+            rgb: candle_nn::ops::sigmoid(&raw.rgb)?,
+            sigma: density(&raw.sigma, noise)?,
+            sf_bwd: sf.narrow(1, 0, 3)?,
+            sf_fwd: sf.narrow(1, 3, 3)?,
+            prob_bwd: prob.narrow(1, 0, 1)?,
+            prob_fwd: prob.narrow(1, 1, 1)?,
+        })
+    }
+}

@@ -1,0 +1,146 @@
+//! The scene model: static field, dynamic field and blur kernel, and their evaluation on rays.
+
+use candle_core::{Device, Tensor, Var};
+use candle_nn::VarMap;
+
+use crate::camera::{camera_rays, intervals, ndc_rays, ndc_to_world, points_along, view_dirs, Intrinsics, SceneNormalization};
+use crate::config::{Ablation, TrainConfig};
+use crate::error::Result;
+use crate::field::{DynamicField, DynamicSample, StaticField};
+use crate::kernel::{BlurKernel, DiskKernel, SparseKernel};
+use crate::params::ParamBuilder;
+use crate::render::alpha_from_density;
+
+/// All trainable parts of D²RF.
+pub struct SceneModel {
+    pub varmap: VarMap,
+    pub statics: Option<StaticField>,
+    pub dynamic: DynamicField,
+    pub kernel: Option<BlurKernel>,
+}
+
+impl SceneModel {
+    /// Built in a fixed order from `cfg.seed`, so the same config gives the same initial weights.
+    pub fn new(cfg: &TrainConfig, frames: usize, width: usize, device: &Device) -> Result<Self> {
+        let varmap = VarMap::new();
+        let pb = ParamBuilder::new(&varmap, cfg.seed, device);
+        let statics = if cfg.ablation.uses_static() { Some(StaticField::mlp(pb.pp("static"), &cfg.static_field)?) } else { None };
+        let dynamic = DynamicField::mlp(pb.pp("dynamic"), &cfg.dynamic_field)?;
+        let kernel = match cfg.ablation {
+            Ablation::NoDefocus => None,
+            Ablation::NoKernelOpt => Some(BlurKernel::Disk(DiskKernel::new(pb.pp("kernel"), &cfg.kernel, frames, width)?)),
+            _ => Some(BlurKernel::Sparse(SparseKernel::new(pb.pp("kernel"), &cfg.kernel, frames, width)?)),
+        };
+        Ok(Self { varmap, statics, dynamic, kernel })
+    }
+
+    /// Every trainable variable with its checkpoint name, sorted by name.
+    pub fn named_vars(&self) -> Vec<(String, Var)> {
+        let data = self.varmap.data().lock().expect("varmap lock");
+        let mut v: Vec<(String, Var)> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+}
+
+/// Samples along M rays.
+#[derive(Debug, Clone)]
+pub struct RaySet {
+    pub pts: Tensor,   // (M, S, 3) in NDC (or the normalised world without NDC)
+    pub dirs: Tensor,  // (M, 3) unit world directions (the fields' view input)
+    pub z: Tensor,     // (M, S) sample depths along the (NDC) ray
+    pub dists: Tensor, // (M, S) interval lengths
+}
+
+impl RaySet {
+    pub fn rays(&self) -> usize {
+        self.pts.dim(0).unwrap_or(0)
+    }
+    pub fn samples(&self) -> usize {
+        self.pts.dim(1).unwrap_or(0)
+    }
+    /// Points flattened to (M·S, 3).
+    pub fn flat_pts(&self) -> Result<Tensor> {
+        Ok(self.pts.reshape((self.rays() * self.samples(), 3))?)
+    }
+    /// Directions repeated per sample, (M·S, 3).
+    pub fn flat_dirs(&self) -> Result<Tensor> {
+        let (m, s) = (self.rays(), self.samples());
+        Ok(self.dirs.unsqueeze(1)?.broadcast_as((m, s, 3))?.reshape((m * s, 3))?)
+    }
+}
+
+/// Rays through `pix` (M, 2) (+ origin `shift`) of a camera with normalised c2w (4, 4), sampled at
+/// depths `z` (M, S).
+pub fn ray_set(pix: &Tensor, shift: Option<&Tensor>, k: Intrinsics, c2w: &Tensor, norm: &SceneNormalization, z: &Tensor) -> Result<RaySet> {
+    let (o, d) = camera_rays(pix, shift, k, c2w)?;
+    let dirs = view_dirs(&d)?;
+    let (o, d) = match &norm.ndc {
+        Some(ndc) => ndc_rays(&o, &d, ndc)?,
+        None => (o, d),
+    };
+    let pts = points_along(&o, &d, z)?;
+    let dists = intervals(z, &d)?;
+    Ok(RaySet { pts, dirs, z: z.clone(), dists })
+}
+
+/// Points of the sampling space → the normalised world (NDC → Euclidean, or identity).
+pub fn to_world(pts: &Tensor, norm: &SceneNormalization) -> Result<Tensor> {
+    match &norm.ndc {
+        Some(ndc) => ndc_to_world(pts, ndc),
+        None => Ok(pts.clone()),
+    }
+}
+
+/// Field outputs on a ray set, reshaped per ray.
+#[derive(Debug, Clone)]
+pub struct Evaluated {
+    pub rgb_st: Option<Tensor>, // (M, S, 3)
+    pub alpha_st: Option<Tensor>, // (M, S)
+    pub blend: Tensor,          // (M, S) dynamic share (1 without a static field)
+    pub rgb_dy: Tensor,         // (M, S, 3)
+    pub alpha_dy: Tensor,       // (M, S)
+    pub dy: DynamicSample,      // flat (M·S, …)
+}
+
+/// Dynamic outputs at warped points, per ray.
+#[derive(Debug, Clone)]
+pub struct Warped {
+    pub rgb: Tensor,   // (M, S, 3)
+    pub alpha: Tensor, // (M, S)
+    pub dy: DynamicSample,
+}
+
+fn time_tensor(n: usize, t: f32, device: &Device) -> Result<Tensor> {
+    Ok(Tensor::full(t, (n, 1), device)?)
+}
+
+impl SceneModel {
+    /// Both fields at the samples of `rays` at network time `t` ∈ [−1, 1]; `noise` (M·S, 1).
+    pub fn evaluate(&self, rays: &RaySet, t: f32, noise: Option<&Tensor>) -> Result<Evaluated> {
+        let (m, s) = (rays.rays(), rays.samples());
+        let pts = rays.flat_pts()?;
+        let dirs = rays.flat_dirs()?;
+        let dy = self.dynamic.forward(&pts, &dirs, &time_tensor(m * s, t, pts.device())?, noise)?;
+        let alpha_dy = alpha_from_density(&dy.sigma.reshape((m, s))?, &rays.dists)?;
+        let rgb_dy = dy.rgb.reshape((m, s, 3))?;
+        let (rgb_st, alpha_st, blend) = match &self.statics {
+            Some(st) => {
+                let out = st.forward(&pts, &dirs, noise)?;
+                let a = alpha_from_density(&out.sigma.reshape((m, s))?, &rays.dists)?;
+                (Some(out.rgb.reshape((m, s, 3))?), Some(a), out.blend.reshape((m, s))?)
+            }
+            None => (None, None, Tensor::ones((m, s), candle_core::DType::F32, pts.device())?),
+        };
+        Ok(Evaluated { rgb_st, alpha_st, blend, rgb_dy, alpha_dy, dy })
+    }
+
+    /// The dynamic field at warped points `pts` (M·S, 3) at time `t`, with the intervals of `rays`.
+    pub fn evaluate_warped(&self, rays: &RaySet, pts: &Tensor, t: f32, noise: Option<&Tensor>) -> Result<Warped> {
+        let (m, s) = (rays.rays(), rays.samples());
+        let dirs = rays.flat_dirs()?;
+        let dy = self.dynamic.forward(pts, &dirs, &time_tensor(m * s, t, pts.device())?, noise)?;
+        let alpha = alpha_from_density(&dy.sigma.reshape((m, s))?, &rays.dists)?;
+        Ok(Warped { rgb: dy.rgb.reshape((m, s, 3))?, alpha, dy })
+    }
+}

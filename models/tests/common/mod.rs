@@ -1,0 +1,51 @@
+//! A tiny synthetic forward-facing dynamic scene for tests.
+#![allow(dead_code)]
+
+use d2rf_models::{Dataset, Frame};
+
+/// `frames` frames of W×H: a textured background plane at depth 4 and a square moving right at
+/// depth 2; the camera slides along x. Disparity, zero-ish flows and motion masks included.
+pub fn scene(frames: usize, w: usize, h: usize) -> Dataset {
+    let f = w as f32 * 0.9;
+    let mut out = Vec::new();
+    for i in 0..frames {
+        let t = if frames > 1 { i as f32 / (frames - 1) as f32 } else { 0.0 };
+        let cam_x = 0.05 * i as f32;
+        let c2w = [[1.0, 0.0, 0.0, cam_x], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]];
+        let mut rgb = vec![0.0; w * h * 3];
+        let mut disp = vec![0.0; w * h];
+        let mut mask = vec![false; w * h];
+        let sq_x0 = (w as f32 * (0.2 + 0.4 * t)) as usize;
+        for y in 0..h {
+            for x in 0..w {
+                let j = y * w + x;
+                let inside = x >= sq_x0 && x < sq_x0 + w / 4 && y >= h / 3 && y < h / 3 + h / 3;
+                let (r, g, b, d) = if inside {
+                    (0.9, 0.2, 0.1, 0.5)
+                } else {
+                    let u = ((x + (cam_x * f / 4.0) as usize) % 8) as f32 / 8.0;
+                    (0.2 + 0.6 * u, 0.5, 0.8 - 0.5 * (y as f32 / h as f32), 0.25)
+                };
+                rgb[j * 3] = r;
+                rgb[j * 3 + 1] = g;
+                rgb[j * 3 + 2] = b;
+                disp[j] = d;
+                mask[j] = inside;
+            }
+        }
+        let flow = vec![0.5f32; w * h * 2];
+        out.push(Frame {
+            rgb,
+            c2w,
+            time: t,
+            disparity: Some(disp),
+            flow_fwd: (i + 1 < frames).then(|| flow.clone()),
+            flow_bwd: (i > 0).then(|| flow.clone()),
+            flow_fwd_mask: None,
+            flow_bwd_mask: None,
+            motion_mask: Some(mask),
+            near_far: Some([1.5, 6.0]),
+        });
+    }
+    Dataset::new(w, h, f, f, w as f32 / 2.0, h as f32 / 2.0, 1.5, 6.0, out)
+}

@@ -1,0 +1,306 @@
+//! Cache keys, manifests and artifacts.
+//!
+//! An artifact is the directory `cache/<stage>-v<version>/<key>/` holding a stage's files and a
+//! `manifest.json`. It is built in `tmp/`, fsynced and renamed into place, and only then does the
+//! stage's pointer `current/<stage>.json` move (atomically, by rename). A directory without a
+//! complete manifest is never taken for a result.
+//!
+//! Everything that goes into a cache key (keep this table true):
+//!
+//! | ingredient                         | why                                                        |
+//! |------------------------------------|------------------------------------------------------------|
+//! | key schema (`KEY_SCHEMA`)          | a change of this very recipe invalidates every key          |
+//! | stage name                         | two stages never share an artifact                          |
+//! | stage implementation version       | bumped whenever the stage's output would change             |
+//! | canonical JSON of resolved params  | sorted keys, so `{a,b}` and `{b,a}` are one key             |
+//! | each input artifact's content digest, by input name | upstream *content*, not its key: a forced rebuild that changes bytes makes dependants stale |
+//! | each declared plan file's content digest, by name | the video, `--poses`, ONNX models: memoised by path, size, mtime, inode |
+//! | Python environment fingerprint (Python stages only) | pinned requirements + worker sources (+ `D2RF_PYTHON` path) |
+//!
+//! Not in the key, on purpose: paths of the workspace or of inputs (a moved workspace or a renamed
+//! video still hits), timestamps, the d2rf version (a stage's version says when output changes).
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+/// Bump when the recipe in the table above changes.
+pub const KEY_SCHEMA: u32 = 1;
+
+/// A hex blake3 digest naming an artifact.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct CacheKey(pub String);
+
+impl std::fmt::Display for CacheKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// The ingredients of one key, exactly as listed in the module's table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KeyInputs {
+    pub stage: String,
+    pub version: u32,
+    pub params: Value,
+    /// Input stage name → content digest of its artifact.
+    pub inputs: BTreeMap<String, String>,
+    /// Plan file name → content digest.
+    pub files: BTreeMap<String, String>,
+    /// Python environment fingerprint, for Python stages.
+    pub python: Option<String>,
+}
+
+impl KeyInputs {
+    pub fn key(&self) -> CacheKey {
+        let mut h = blake3::Hasher::new();
+        let mut field = |name: &str, value: &str| {
+            h.update(name.as_bytes());
+            h.update(&[0]);
+            h.update(&(value.len() as u64).to_le_bytes());
+            h.update(value.as_bytes());
+        };
+        field("schema", &KEY_SCHEMA.to_string());
+        field("stage", &self.stage);
+        field("version", &self.version.to_string());
+        field("params", &canonical_json(&self.params));
+        for (k, v) in &self.inputs {
+            field(&format!("input:{k}"), v);
+        }
+        for (k, v) in &self.files {
+            field(&format!("file:{k}"), v);
+        }
+        if let Some(p) = &self.python {
+            field("python", p);
+        }
+        CacheKey(h.finalize().to_hex().to_string())
+    }
+}
+
+/// JSON with object keys sorted at every level: the params' canonical form.
+pub fn canonical_json(v: &Value) -> String {
+    fn sort(v: &Value) -> Value {
+        match v {
+            Value::Object(m) => {
+                let sorted: BTreeMap<&String, Value> = m.iter().map(|(k, v)| (k, sort(v))).collect();
+                Value::Object(sorted.into_iter().map(|(k, v)| (k.clone(), v)).collect())
+            }
+            Value::Array(a) => Value::Array(a.iter().map(sort).collect()),
+            other => other.clone(),
+        }
+    }
+    serde_json::to_string(&sort(v)).expect("JSON values serialise")
+}
+
+/// One file of an artifact.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileEntry {
+    pub path: String,
+    pub size: u64,
+    pub blake3: String,
+}
+
+/// `manifest.json`: what an artifact is, how it was made and what it holds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Manifest {
+    pub key: CacheKey,
+    pub key_inputs: KeyInputs,
+    /// Digest over the files' paths and digests: what dependants hash.
+    pub content_digest: String,
+    pub files: Vec<FileEntry>,
+    /// Seconds since the Unix epoch.
+    pub started: f64,
+    pub duration_s: f64,
+    pub tool_versions: BTreeMap<String, String>,
+    /// Whatever the stage chose to report (e.g. a worker's result).
+    #[serde(default)]
+    pub summary: Value,
+    /// Written last; a manifest without it is not an artifact.
+    pub complete: bool,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CacheError {
+    #[error("{context}: {source}")]
+    Io { context: String, source: std::io::Error },
+    #[error("{path}: corrupt manifest: {message}")]
+    Corrupt { path: PathBuf, message: String },
+}
+
+pub(crate) fn io(context: impl std::fmt::Display) -> impl FnOnce(std::io::Error) -> CacheError {
+    let context = context.to_string();
+    move |source| CacheError::Io { context, source }
+}
+
+pub fn now_s() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+/// blake3 of a file's bytes, streamed.
+pub fn digest_file(path: &Path) -> Result<String, CacheError> {
+    let mut f = fs::File::open(path).map_err(io(format!("reading {}", path.display())))?;
+    let mut h = blake3::Hasher::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).map_err(io(format!("reading {}", path.display())))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().to_hex().to_string())
+}
+
+/// Digest of a plan file or folder (a folder of images is a legitimate input): for a folder, the
+/// sorted relative paths and the digests of every file below it.
+pub fn digest_path(path: &Path) -> Result<String, CacheError> {
+    if path.is_dir() {
+        let entries = list_files(path)?;
+        let mut h = blake3::Hasher::new();
+        for e in &entries {
+            h.update(e.path.as_bytes());
+            h.update(&[0]);
+            h.update(e.blake3.as_bytes());
+        }
+        Ok(h.finalize().to_hex().to_string())
+    } else {
+        digest_file(path)
+    }
+}
+
+/// Every regular file below `root`, sorted by relative path, with size and digest.
+pub fn list_files(root: &Path) -> Result<Vec<FileEntry>, CacheError> {
+    fn walk(root: &Path, dir: &Path, out: &mut Vec<FileEntry>) -> Result<(), CacheError> {
+        for entry in fs::read_dir(dir).map_err(io(format!("listing {}", dir.display())))? {
+            let entry = entry.map_err(io(format!("listing {}", dir.display())))?;
+            let path = entry.path();
+            let ty = entry.file_type().map_err(io(format!("reading {}", path.display())))?;
+            if ty.is_dir() {
+                walk(root, &path, out)?;
+            } else if ty.is_file() {
+                let rel = path.strip_prefix(root).expect("below root").to_string_lossy().replace('\\', "/");
+                if rel == MANIFEST {
+                    continue;
+                }
+                let size = entry.metadata().map_err(io(format!("reading {}", path.display())))?.len();
+                out.push(FileEntry { path: rel, size, blake3: digest_file(&path)? });
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    walk(root, root, &mut out)?;
+    out.sort_by(|a, b| a.path.cmp(&b.path));
+    Ok(out)
+}
+
+fn content_digest(files: &[FileEntry]) -> String {
+    let mut h = blake3::Hasher::new();
+    for f in files {
+        h.update(f.path.as_bytes());
+        h.update(&[0]);
+        h.update(f.blake3.as_bytes());
+        h.update(&[0]);
+    }
+    h.finalize().to_hex().to_string()
+}
+
+pub const MANIFEST: &str = "manifest.json";
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, fsynced, renamed over.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CacheError> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    fs::create_dir_all(dir).map_err(io(format!("creating {}", dir.display())))?;
+    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(format!("creating a file in {}", dir.display())))?;
+    tmp.write_all(bytes).map_err(io(format!("writing {}", path.display())))?;
+    tmp.as_file().sync_all().map_err(io(format!("syncing {}", path.display())))?;
+    tmp.persist(path).map_err(|e| CacheError::Io { context: format!("replacing {}", path.display()), source: e.error })?;
+    Ok(())
+}
+
+/// The artifact store: `cache/` (shareable between workspaces) plus a workspace's `tmp/`.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pub cache_root: PathBuf,
+    pub tmp_root: PathBuf,
+}
+
+impl Store {
+    pub fn artifact_dir(&self, stage: &str, version: u32, key: &CacheKey) -> PathBuf {
+        self.cache_root.join(format!("{stage}-v{version}")).join(&key.0)
+    }
+
+    /// The manifest of a complete artifact, or `None` when there is none (or only a partial one).
+    pub fn lookup(&self, stage: &str, version: u32, key: &CacheKey) -> Option<Manifest> {
+        read_manifest(&self.artifact_dir(stage, version, key)).ok().flatten()
+    }
+
+    /// A fresh empty build directory for `stage`.
+    pub fn new_build_dir(&self, stage: &str, key: &CacheKey) -> Result<PathBuf, CacheError> {
+        let dir = self.tmp_root.join(format!("{stage}-{}-{}", &key.0[..16], std::process::id()));
+        if dir.exists() {
+            fs::remove_dir_all(&dir).map_err(io(format!("removing {}", dir.display())))?;
+        }
+        fs::create_dir_all(&dir).map_err(io(format!("creating {}", dir.display())))?;
+        Ok(dir)
+    }
+
+    /// Seals a finished build: digests its files, writes the manifest (complete last), syncs,
+    /// and renames it into the cache, replacing an older artifact of the same key (a forced rerun).
+    pub fn commit(&self, build_dir: &Path, key_inputs: KeyInputs, started: f64, tool_versions: BTreeMap<String, String>, summary: Value) -> Result<Manifest, CacheError> {
+        let key = key_inputs.key();
+        let files = list_files(build_dir)?;
+        for f in &files {
+            // Durability before the rename makes the artifact visible.
+            if let Ok(file) = fs::File::open(build_dir.join(&f.path)) {
+                let _ = file.sync_all();
+            }
+        }
+        let manifest = Manifest {
+            key: key.clone(),
+            content_digest: content_digest(&files),
+            files,
+            started,
+            duration_s: (now_s() - started).max(0.0),
+            tool_versions,
+            summary,
+            key_inputs: key_inputs.clone(),
+            complete: true,
+        };
+        let text = serde_json::to_vec_pretty(&manifest).expect("manifests serialise");
+        write_atomic(&build_dir.join(MANIFEST), &text)?;
+        let dest = self.artifact_dir(&key_inputs.stage, key_inputs.version, &key);
+        let parent = dest.parent().expect("artifact dirs have a parent");
+        fs::create_dir_all(parent).map_err(io(format!("creating {}", parent.display())))?;
+        if dest.exists() {
+            let trash = self.tmp_root.join(format!("trash-{}-{}", &key.0[..16], std::process::id()));
+            fs::rename(&dest, &trash).map_err(io(format!("moving aside {}", dest.display())))?;
+            fs::rename(build_dir, &dest).map_err(io(format!("moving {} into the cache", build_dir.display())))?;
+            let _ = fs::remove_dir_all(&trash);
+        } else {
+            fs::rename(build_dir, &dest).map_err(io(format!("moving {} into the cache", build_dir.display())))?;
+        }
+        if let Ok(d) = fs::File::open(parent) {
+            let _ = d.sync_all();
+        }
+        Ok(manifest)
+    }
+}
+
+/// Reads `dir/manifest.json`: `Ok(None)` when absent or incomplete.
+pub fn read_manifest(dir: &Path) -> Result<Option<Manifest>, CacheError> {
+    let path = dir.join(MANIFEST);
+    let text = match fs::read(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(io(format!("reading {}", path.display()))(e)),
+    };
+    let m: Manifest = serde_json::from_slice(&text).map_err(|e| CacheError::Corrupt { path: path.clone(), message: e.to_string() })?;
+    Ok(m.complete.then_some(m))
+}

@@ -1,0 +1,153 @@
+//! The run plan: defaults ← preset ← config file ← `--set` overrides, validated up front.
+//!
+//! The plan is what runs, what `--dry-run` prints and what is written into the workspace
+//! (`plan.json`). Every key is `<stage>.<param>[.<nested>]`; an unknown one is an error that
+//! lists the valid keys.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::stage::Stage;
+
+/// A named set of overrides, e.g. `fast` → `train.iterations = 3000`.
+#[derive(Debug, Clone, Default)]
+pub struct Preset {
+    pub name: &'static str,
+    pub about: &'static str,
+    pub overrides: Vec<(&'static str, Value)>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    pub preset: String,
+    /// Named plan files (`video`, `poses`, `depth_model`, …), absolute paths.
+    pub files: BTreeMap<String, PathBuf>,
+    /// Resolved params of every stage.
+    pub params: BTreeMap<String, Value>,
+    /// The overrides as given (config and `--set`), for the record.
+    pub overrides: Vec<String>,
+}
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PlanError {
+    #[error("unknown preset '{name}'; valid presets: {valid}")]
+    UnknownPreset { name: String, valid: String },
+    #[error("unknown stage '{stage}' in '{key}'; valid stages: {valid}")]
+    UnknownStage { key: String, stage: String, valid: String },
+    #[error("unknown param '{key}'; valid keys of stage {stage}: {valid}")]
+    UnknownKey { key: String, stage: String, valid: String },
+    #[error("'{0}' is not of the form stage.key=value")]
+    Malformed(String),
+    #[error("{key}: expected {expected}, got {got}")]
+    WrongType { key: String, expected: &'static str, got: String },
+}
+
+/// Parses `--set` values: JSON when it parses (numbers, booleans, arrays, quoted strings), else a string.
+pub fn parse_value(raw: &str) -> Value {
+    serde_json::from_str(raw).unwrap_or_else(|_| Value::String(raw.to_string()))
+}
+
+/// Parses `stage.key=value`.
+pub fn parse_override(s: &str) -> Result<(String, Value), PlanError> {
+    let (k, v) = s.split_once('=').ok_or_else(|| PlanError::Malformed(s.to_string()))?;
+    if !k.contains('.') || k.starts_with('.') || k.ends_with('.') {
+        return Err(PlanError::Malformed(s.to_string()));
+    }
+    Ok((k.trim().to_string(), parse_value(v.trim())))
+}
+
+impl Plan {
+    /// Resolves `preset` then `overrides` (in order) over every stage's defaults.
+    pub fn resolve(
+        stages: &[&dyn Stage],
+        presets: &[Preset],
+        preset: &str,
+        overrides: &[(String, Value)],
+        files: BTreeMap<String, PathBuf>,
+    ) -> Result<Plan, PlanError> {
+        let mut params: BTreeMap<String, Value> = stages.iter().map(|s| (s.name().to_string(), s.default_params())).collect();
+        let chosen = presets.iter().find(|p| p.name == preset).ok_or_else(|| PlanError::UnknownPreset {
+            name: preset.to_string(),
+            valid: presets.iter().map(|p| p.name).collect::<Vec<_>>().join(", "),
+        })?;
+        for (k, v) in &chosen.overrides {
+            set_key(&mut params, k, v.clone())?;
+        }
+        for (k, v) in overrides {
+            set_key(&mut params, k, v.clone())?;
+        }
+        Ok(Plan {
+            preset: preset.to_string(),
+            files,
+            params,
+            overrides: overrides.iter().map(|(k, v)| format!("{k}={}", crate::cache::canonical_json(v))).collect(),
+        })
+    }
+
+    /// The params of one stage (`{}` for a stage the plan does not know).
+    pub fn stage_params(&self, stage: &str) -> Value {
+        self.params.get(stage).cloned().unwrap_or_else(|| Value::Object(Default::default()))
+    }
+}
+
+/// Sets `stage.a.b = v`, checking the key exists and the type matches the default's.
+fn set_key(params: &mut BTreeMap<String, Value>, key: &str, v: Value) -> Result<(), PlanError> {
+    let mut parts = key.split('.');
+    let stage = parts.next().unwrap_or_default();
+    let valid_stages = params.keys().cloned().collect::<Vec<_>>().join(", ");
+    let root = params.get_mut(stage).ok_or_else(|| PlanError::UnknownStage {
+        key: key.to_string(),
+        stage: stage.to_string(),
+        valid: valid_stages,
+    })?;
+    let valid_keys = leaf_keys(stage, root).join(", ");
+    let mut slot = root;
+    for part in parts {
+        slot = slot.as_object_mut().and_then(|m| m.get_mut(part)).ok_or_else(|| PlanError::UnknownKey {
+            key: key.to_string(),
+            stage: stage.to_string(),
+            valid: valid_keys.clone(),
+        })?;
+    }
+    *slot = coerce(key, slot, v)?;
+    Ok(())
+}
+
+/// Checks `v` against the default's type; `null` defaults (optional params) take anything.
+fn coerce(key: &str, default: &Value, v: Value) -> Result<Value, PlanError> {
+    let expected = match default {
+        Value::Null => return Ok(v),
+        Value::Bool(_) => "a boolean",
+        Value::Number(n) if n.is_f64() => "a number",
+        Value::Number(_) => "an integer",
+        Value::String(_) => "a string",
+        Value::Array(_) => "a list",
+        Value::Object(_) => "an object",
+    };
+    let ok = match (default, &v) {
+        (Value::Bool(_), Value::Bool(_)) => true,
+        (Value::Number(n), Value::Number(m)) => n.is_f64() || !m.is_f64(),
+        (Value::String(_), Value::String(_)) => true,
+        (Value::String(_), Value::Number(_) | Value::Bool(_)) => {
+            return Ok(Value::String(v.to_string()));
+        }
+        (Value::Array(_), Value::Array(_)) => true,
+        (Value::Object(_), Value::Object(_)) => true,
+        _ => false,
+    };
+    if ok {
+        Ok(v)
+    } else {
+        Err(PlanError::WrongType { key: key.to_string(), expected, got: v.to_string() })
+    }
+}
+
+fn leaf_keys(prefix: &str, v: &Value) -> Vec<String> {
+    match v {
+        Value::Object(m) if !m.is_empty() => m.iter().flat_map(|(k, v)| leaf_keys(&format!("{prefix}.{k}"), v)).collect(),
+        _ => vec![prefix.to_string()],
+    }
+}

@@ -1,0 +1,314 @@
+"""bench_priors worker: measures the depth, flow and masks stages (time and error side by side).
+
+Request params:
+  what     "flow" | "depth" | "masks" | "make_scene"
+  scenes   synthetic scene dirs in the ``d2rf synth`` layout (frames/, frames.json, transforms.json,
+           gt/...); when empty, scenes are generated with vision_synth into out_dir/scenes
+  sizes    [[w, h], …] of generated scenes (default [[192,108],[480,270]])
+  frames   frames per generated scene (default 8)
+  methods  flow configs to compare (default: see FLOW_CONFIGS)
+  video    a real clip with a moving subject for the masks bench (e.g. vtest.avi); optional
+Real data: Middlebury Motorcycle from scikit-image (rectified: GT flow u = −d, v = 0; inf = missing).
+Returns {"rows": [...], "table": "markdown"}; writes out_dir/bench_<what>.json (+ PNGs for masks).
+"""
+import os
+import time
+
+import numpy as np
+
+from .protocol import WorkerError, log, progress
+from .vision_io import (Cameras, cv2, load_cameras, load_frames, write_json, save_png, consistency_mask,
+                        flow_to_rgb)
+
+FLOW_CONFIGS = {
+    "dis-medium": ("dis", {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride": 3,
+                           "grad_iters": 25, "var_iters": 5}, 1.0),
+    "dis (default)": ("dis", {}, 1.0),
+    "deepflow": ("deepflow", None, 1.0),
+    "farneback": ("farneback", None, 1.0),
+}
+
+
+def _timeit(fn, reps=2):
+    fn()
+    t = time.perf_counter()
+    for _ in range(reps):
+        r = fn()
+    return r, (time.perf_counter() - t) / reps
+
+
+def _flow_fn(name):
+    from .vision_flow import ClassicalFlow
+    if name not in FLOW_CONFIGS:
+        raise WorkerError(f"bench: unknown flow config {name!r} (known: {sorted(FLOW_CONFIGS)})")
+    method, dis, scale = FLOW_CONFIGS[name]
+    if method == "dis":
+        base = {"preset": "medium"}
+        base.update(dis)
+        dis = base
+    return ClassicalFlow(method, dis, scale)
+
+
+def motorcycle():
+    from skimage import data
+    left, right, disp = data.stereo_motorcycle()
+    return left, right, disp
+
+
+def scene_dirs(p, out):
+    from .vision_synth import make_scene
+    if p.get("scenes"):
+        return list(p["scenes"])
+    dirs = []
+    for w, h in p.get("sizes") or [[192, 108], [480, 270]]:
+        d = os.path.join(out, "scenes", f"synth_{w}x{h}")
+        if not os.path.exists(os.path.join(d, "frames.json")):
+            make_scene(d, n=int(p.get("frames", 8)), w=int(w), h=int(h), seed=int(p.get("seed", 0)))
+        dirs.append(d)
+    return dirs
+
+
+def _gt_flows(d, n):
+    fw = []
+    for i in range(n - 1):
+        f = os.path.join(d, "gt", "flow_fwd", f"{i:06d}.npy")
+        fw.append(np.load(f) if os.path.exists(f) else None)
+    return fw
+
+
+def _gt_mask(d, i):
+    m = cv2().imread(os.path.join(d, "gt", "masks_left", f"{i:06d}.png"), cv2().IMREAD_GRAYSCALE)
+    return None if m is None else m > 127
+
+
+# ------------------------------------------------------------------------- flow
+
+def bench_flow(p, out):
+    rows = []
+    configs = p.get("methods") or list(FLOW_CONFIGS)
+    l, r, d = motorcycle()
+    valid = np.isfinite(d)
+    for name in configs:
+        algo = _flow_fn(name)
+        f, dt = _timeit(lambda: algo(l, r))
+        e = np.sqrt((f[..., 0] + np.where(valid, d, 0)) ** 2 + f[..., 1] ** 2)[valid]
+        rows.append({"data": "motorcycle 741x500", "method": name, "epe_px": float(e.mean()),
+                     "epe_moving_px": None, "seconds_per_pair": dt})
+        log(f"bench flow: motorcycle {name}: EPE {e.mean():.3f} px, {dt:.3f} s")
+        progress(len(rows), len(configs) * 3, "bench flow")
+    for sd in scene_dirs(p, out):
+        imgs, (w, h), _, _ = load_frames(sd, "bench")
+        gts = _gt_flows(sd, len(imgs))
+        for name in configs:
+            algo = _flow_fn(name)
+            errs, errs_m, times = [], [], []
+            for i in range(len(imgs) - 1):
+                if gts[i] is None:
+                    continue
+                t = time.perf_counter()
+                f = algo(imgs[i], imgs[i + 1])
+                times.append(time.perf_counter() - t)
+                e = np.sqrt(((f - gts[i]) ** 2).sum(-1))
+                errs.append(e.mean())
+                m = _gt_mask(sd, i)
+                if m is not None and m.any():
+                    errs_m.append(e[m].mean())
+            if not errs:
+                raise WorkerError(f"bench: scene {sd} has no gt/flow_fwd")
+            rows.append({"data": f"{os.path.basename(sd)} {w}x{h}", "method": name,
+                         "epe_px": float(np.mean(errs)),
+                         "epe_moving_px": float(np.mean(errs_m)) if errs_m else None,
+                         "seconds_per_pair": float(np.median(times))})
+            log(f"bench flow: {sd} {name}: EPE {rows[-1]['epe_px']:.3f} px")
+    return rows
+
+
+# ------------------------------------------------------------------------- depth
+
+def abs_rel_aligned(disp_pred, depth_gt, valid=None):
+    """AbsRel of depth after a least-squares scale and shift of the predicted disparity to 1/depth_gt."""
+    gt_disp = 1.0 / depth_gt
+    v = np.isfinite(gt_disp) & (depth_gt > 0) & np.isfinite(disp_pred)
+    if valid is not None:
+        v &= valid
+    A = np.stack([disp_pred[v], np.ones(v.sum())], 1)
+    (s, t), *_ = np.linalg.lstsq(A, gt_disp[v], rcond=None)
+    al = np.clip(s * disp_pred + t, 1e-6, None)
+    return float(np.mean(np.abs(1.0 / al[v] - depth_gt[v]) / depth_gt[v])), (s, t), al
+
+
+def bench_depth(p, out):
+    from .depth import classical_depth
+    rows = []
+    dp = p.get("depth") or {}
+    for sd in scene_dirs(p, out):
+        imgs, (w, h), paths, _ = load_frames(sd, "bench")
+        cams = load_cameras(sd, paths, (w, h), "bench")
+        t = time.perf_counter()
+        disps, confs, st = classical_depth(imgs, cams, dp)
+        dt = (time.perf_counter() - t) / len(imgs)
+        ar, arc = [], []
+        for i, dd in enumerate(disps):
+            gt = np.load(os.path.join(sd, "gt", "depth", f"{i:06d}.npy"))
+            a, _, _ = abs_rel_aligned(dd.astype(np.float64), gt.astype(np.float64))
+            ar.append(a)
+            m = _gt_mask(sd, i)
+            if m is not None:
+                a2, _, _ = abs_rel_aligned(dd.astype(np.float64), gt.astype(np.float64), ~m)
+                arc.append(a2)
+        rows.append({"data": f"{os.path.basename(sd)} {w}x{h}", "method": "classical (flow triangulation)",
+                     "abs_rel": float(np.mean(ar)), "abs_rel_static": float(np.mean(arc)) if arc else None,
+                     "disp_err_px": None, "coverage": st["coverage"], "seconds_per_frame": dt})
+        log(f"bench depth: {sd}: AbsRel {rows[-1]['abs_rel']:.4f}")
+    # Motorcycle: a two-frame "video", the right camera translated by one baseline along x
+    l, r, d = motorcycle()
+    hh, ww = d.shape
+    K = np.array([[1.0 * ww, 0, ww / 2], [0, 1.0 * ww, hh / 2], [0, 0, 1]])
+    w2c0 = np.eye(4)
+    w2c1 = np.eye(4)
+    w2c1[0, 3] = -1.0  # camera 1 centre at x = +1
+    cams = Cameras([K, K], [w2c0, w2c1], [True, True])
+    valid = np.isfinite(d) & (d > 0)
+    t = time.perf_counter()
+    disps, confs, st = classical_depth([l, r], cams, dp)
+    dt = time.perf_counter() - t
+    z_gt = np.where(valid, 1.0 / np.where(valid, d, 1), np.inf)
+    a, (s, sh), al = abs_rel_aligned(disps[0].astype(np.float64), z_gt, valid)
+    derr = float(np.abs(al[valid] - d[valid]).mean())
+    rows.append({"data": "motorcycle 741x500", "method": "classical (flow triangulation)", "abs_rel": a,
+                 "abs_rel_static": None, "disp_err_px": derr, "coverage": 1.0, "seconds_per_frame": dt / 2})
+    # anchor: OpenCV SGBM on the rectified pair
+    c = cv2()
+    gl, gr = c.cvtColor(l, c.COLOR_RGB2GRAY), c.cvtColor(r, c.COLOR_RGB2GRAY)
+    sgbm = c.StereoSGBM_create(minDisparity=0, numDisparities=80, blockSize=5, P1=8 * 25, P2=32 * 25,
+                               uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                               mode=c.STEREO_SGBM_MODE_SGBM_3WAY)
+    sd_, dt2 = _timeit(lambda: sgbm.compute(gl, gr), reps=1)
+    sd_ = sd_.astype(np.float32) / 16.0
+    cov = (sd_ > 0) & valid
+    a2, _, _ = abs_rel_aligned(np.where(cov, sd_, np.nan), z_gt, cov)
+    rows.append({"data": "motorcycle 741x500", "method": "OpenCV SGBM (rectified; valid pixels only)",
+                 "abs_rel": a2, "abs_rel_static": None, "disp_err_px": float(np.abs(sd_[cov] - d[cov]).mean()),
+                 "coverage": float(cov.sum() / valid.sum()), "seconds_per_frame": dt2})
+    return rows
+
+
+# ------------------------------------------------------------------------- masks
+
+def _run_worker(mod, params, inputs, out_dir):
+    os.makedirs(out_dir, exist_ok=True)
+    import importlib
+    m = importlib.import_module(f"d2rf_workers.{mod}")
+    t = time.perf_counter()
+    r = m.run({"params": params, "inputs": inputs, "files": {}, "out_dir": out_dir})
+    return r, time.perf_counter() - t
+
+
+def iou(a, b):
+    u = (a | b).sum()
+    return float((a & b).sum() / u) if u else 1.0
+
+
+def bench_masks(p, out):
+    import shutil
+    rows = []
+    for sd in scene_dirs(p, out):
+        imgs, (w, h), paths, _ = load_frames(sd, "bench")
+        n = len(imgs)
+        work = os.path.join(out, "work", os.path.basename(sd))
+        shutil.rmtree(work, ignore_errors=True)
+        rf, tf = _run_worker("flow", p.get("flow") or {}, {"frames": sd}, os.path.join(work, "flow"))
+        rd, td = _run_worker("depth", p.get("depth") or {}, {"frames": sd, "sfm": sd}, os.path.join(work, "depth"))
+        rm, tm = _run_worker("masks", p.get("masks") or {}, {"frames": sd, "sfm": sd, "flow": os.path.join(work, "flow"),
+                             "depth": os.path.join(work, "depth")}, os.path.join(work, "masks"))
+        ious, inter, union = [], 0, 0
+        for i in range(n):
+            gt = _gt_mask(sd, i)
+            pm = cv2().imread(os.path.join(work, "masks", "masks", f"{i:06d}.png"), cv2().IMREAD_GRAYSCALE) > 127
+            if gt is None:
+                continue
+            ious.append(iou(pm, gt))
+            inter += (pm & gt).sum()
+            union += (pm | gt).sum()
+        rows.append({"data": f"{os.path.basename(sd)} {w}x{h}", "iou_mean": float(np.mean(ious)),
+                     "iou_pooled": float(inter / max(union, 1)), "moving_fraction": rm["moving_fraction"],
+                     "s_per_frame_flow": tf / n, "s_per_frame_depth": td / n, "s_per_frame_masks": tm / n})
+        log(f"bench masks: {sd}: IoU {rows[-1]['iou_mean']:.3f}")
+    if p.get("video"):
+        rows.append(_masks_on_video(p, out))
+    return rows
+
+
+def _masks_on_video(p, out):
+    """Masks on a real clip (static or unknown camera: poses are identity, i.e. 'camera does not move';
+    with geometry=flow the epipolar geometry is estimated from the flow instead)."""
+    c = cv2()
+    path = p["video"]
+    cap = c.VideoCapture(path)
+    if not cap.isOpened():
+        raise WorkerError(f"bench: cannot open video {path}", path)
+    n, step = int(p.get("video_frames", 8)), int(p.get("video_step", 2))
+    W, H = [int(x) for x in p.get("video_size", [480, 270])]
+    d = os.path.join(out, "scenes", "video")
+    os.makedirs(os.path.join(d, "frames"), exist_ok=True)
+    frames, k, idx = [], 0, 0
+    while len(frames) < n:
+        ok, img = cap.read()
+        if not ok:
+            break
+        if idx % step == 0:
+            img = c.resize(img, (W, H), interpolation=c.INTER_AREA)
+            c.imwrite(os.path.join(d, "frames", f"{k:06d}.png"), img)
+            frames.append({"file": f"frames/{k:06d}.png", "source_index": idx, "timestamp": 0, "time": 0})
+            k += 1
+        idx += 1
+    write_json(os.path.join(d, "frames.json"), {"width": W, "height": H, "frames": frames})
+    f = 0.9 * W
+    write_json(os.path.join(d, "transforms.json"), {"fl_x": f, "fl_y": f, "cx": W / 2, "cy": H / 2, "w": W, "h": H,
+                                                    "frames": [{"file_path": fr["file"], "transform_matrix": np.eye(4).tolist()}
+                                                               for fr in frames]})
+    work = os.path.join(out, "work", "video")
+    _, tf = _run_worker("flow", p.get("flow") or {}, {"frames": d}, os.path.join(work, "flow"))
+    rm, tm = _run_worker("masks", dict(p.get("masks") or {}, rigid=True), {"frames": d, "sfm": d, "flow": os.path.join(work, "flow")},
+                         os.path.join(work, "masks"))
+    tiles = []
+    for i in range(0, len(frames), max(1, len(frames) // 4))[:4]:
+        img = c.cvtColor(c.imread(os.path.join(d, "frames", f"{i:06d}.png")), c.COLOR_BGR2RGB)
+        ov = c.cvtColor(c.imread(os.path.join(work, "masks", "preview", f"{i:06d}.png")), c.COLOR_BGR2RGB)
+        fl = np.load(os.path.join(work, "flow", "flow", f"{i:06d}_fwd.npy")) if i < len(frames) - 1 else None
+        tiles.append(np.hstack([img, ov, flow_to_rgb(fl) if fl is not None else img * 0]))
+    montage = np.vstack(tiles)
+    save_png(os.path.join(out, "masks_video.png"), montage)
+    return {"data": f"video {os.path.basename(path)} {W}x{H}", "iou_mean": None, "iou_pooled": None,
+            "moving_fraction": rm["moving_fraction"], "s_per_frame_flow": tf / len(frames),
+            "s_per_frame_depth": None, "s_per_frame_masks": tm / len(frames),
+            "montage": os.path.join(out, "masks_video.png")}
+
+
+def table(rows):
+    if not rows:
+        return ""
+    keys = [k for k in rows[0] if k != "montage"]
+    fmt = lambda v: "—" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(fmt(r.get(k)) for k in keys) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def run(request):
+    p = request["params"]
+    out = request["out_dir"]
+    os.makedirs(out, exist_ok=True)
+    what = p.get("what")
+    cv2().setNumThreads(0)
+    if what == "make_scene":
+        from .vision_synth import make_scene
+        return make_scene(out, n=int(p.get("frames", 8)), w=int(p.get("w", 192)), h=int(p.get("h", 108)),
+                          seed=int(p.get("seed", 0)), blur=float(p.get("blur", 1.5)))
+    fn = {"flow": bench_flow, "depth": bench_depth, "masks": bench_masks}.get(what)
+    if fn is None:
+        raise WorkerError(f"bench: 'what' must be flow, depth, masks or make_scene, got {what!r}")
+    rows = fn(p, out)
+    res = {"what": what, "rows": rows, "table": table(rows)}
+    write_json(os.path.join(out, f"bench_{what}.json"), res)
+    return res

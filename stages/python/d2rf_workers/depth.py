@@ -1,0 +1,186 @@
+"""depth worker: per-frame disparity (relative inverse depth) at training resolution.
+
+Two paths:
+- ``onnx``: a user's monocular depth model (MiDaS / DPT / Depth-Anything exports; see vision_onnx for
+  the I/O contract and pre-processing). Confidence = 1.
+- ``classical`` (no model): multi-view triangulation from dense flow and the SfM poses. For each frame and
+  each neighbour at the offsets ±1…±``neighbors`` it computes flow both ways, keeps forward-backward
+  consistent pixels, triangulates inverse depth ρ along the epipolar line (least squares on the flow
+  correspondence), weights by leverage² (parallax per unit ρ) and by the epipolar residual (motion or bad
+  flow), fuses the neighbours (weighted mean after a robust median gate), and fills holes / smooths
+  edge-aware from the image (fast global smoother, confidence-weighted). Units are 1/z in the SfM's
+  scale; the field's depth losses are scale-shift invariant anyway.
+Output: depth/000000.npy (float32 H×W disparity), confidence/000000.npy (float32 0..1),
+preview/000000.png (turbo colour map), summary.json.
+"""
+import os
+import threading
+import warnings
+import time
+
+import numpy as np
+
+from .protocol import WorkerError, log, progress
+from .vision_flow import ClassicalFlow
+from .vision_geom import fill_edge_aware, triangulate
+from .vision_io import (check_finite, consistency_mask, disparity_to_rgb, load_bounds, load_cameras,
+                        load_frames, n_threads, parallel_map, save_npy, save_png, set_cv_threads, stem,
+                        write_json)
+
+STAGE = "depth"
+
+
+def classical_depth(imgs, cams, params, threads=0, on_done=None):
+    """Disparity and confidence for every frame from flow triangulation; returns (disps, confs, stats)."""
+    n = len(imgs)
+    h, w = imgs[0].shape[:2]
+    k = max(1, int(params.get("neighbors", 2)))
+    method = params.get("flow_method", "dis")
+    dis = params.get("dis") or {}
+    fscale = float(params.get("flow_scale", 1.0))
+    sigma_flow = float(params.get("flow_sigma_px", 0.5))
+    resid_px = float(params.get("max_epipolar_px", 1.5))
+    ClassicalFlow(method, dis, fscale)
+    local = threading.local()
+    cache, lock, finished = {}, threading.Lock(), set()
+
+    def flow(i, j):
+        key = (i, j)
+        with lock:
+            if key in cache:
+                return cache[key]
+        if not hasattr(local, "algo"):
+            local.algo = ClassicalFlow(method, dis, fscale)
+        f = local.algo(imgs[i], imgs[j])
+        with lock:
+            cache[key] = f
+        return f
+
+    def one(i):
+        rhos, wts = [], []
+        nbrs = [j for d in range(1, k + 1) for j in (i - d, i + d) if 0 <= j < n]
+        for j in nbrs:
+            R, t = cams.relative(i, j)
+            if np.linalg.norm(t) < 1e-12:
+                continue
+            f, b = flow(i, j), flow(j, i)
+            ok = consistency_mask(f, b)
+            rho, lever, resid, valid = triangulate(f, cams.K[i], cams.K[j], R, t)
+            wt = lever ** 2 * np.exp(-(resid / resid_px) ** 2) * (ok & valid & (rho > 0))
+            if not (cams.registered[i] and cams.registered[j]):
+                wt = wt * 0.25
+            rhos.append(rho)
+            wts.append(wt)
+        with lock:  # evict flows both of whose frames are done (keeps memory O(neighbours·threads))
+            finished.add(i)
+            for key in [key for key in cache if key[0] in finished and key[1] in finished]:
+                del cache[key]
+        if not rhos:
+            return None, None, 0.0
+        rhos, wts = np.stack(rhos), np.stack(wts)
+        # robust: drop neighbours' values far from the weighted-median-ish consensus
+        if len(rhos) > 2:
+            with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(np.where(wts > 0, rhos, np.nan), axis=0)
+            med = np.where(np.isfinite(med), med, 0)
+            wts = wts * (np.abs(rhos - med) <= 0.25 * np.abs(med) + 1e-12)
+        sw = wts.sum(0)
+        rho = (rhos * wts).sum(0) / np.maximum(sw, 1e-30)
+        # relative error of the fused value: sigma_rho / rho, sigma_rho = sigma_flow / sqrt(sum lever²)
+        rel = sigma_flow / np.sqrt(np.maximum(sw, 1e-30)) / np.maximum(np.abs(rho), 1e-30)
+        conf = np.where(sw > 0, 1.0 / (1.0 + (rel / 0.05) ** 2), 0.0)
+        return rho, conf, float((sw > 0).mean())
+
+    set_cv_threads(threads)
+    raw = parallel_map(one, range(n), threads)
+    out_d, out_c, cover = [], [], []
+    good = [r[0] for r in raw if r[0] is not None]
+    if not good:
+        raise WorkerError(f"{STAGE}: the camera does not move between frames (no baseline), so depth "
+                          "cannot be triangulated; give a monocular model with --depth-model FILE.onnx")
+    allv = np.concatenate([g[np.isfinite(g) & (g > 0)].ravel()[::97] for g in good])
+    lo, hi = (np.percentile(allv, [0.5, 99.5]) if allv.size else (1e-3, 1.0))
+    lam = float(params.get("fill_lambda", 200.0))
+    sig = float(params.get("fill_sigma", 12.0))
+    for i, (rho, conf, cov) in enumerate(raw):
+        if rho is None:
+            rho, conf = np.full((h, w), np.median(allv) if allv.size else 1.0), np.zeros((h, w))
+        rho = np.clip(np.nan_to_num(rho, nan=lo), lo, hi)
+        conf = np.nan_to_num(conf).astype(np.float32)
+        filled = fill_edge_aware(imgs[i], rho, conf, lam, sig)
+        keep = float(params.get("keep_confident", 1.0))
+        a = np.clip(conf * keep, 0, 1)
+        d = (a * rho + (1 - a) * filled).astype(np.float32)
+        out_d.append(np.clip(d, lo, hi).astype(np.float32))
+        out_c.append(conf)
+        cover.append(cov)
+        if on_done:
+            on_done(i)
+    return out_d, out_c, {"coverage": float(np.mean(cover)), "disparity_range": [float(lo), float(hi)]}
+
+
+def run(request):
+    p = request["params"]
+    inputs = request["inputs"]
+    files = request.get("files") or {}
+    out = request["out_dir"]
+    threads = int(p.get("threads") or 0)
+    if not inputs.get("frames"):
+        raise WorkerError(f"{STAGE}: no frames input")
+    imgs, (w, h), paths, _ = load_frames(inputs["frames"], STAGE, threads)
+    n = len(imgs)
+    method = p.get("method") or "auto"
+    model = files.get("depth_model")
+    if method == "auto":
+        method = "onnx" if model else "classical"
+    t0 = time.perf_counter()
+    summary = {"method": method, "frames": n, "width": w, "height": h}
+    if method == "onnx":
+        if not model:
+            raise WorkerError(f"{STAGE}: depth.method=onnx needs a model (--depth-model FILE.onnx)")
+        from .vision_onnx import OnnxModel
+        m = OnnxModel(model, "depth", STAGE, p.get("onnx") or {}, p.get("providers"), threads=n_threads(threads))
+        log(f"{STAGE}: ONNX model {m.describe()}")
+        summary["model"] = m.describe()
+        bs = max(1, int(p.get("batch_size", 4))) if m.batch_ok() else 1
+        disps = []
+        for s in range(0, n, bs):
+            chunk = imgs[s:s + bs]
+            what = f"frames {stem(paths[s])}…{stem(paths[min(n, s + bs) - 1])}"
+            disps.extend(m.depth(chunk, what))
+            progress(min(n, s + bs), n, "depth (onnx)")
+        confs = [np.ones((h, w), np.float32) for _ in range(n)]
+    elif method == "classical":
+        if not inputs.get("sfm"):
+            raise WorkerError(f"{STAGE}: classical depth needs camera poses (the sfm input), or give "
+                              "--depth-model FILE.onnx")
+        cams = load_cameras(inputs["sfm"], paths, (w, h), STAGE)
+        if load_bounds(inputs["sfm"]) is None:
+            log(f"{STAGE}: no usable poses_bounds.npy; disparity range from the data")
+        if n < 2:
+            raise WorkerError(f"{STAGE}: classical depth needs at least 2 frames, got {n}")
+        progress(0, n, "depth (triangulating)", force=True)
+        disps, confs, st = classical_depth(imgs, cams, p, threads,
+                                           on_done=lambda i: progress(i + 1, n, "depth (fusing)"))
+        summary.update(st)
+        summary["registered_frames"] = int(sum(cams.registered))
+    else:
+        raise WorkerError(f"{STAGE}: unknown depth.method {method!r} (auto | onnx | classical)")
+    for i, (d, c) in enumerate(zip(disps, confs)):
+        check_finite(d, STAGE, f"disparity of frame {stem(paths[i])}")
+    for i, (d, c) in enumerate(zip(disps, confs)):
+        name = f"{i:06d}"
+        save_npy(os.path.join(out, "depth", f"{name}.npy"), d.astype(np.float32))
+        save_npy(os.path.join(out, "confidence", f"{name}.npy"), np.clip(c, 0, 1).astype(np.float32))
+        if p.get("previews", True):
+            save_png(os.path.join(out, "preview", f"{name}.png"), disparity_to_rgb(d))
+    dt = time.perf_counter() - t0
+    summary.update({"seconds": round(dt, 3), "seconds_per_frame": round(dt / n, 4),
+                    "mean_confidence": round(float(np.mean([c.mean() for c in confs])), 4),
+                    "files": {"disparity": "depth/{i:06d}.npy (float32, relative inverse depth)",
+                              "confidence": "confidence/{i:06d}.npy (float32 0..1)",
+                              "preview": "preview/{i:06d}.png"}})
+    write_json(os.path.join(out, "summary.json"), summary)
+    log(f"{STAGE}: {n} frames in {dt:.2f} s ({method})")
+    return summary

@@ -1,0 +1,117 @@
+"""flow worker: forward and backward optical flow between consecutive frames + consistency masks.
+
+Request params (defaults in stages/src/flow.rs):
+  method   "auto" (ONNX when a flow model is given, else "dis") | "onnx" | "dis" | "farneback" |
+           "deepflow" | "rlof" | "tvl1"
+  scale    compute classical flow at scale × the frames' size (vectors are rescaled back)
+  dis      DIS settings (see vision_flow.DIS_DEFAULTS; null = tuned default)
+  consistency_alpha, consistency_beta   NSFF's check |f + b(x+f)| < α(|f| + |b(x+f)|) + β
+  onnx     {input_size, multiple_of, mean, std, scale, color, layout, output_name}: null = from the
+           model's metadata, else RAFT-style defaults (see vision_onnx)
+  providers   onnxruntime execution providers, in order of preference
+  threads  worker threads (0 = all cores)
+  previews write colour-wheel PNGs
+Output (out_dir):
+  flow/000000_fwd.npy  (frame 0→1), flow/000001_bwd.npy (frame 1→0): H×W×2 float32 pixels
+  flow/000000_fwd_mask.png, flow/000001_bwd_mask.png: 255 = forward-backward consistent
+  flow_preview/000000_fwd.png …, summary.json
+"""
+import os
+import threading
+import time
+
+import numpy as np
+
+from .protocol import WorkerError, log, progress
+from .vision_flow import ClassicalFlow
+from .vision_io import (check_finite, consistency_mask, flow_to_rgb, load_frames, save_npy, save_png,
+                        set_cv_threads, parallel_map, stem, write_json, n_threads)
+
+STAGE = "flow"
+
+
+def make_flow_fn(params, files, threads):
+    """Returns (fn(a, b, what) -> flow, description, pool threads)."""
+    method = params.get("method") or "auto"
+    model = files.get("flow_model")
+    if method == "auto":
+        method = "onnx" if model else "dis"
+    if method == "onnx":
+        if not model:
+            raise WorkerError(f"{STAGE}: flow.method=onnx needs a model (--flow-model FILE.onnx)")
+        from .vision_onnx import OnnxModel
+        m = OnnxModel(model, "flow", STAGE, params.get("onnx") or {}, params.get("providers"),
+                      threads=n_threads(threads))
+        log(f"{STAGE}: ONNX model {m.describe()}")
+        return (lambda a, b, what: m.flow(a, b, what)), {"method": "onnx", "model": m.describe()}, 1
+    if model:
+        log(f"{STAGE}: flow.method={method}: the given flow model is not used")
+    local = threading.local()
+    scale = float(params.get("scale") or 1.0)
+    dis = params.get("dis") or {}
+    ClassicalFlow(method, dis, scale)  # validate params before any work
+
+    def fn(a, b, what):
+        if not hasattr(local, "algo"):
+            local.algo = ClassicalFlow(method, dis, scale)
+        return local.algo(a, b)
+
+    set_cv_threads(threads)
+    return fn, {"method": method, "scale": scale}, n_threads(threads)
+
+
+def run(request):
+    p = request["params"]
+    frames_dir = request["inputs"].get("frames")
+    if not frames_dir:
+        raise WorkerError(f"{STAGE}: no frames input")
+    out = request["out_dir"]
+    threads = int(p.get("threads") or 0)
+    imgs, (w, h), files, _ = load_frames(frames_dir, STAGE, threads)
+    n = len(imgs)
+    if n < 2:
+        raise WorkerError(f"{STAGE}: needs at least 2 frames, got {n}")
+    fn, desc, pool = make_flow_fn(p, request.get("files") or {}, threads)
+    alpha = float(p.get("consistency_alpha", 0.5))
+    beta = float(p.get("consistency_beta", 0.5))
+    previews = bool(p.get("previews", True))
+    log(f"{STAGE}: {n - 1} pairs at {w}x{h} with {desc['method']} on {pool} thread(s)")
+    t0 = time.perf_counter()
+
+    def pair(i):
+        what = f"frames {stem(files[i])}→{stem(files[i + 1])}"
+        f = fn(imgs[i], imgs[i + 1], what)
+        b = fn(imgs[i + 1], imgs[i], what + " (backward)")
+        check_finite(f, STAGE, f"forward flow of {what}")
+        check_finite(b, STAGE, f"backward flow of {what}")
+        mf = consistency_mask(f, b, alpha, beta)
+        mb = consistency_mask(b, f, alpha, beta)
+        fi, bi = f"{i:06d}", f"{i + 1:06d}"
+        save_npy(os.path.join(out, "flow", f"{fi}_fwd.npy"), f.astype(np.float32))
+        save_npy(os.path.join(out, "flow", f"{bi}_bwd.npy"), b.astype(np.float32))
+        save_png(os.path.join(out, "flow", f"{fi}_fwd_mask.png"), mf.astype(np.uint8) * 255)
+        save_png(os.path.join(out, "flow", f"{bi}_bwd_mask.png"), mb.astype(np.uint8) * 255)
+        mag = np.sqrt((f ** 2).sum(-1))
+        if previews:
+            vmax = max(float(np.percentile(mag, 99)), 1.0)
+            save_png(os.path.join(out, "flow_preview", f"{fi}_fwd.png"), flow_to_rgb(f, vmax))
+            save_png(os.path.join(out, "flow_preview", f"{bi}_bwd.png"), flow_to_rgb(b, vmax))
+        return float(mf.mean()), float(mb.mean()), float(mag.mean())
+
+    progress(0, n - 1, "flow", force=True)
+    stats = parallel_map(pair, range(n - 1), pool, stage=STAGE, message="flow")
+    dt = time.perf_counter() - t0
+    summary = dict(desc)
+    summary.update({
+        "pairs": n - 1, "width": w, "height": h,
+        "seconds": round(dt, 3), "seconds_per_pair": round(dt / (n - 1), 4),
+        "consistent_fraction_fwd": round(float(np.mean([s[0] for s in stats])), 4),
+        "consistent_fraction_bwd": round(float(np.mean([s[1] for s in stats])), 4),
+        "mean_magnitude_px": round(float(np.mean([s[2] for s in stats])), 4),
+        "consistency": {"alpha": alpha, "beta": beta},
+        "files": {"fwd": "flow/{i:06d}_fwd.npy (frame i→i+1)", "bwd": "flow/{i:06d}_bwd.npy (frame i→i−1)",
+                  "mask": "flow/{name}_mask.png (255 = consistent)"},
+    })
+    write_json(os.path.join(out, "summary.json"), summary)
+    log(f"{STAGE}: {n - 1} pairs in {dt:.2f} s; consistent {summary['consistent_fraction_fwd']:.1%}")
+    return summary

@@ -1,0 +1,262 @@
+"""masks worker: moving-region masks from flow against the camera's own motion.
+
+For frame i and each neighbour j = i±1 with a flow (flow artifact) and a pose (sfm artifact):
+1. Epipolar evidence: Sampson distance (px) of the correspondence (x, x + f) to F = K_j⁻ᵀ[t]ₓR K_i⁻¹.
+   Needs no depth, so it is immune to the depth's unknown scale; blind to motion along epipolar lines.
+2. Rigid-flow evidence: the depth map's disparity is related to the true inverse depth by an unknown
+   scale and shift; both are fitted per frame and neighbour (iteratively reweighted least squares of the
+   flow-triangulated inverse depth against the disparity, weighted by leverage², on consistent pixels
+   with a small epipolar residual). The rigid flow induced by the fitted depth and the relative pose is
+   then compared with the observed flow. Its threshold grows with the depth-induced (parallax) part of
+   the flow, since depth errors scale with it.
+   score = max(sampson / epipolar_px, residual / (rigid_px + rigid_rel · parallax)), on pixels whose flow
+   passed the forward-backward check; the scores of both neighbours are max-combined (as NSFF does).
+3. score > 1, then morphological cleaning: opening (disk ``open_radius``), components smaller than
+   ``min_area`` (fraction of the image) dropped, holes filled, closing, dilation (disk ``dilate_radius``).
+4. Optional: an ONNX segmentation model (``--seg-model``) OR-ed in: classes ``seg.classes`` of its
+   argmax output (N,C,H,W), or probability > ``seg.threshold`` for a 1-channel output.
+Frames without an SfM pose, or with ``geometry="flow"``, use a fundamental matrix estimated from the flow
+itself (MAGSAC) and the epipolar evidence only.
+Output: masks/000000.png (255 = moving), colmap_masks/<frame file>.png (COLMAP: 0 = ignore, so moving →
+0), preview/000000.png (frame with the mask in red), summary.json with "moving_fraction".
+"""
+import os
+import time
+
+import numpy as np
+
+from .protocol import WorkerError, log, progress
+from .vision_geom import fundamental, project, sampson, triangulate
+from .vision_io import (cv2, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
+                        write_json, n_threads)
+
+STAGE = "masks"
+
+
+def _disk(r):
+    c = cv2()
+    r = int(r)
+    return c.getStructuringElement(c.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if r > 0 else None
+
+
+def clean(mask, p):
+    """Morphological cleaning of a boolean mask."""
+    c = cv2()
+    m = mask.astype(np.uint8)
+    h, w = m.shape
+    k = _disk(p.get("open_radius", 1))
+    if k is not None:
+        m = c.morphologyEx(m, c.MORPH_OPEN, k)
+    k = _disk(p.get("close_radius", 2))
+    if k is not None:
+        m = c.morphologyEx(m, c.MORPH_CLOSE, k)
+    min_area = float(p.get("min_area", 0.002)) * h * w
+    n, lab, st, _ = c.connectedComponentsWithStats(m, connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[1:] = st[1:, c.CC_STAT_AREA] >= min_area
+    m = keep[lab].astype(np.uint8)
+    if p.get("fill_holes", True):
+        inv = (1 - m).astype(np.uint8)
+        n2, lab2, st2, _ = c.connectedComponentsWithStats(inv, connectivity=4)
+        border = set(np.unique(np.concatenate([lab2[0], lab2[-1], lab2[:, 0], lab2[:, -1]])).tolist())
+        small = np.array([i not in border and st2[i, c.CC_STAT_AREA] < 0.05 * h * w for i in range(n2)])
+        if n2 > 1:
+            m = np.where(small[lab2] & (inv > 0), 1, m).astype(np.uint8)
+    k = _disk(p.get("dilate_radius", 1))
+    if k is not None:
+        m = c.dilate(m, k)
+    return m > 0
+
+
+def _read_flow(flow_dir, name):
+    f = os.path.join(flow_dir, "flow", f"{name}.npy")
+    mp = os.path.join(flow_dir, "flow", f"{name}_mask.png")
+    if not os.path.exists(f):
+        return None, None
+    try:
+        flow = np.load(f).astype(np.float32)
+    except Exception as e:  # a corrupt artifact file
+        raise WorkerError(f"{STAGE}: cannot read flow {f}: {e}", f)
+    if flow.ndim != 3 or flow.shape[2] != 2:
+        raise WorkerError(f"{STAGE}: flow {f} has shape {list(flow.shape)}, expected H×W×2", f)
+    m = cv2().imread(mp, cv2().IMREAD_GRAYSCALE)
+    mask = (m > 127) if m is not None else np.ones(flow.shape[:2], bool)
+    return flow, mask
+
+
+def fit_scale_shift(rho_obs, disp, wt, iters=5):
+    """Robust (IRLS, Cauchy) fit rho_obs ≈ a·disp + b with weights wt; returns (a, b)."""
+    sel = wt > 0
+    if sel.sum() < 20:
+        return None
+    x, y, w0 = disp[sel].astype(np.float64), rho_obs[sel].astype(np.float64), wt[sel].astype(np.float64)
+    if x.size > 40000:
+        idx = np.linspace(0, x.size - 1, 40000).astype(int)
+        x, y, w0 = x[idx], y[idx], w0[idx]
+    w = w0.copy()
+    a, b = 0.0, float(np.median(y))
+    for _ in range(iters):
+        A = np.stack([x, np.ones_like(x)], 1) * np.sqrt(w)[:, None]
+        try:
+            sol, *_ = np.linalg.lstsq(A, y * np.sqrt(w), rcond=None)
+        except np.linalg.LinAlgError:
+            return None
+        a, b = float(sol[0]), float(sol[1])
+        r = y - (a * x + b)
+        s = 1.4826 * np.median(np.abs(r)) + 1e-12
+        w = w0 / (1 + (r / (2.5 * s)) ** 2)
+    return a, b
+
+
+def fundamental_from_flow(flow, ok, max_pts=3000, thr=0.5):
+    c = cv2()
+    h, w = flow.shape[:2]
+    ys, xs = np.nonzero(ok)
+    if xs.size < 50:
+        return None
+    idx = np.random.default_rng(0).choice(xs.size, min(max_pts, xs.size), replace=False)
+    p1 = np.stack([xs[idx], ys[idx]], 1).astype(np.float64)
+    p2 = p1 + flow[ys[idx], xs[idx]].astype(np.float64)
+    try:
+        F, inl = c.findFundamentalMat(p1, p2, c.USAC_MAGSAC, thr, 0.999, 2000)
+    except c.error:
+        return None
+    if F is None or F.shape != (3, 3):
+        return None
+    return F
+
+
+def evidence(i, j, flow, ok, cams, disp, p, use_poses):
+    """Motion score map (>1 = moving) of frame i from its flow towards j, and fit info."""
+    h, w = flow.shape[:2]
+    epi_px = float(p.get("epipolar_px", 1.0))
+    info = {"neighbor": j}
+    if use_poses:
+        R, t = cams.relative(i, j)
+        K_i, K_j = cams.K[i], cams.K[j]
+        F = fundamental(K_i, K_j, R, t)
+    else:
+        F = fundamental_from_flow(flow, ok)
+        info["geometry"] = "flow"
+        if F is None:
+            info["skipped"] = "too few consistent pixels to estimate the epipolar geometry"
+            return np.zeros((h, w), np.float32), info
+    # baseline leverage: does the camera translate enough for epipolar lines to mean anything?
+    score = np.zeros((h, w), np.float64)
+    if use_poses:
+        rho_obs, lever, resid, valid = triangulate(flow, K_i, K_j, R, t)
+        has_baseline = np.linalg.norm(t) > 1e-9
+        if has_baseline:
+            score = np.maximum(score, sampson(flow, F) / epi_px)
+        rigid_on = p.get("rigid", True) and disp is not None
+        if rigid_on:
+            static = ok & valid & (resid < epi_px) & np.isfinite(disp)
+            wt = np.where(static, lever ** 2, 0.0)
+            fit = fit_scale_shift(rho_obs, disp, wt) if has_baseline and lever.mean() > 1e-6 else None
+            if fit is None:
+                rho = np.zeros((h, w))  # no baseline: rigid flow is the rotation's homography
+                info["depth_fit"] = None
+            else:
+                a, b = fit
+                rho = np.clip(a * disp + b, 0, None)
+                info["depth_fit"] = {"scale": a, "shift": b}
+            rigid = project(rho, K_i, K_j, R, t)
+            rot = project(np.zeros((h, w)), K_i, K_j, R, t)
+            parallax = np.sqrt(((rigid - rot) ** 2).sum(-1))
+            res = np.sqrt(((flow - rigid) ** 2).sum(-1))
+            thr = float(p.get("rigid_px", 1.5)) + float(p.get("rigid_rel", 0.3)) * parallax
+            score = np.maximum(score, res / thr)
+    else:
+        score = sampson(flow, F) / epi_px
+    score = np.where(ok, score, 0.0)
+    return score.astype(np.float32), info
+
+
+def run(request):
+    p = request["params"]
+    inputs = request["inputs"]
+    files = request.get("files") or {}
+    out = request["out_dir"]
+    threads = int(p.get("threads") or 0)
+    for need in ("frames", "flow"):
+        if not inputs.get(need):
+            raise WorkerError(f"{STAGE}: no {need} input")
+    imgs, (w, h), paths, _ = load_frames(inputs["frames"], STAGE, threads)
+    n = len(imgs)
+    geometry = p.get("geometry", "poses")
+    if geometry not in ("poses", "flow"):
+        raise WorkerError(f"{STAGE}: masks.geometry must be poses or flow, got {geometry!r}")
+    cams = None
+    if geometry == "poses":
+        if not inputs.get("sfm"):
+            raise WorkerError(f"{STAGE}: masks.geometry=poses needs the sfm input")
+        cams = load_cameras(inputs["sfm"], paths, (w, h), STAGE)
+    depth_dir = inputs.get("depth")
+    seg = None
+    if files.get("seg_model"):
+        from .vision_onnx import OnnxModel
+        seg = OnnxModel(files["seg_model"], "seg", STAGE, p.get("seg") or {}, p.get("providers"),
+                        threads=n_threads(threads))
+        log(f"{STAGE}: segmentation model {seg.describe()}")
+    t0 = time.perf_counter()
+    set_cv_threads(threads)
+
+    def one(i):
+        name = f"{i:06d}"
+        disp = None
+        if depth_dir:
+            dp = os.path.join(depth_dir, "depth", f"{name}.npy")
+            if os.path.exists(dp):
+                try:
+                    disp = np.load(dp).astype(np.float64)
+                except Exception as e:  # corrupt artifact
+                    raise WorkerError(f"{STAGE}: cannot read disparity {dp}: {e}", dp)
+                if disp.shape != (h, w):
+                    raise WorkerError(f"{STAGE}: disparity {dp} is {disp.shape[1]}x{disp.shape[0]}, frames "
+                                      f"are {w}x{h}", dp)
+        score = np.zeros((h, w), np.float32)
+        infos = []
+        for j, kind in ((i + 1, "fwd"), (i - 1, "bwd")):
+            if not (0 <= j < n):
+                continue
+            flow, ok = _read_flow(inputs["flow"], f"{name}_{kind}")
+            if flow is None:
+                continue
+            if flow.shape[:2] != (h, w):
+                raise WorkerError(f"{STAGE}: flow {name}_{kind} is {flow.shape[1]}x{flow.shape[0]}, frames are "
+                                  f"{w}x{h}")
+            use_poses = cams is not None and cams.registered[i] and cams.registered[j]
+            s, info = evidence(i, j, flow, ok, cams, disp, p, use_poses)
+            score = np.maximum(score, s)
+            infos.append(info)
+        raw = score > 1.0
+        m = clean(raw, p)
+        if seg is not None:
+            m |= seg.segment(imgs[i], f"frame {stem(paths[i])}")
+        m8 = m.astype(np.uint8) * 255
+        save_png(os.path.join(out, "masks", f"{name}.png"), m8)
+        save_png(os.path.join(out, "colmap_masks", os.path.basename(paths[i]) + ".png"), 255 - m8)
+        if p.get("previews", True):
+            over = imgs[i].copy()
+            over[m] = (0.5 * over[m] + [127, 0, 0]).astype(np.uint8)
+            save_png(os.path.join(out, "preview", f"{name}.png"), over)
+        return float(m.mean()), infos
+
+    progress(0, n, "masks", force=True)
+    res = parallel_map(one, range(n), threads, stage=STAGE, message="masks")
+    dt = time.perf_counter() - t0
+    fr = [r[0] for r in res]
+    summary = {
+        "moving_fraction": round(float(np.mean(fr)), 5),
+        "per_frame": [round(x, 5) for x in fr],
+        "frames": n, "width": w, "height": h, "geometry": geometry,
+        "registered_frames": int(sum(cams.registered)) if cams else None,
+        "used_depth": bool(depth_dir), "seg_model": seg.describe() if seg else None,
+        "seconds": round(dt, 3), "seconds_per_frame": round(dt / n, 4),
+        "fits": [r[1] for r in res],
+        "files": {"masks": "masks/{i:06d}.png (255 = moving)",
+                  "colmap_masks": "colmap_masks/<frame file>.png (COLMAP convention: 0 = moving, ignore)"},
+    }
+    write_json(os.path.join(out, "summary.json"), summary)
+    log(f"{STAGE}: {n} frames in {dt:.2f} s; moving fraction {summary['moving_fraction']:.3f}")
+    return {k: v for k, v in summary.items() if k not in ("fits", "per_frame")}

@@ -1,0 +1,701 @@
+"""Camera poses with pycolmap 4.2.1: the worker behind the `sfm` and `poses` stages.
+
+Every pycolmap call of the project lives in this module (its API changes often; this is written
+against 4.2.1 and checked with help()/dir() of that version).
+
+Modes (``params["mode"]``):
+- ``"sfm"`` (default): structure from motion on the frames artifact, with a retry ladder.
+  Masks of moving regions are used when ``inputs["masks"]`` is given (``masks/<frame>.png``,
+  255 = moving; features there are dropped).
+- ``"triangulate"``: cameras are known (``params["cameras"]``, as in the result below); only the points
+  are triangulated, for ``points.ply`` and the per-frame depth bounds of ``poses_bounds.npy``.
+- ``"import_nsff"``: converts an NSFF/D²RF scene folder (see poses_nsff.py).
+
+Result (stdout): ``{"camera": {...}, "frames": [{"file_path", "c2w", "time", "bounds"}],
+"unregistered": [...], "summary": {...}}``; cameras are camera-to-world with OpenGL axes in the world
+frame of the reconstruction (no normalisation), intrinsics at the frames' resolution. The Rust stage
+writes transforms.json, poses_bounds.npy and summary.json from it; this worker writes points.ply.
+"""
+import contextlib
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+
+import numpy as np
+
+from .protocol import WorkerError, log, progress
+
+SUPPORTED_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE")
+
+# The rungs tried in order while registration stays below params["min_registered"]. Each rung is a
+# set of overrides of the base settings below; params["ladder"] replaces this list.
+DEFAULT_LADDER = [
+    {"name": "sequential"},
+    {"name": "relaxed", "matching": "exhaustive", "init_min_tri_angle": 4.0,
+     "init_min_num_inliers": 50, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15,
+     "min_num_matches": 10},
+    {"name": "subsampled-init", "matching": "exhaustive", "init_min_tri_angle": 4.0,
+     "init_min_num_inliers": 50, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15,
+     "min_num_matches": 10, "subsample_init": 3},
+    {"name": "relaxed-seed2", "matching": "exhaustive", "init_min_tri_angle": 2.0,
+     "init_min_num_inliers": 30, "abs_pose_min_num_inliers": 10, "abs_pose_min_inlier_ratio": 0.1,
+     "min_num_matches": 8, "seed_offset": 1},
+    {"name": "global", "matching": "exhaustive", "mapper": "global", "min_num_matches": 10},
+]
+
+RUNG_KEYS = {
+    "name", "matching", "overlap", "mapper", "max_num_features", "peak_threshold", "feature_min_size",
+    "init_min_tri_angle", "init_min_num_inliers", "abs_pose_min_num_inliers",
+    "abs_pose_min_inlier_ratio", "min_num_matches", "subsample_init", "seed_offset",
+    "filter_min_tri_angle", "min_model_size",
+}
+
+BASE = {
+    "matching": "sequential",
+    "overlap": 15,
+    "mapper": "incremental",
+    "max_num_features": 8192,
+    "peak_threshold": 0.004,
+    "feature_min_size": 960,
+    "init_min_tri_angle": 16.0,
+    "init_min_num_inliers": 100,
+    "abs_pose_min_num_inliers": 30,
+    "abs_pose_min_inlier_ratio": 0.25,
+    "min_num_matches": 15,
+    "subsample_init": 0,
+    "seed_offset": 0,
+    "filter_min_tri_angle": 1.5,
+    "min_model_size": 0,  # 0 = automatic (min(10, a third of the frames))
+}
+
+
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """COLMAP's C++ code may print to stdout; keep stdout for the one JSON result."""
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def run(request):
+    params = request.get("params", {})
+    mode = params.get("mode", "sfm")
+    if mode == "import_nsff":
+        from . import poses_nsff
+
+        return poses_nsff.run(request)
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 0 if params.get("verbose") else 1
+    with _stdout_to_stderr():
+        if mode == "sfm":
+            return _run_sfm(request, pycolmap)
+        if mode == "triangulate":
+            return _run_triangulate(request, pycolmap)
+    raise WorkerError(f"poses worker: unknown mode {mode!r} (sfm, triangulate, import_nsff)")
+
+
+# ----------------------------------------------------------------------------------------- inputs
+
+def _read_frames(frames_dir):
+    """The frames artifact: frames.json when present, else the sorted PNG/JPG files of frames/."""
+    meta_path = os.path.join(frames_dir, "frames.json")
+    if os.path.exists(meta_path):
+        try:
+            with open(meta_path) as fh:
+                meta = json.load(fh)
+            frames = [{"file": f["file"], "time": float(f.get("time", 0.0))} for f in meta["frames"]]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise WorkerError(f"{meta_path}: not a frames.json ({e})", meta_path)
+    else:
+        sub = os.path.join(frames_dir, "frames")
+        if not os.path.isdir(sub):
+            raise WorkerError(f"{frames_dir}: neither frames.json nor a frames/ folder", frames_dir)
+        names = sorted(n for n in os.listdir(sub) if n.lower().endswith((".png", ".jpg", ".jpeg")))
+        n = len(names)
+        frames = [{"file": f"frames/{name}", "time": i / max(n - 1, 1)} for i, name in enumerate(names)]
+    if len(frames) < 2:
+        raise WorkerError(f"{frames_dir}: camera poses need at least 2 frames, found {len(frames)}",
+                          frames_dir)
+    names = [os.path.basename(f["file"]) for f in frames]
+    if len(set(names)) != len(names):
+        raise WorkerError(f"{frames_dir}: frame file names are not unique", frames_dir)
+    return frames
+
+
+def _load_image(path):
+    import cv2
+
+    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    if img is None:
+        raise WorkerError(f"{path}: cannot read the image", path)
+    return img
+
+
+def _prepare_images(frames_dir, frames, scale, work, masks_dir, mask_dilate):
+    """Writes the frames for SIFT (upsampled by the integer `scale`) and COLMAP masks
+    (``<image name>.png``, 0 = no features) into `work`. Returns (image_dir, mask_dir or None, w, h)."""
+    import cv2
+
+    img_dir = os.path.join(work, "images")
+    os.makedirs(img_dir, exist_ok=True)
+    mask_out = None
+    if masks_dir is not None:
+        mask_out = os.path.join(work, "masks")
+        os.makedirs(mask_out, exist_ok=True)
+    w = h = None
+    for i, f in enumerate(frames):
+        src = os.path.join(frames_dir, f["file"])
+        img = _load_image(src)
+        if w is None:
+            h, w = img.shape[:2]
+        elif img.shape[:2] != (h, w):
+            raise WorkerError(f"{src}: size {img.shape[1]}x{img.shape[0]} differs from the first "
+                              f"frame's {w}x{h}", src)
+        if scale > 1:
+            img = cv2.resize(img, (w * scale, h * scale), interpolation=cv2.INTER_CUBIC)
+        name = os.path.basename(f["file"])
+        cv2.imwrite(os.path.join(img_dir, name), img)
+        if mask_out is not None:
+            moving = _read_mask(masks_dir, name, (h, w))
+            if mask_dilate > 0:
+                k = 2 * mask_dilate + 1
+                moving = cv2.dilate(moving, np.ones((k, k), np.uint8))
+            keep = np.where(moving > 127, 0, 255).astype(np.uint8)
+            if scale > 1:
+                keep = cv2.resize(keep, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+            cv2.imwrite(os.path.join(mask_out, name + ".png"), keep)
+        progress(i + 1, len(frames), "preparing images")
+    return img_dir, mask_out, w, h
+
+
+def _read_mask(masks_dir, name, shape):
+    """Mask of moving pixels (255 = moving) for frame `name` from a masks artifact."""
+    import cv2
+
+    stem = os.path.splitext(name)[0]
+    for cand in (os.path.join(masks_dir, "masks", stem + ".png"), os.path.join(masks_dir, "masks", name)):
+        if os.path.exists(cand):
+            m = cv2.imread(cand, cv2.IMREAD_GRAYSCALE)
+            if m is None:
+                raise WorkerError(f"{cand}: cannot read the mask", cand)
+            if m.shape != shape:
+                m = cv2.resize(m, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+            return m
+    return np.zeros(shape, np.uint8)  # no mask for this frame: nothing is moving
+
+
+# ------------------------------------------------------------------------------------------ SfM
+
+def _rung_settings(rung, params):
+    bad = set(rung) - RUNG_KEYS
+    if bad:
+        raise WorkerError(f"poses: unknown ladder keys {sorted(bad)} (known: {sorted(RUNG_KEYS)})")
+    s = dict(BASE)
+    for k in BASE:
+        if params.get(k) is not None:
+            s[k] = params[k]
+    s.update({k: v for k, v in rung.items() if v is not None})
+    s.setdefault("name", "attempt")
+    return s
+
+
+def _camera_setup(pycolmap, params, scale, w, h):
+    model = params.get("camera_model") or "SIMPLE_RADIAL"
+    intr = params.get("intrinsics")
+    reader = pycolmap.ImageReaderOptions()
+    fixed = False
+    if intr is not None:
+        if len(intr) != 4 or not all(math.isfinite(float(v)) and float(v) > 0 for v in intr):
+            raise WorkerError(f"poses: intrinsics must be 4 positive numbers [fx, fy, cx, cy], got {intr}")
+        fx, fy, cx, cy = (float(v) * scale for v in intr)
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = f"{fx},{fy},{cx},{cy}"
+        fixed = True
+    else:
+        if model not in SUPPORTED_MODELS:
+            raise WorkerError(f"poses: camera_model {model!r} is not supported ({', '.join(SUPPORTED_MODELS)})")
+        reader.camera_model = model
+        ff = params.get("focal_factor")
+        if ff is not None:
+            f = float(ff) * max(w, h) * scale
+            c = f"{f},{f}," if model == "PINHOLE" else f"{f},"
+            c += f"{w * scale / 2},{h * scale / 2}"
+            if model == "SIMPLE_RADIAL":
+                c += ",0"
+            reader.camera_params = c
+    return reader, fixed
+
+
+def _extract(pycolmap, db_path, img_dir, names, reader, s, num_threads):
+    ext = pycolmap.FeatureExtractionOptions()
+    ext.use_gpu = False
+    ext.num_threads = num_threads
+    ext.sift.max_num_features = int(s["max_num_features"])
+    ext.sift.peak_threshold = float(s["peak_threshold"])
+    pycolmap.extract_features(db_path, img_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
+
+
+def _match(pycolmap, db_path, s, num_threads, n):
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.use_gpu = False
+    mo.num_threads = num_threads
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.min_num_inliers = int(s["min_num_matches"])
+    if s["matching"] == "exhaustive":
+        pycolmap.match_exhaustive(db_path, matching_options=mo, verification_options=vo,
+                                  device=pycolmap.Device.cpu)
+    elif s["matching"] == "sequential":
+        po = pycolmap.SequentialPairingOptions()
+        po.overlap = int(s["overlap"])
+        po.loop_detection = False  # it needs a downloaded vocabulary tree
+        pycolmap.match_sequential(db_path, matching_options=mo, pairing_options=po,
+                                  verification_options=vo, device=pycolmap.Device.cpu)
+    else:
+        raise WorkerError(f"poses: matching must be sequential or exhaustive, got {s['matching']!r}")
+
+
+def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
+    o = pycolmap.IncrementalPipelineOptions()
+    o.random_seed = seed
+    o.num_threads = num_threads
+    o.min_num_matches = int(s["min_num_matches"])
+    o.min_model_size = int(s["min_model_size"]) or max(2, min(10, n // 3))
+    o.multiple_models = True
+    o.extract_colors = True
+    if max_runtime:
+        o.max_runtime_seconds = float(max_runtime)
+    if fixed:
+        o.ba_refine_focal_length = False
+        o.ba_refine_extra_params = False
+        o.ba_refine_principal_point = False
+    m = o.mapper
+    m.random_seed = seed
+    m.init_min_tri_angle = float(s["init_min_tri_angle"])
+    m.init_min_num_inliers = int(s["init_min_num_inliers"])
+    m.abs_pose_min_num_inliers = int(s["abs_pose_min_num_inliers"])
+    m.abs_pose_min_inlier_ratio = float(s["abs_pose_min_inlier_ratio"])
+    m.filter_min_tri_angle = float(s["filter_min_tri_angle"])
+    if fixed:
+        m.abs_pose_refine_focal_length = False
+        m.abs_pose_refine_extra_params = False
+    o.mapper = m
+    t = o.triangulation
+    t.random_seed = seed
+    o.triangulation = t
+    return o
+
+
+def _largest(recs):
+    if not recs:
+        return None
+    return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+
+
+def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, num_threads, max_runtime):
+    out = tempfile.mkdtemp(prefix="map-", dir=work)
+    n = len(names)
+    if s["mapper"] == "global":
+        o = pycolmap.GlobalPipelineOptions()
+        o.random_seed = seed
+        o.num_threads = num_threads
+        o.min_num_matches = int(s["min_num_matches"])
+        o.min_model_size = max(2, min(10, n // 3))
+        m = o.mapper
+        m.random_seed = seed
+        o.mapper = m
+        return _largest(pycolmap.global_mapping(db_path, img_dir, out, o))
+    if s["mapper"] != "incremental":
+        raise WorkerError(f"poses: mapper must be incremental or global, got {s['mapper']!r}")
+    o = _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime)
+    k = int(s["subsample_init"])
+    if k > 1 and n >= 3 * k:
+        # Map every k-th frame first (more baseline between neighbours), then register the rest.
+        o.image_names = names[::k]
+        o.min_model_size = max(2, min(o.min_model_size, len(o.image_names) // 3))
+        first = _largest(pycolmap.incremental_mapping(db_path, img_dir, out, o))
+        if first is None:
+            return None
+        seed_dir = os.path.join(work, f"init-{os.path.basename(out)}")
+        os.makedirs(seed_dir, exist_ok=True)
+        first.write(seed_dir)
+        o2 = _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime)
+        out2 = tempfile.mkdtemp(prefix="map-", dir=work)
+        recs = pycolmap.incremental_mapping(db_path, img_dir, out2, o2, input_path=seed_dir)
+        best = _largest(recs)
+        if best is None or best.num_reg_images() < first.num_reg_images():
+            return first
+        return best
+    return _largest(pycolmap.incremental_mapping(db_path, img_dir, out, o))
+
+
+def _evaluate(rec, names):
+    """Registered count, reprojection error and the baseline/depth ratio of a reconstruction."""
+    if rec is None:
+        return {"registered": 0, "reproj_error": None, "baseline_ratio": None, "points": 0}
+    reg = {}
+    for img in rec.images.values():
+        if img.has_pose:
+            reg[img.name] = img
+    centres = np.array([reg[nm].projection_center().ravel() for nm in names if nm in reg])
+    depths = []
+    for img in reg.values():
+        P = img.cam_from_world().matrix()
+        ids = [p.point3D_id for p in img.points2D if p.has_point3D()]
+        if ids:
+            X = np.array([rec.points3D[i].xyz for i in ids])
+            depths.append(np.median(X @ P[:, :3].T[:, 2] + P[2, 3]))
+    ratio = None
+    if len(centres) >= 2 and depths:
+        spread = float(np.max(np.linalg.norm(centres - centres.mean(0), axis=1))) * 2
+        ratio = spread / max(float(np.median(depths)), 1e-12)
+    err = rec.compute_mean_reprojection_error() if rec.num_points3D() else None
+    return {"registered": len(reg), "reproj_error": err, "baseline_ratio": ratio,
+            "points": rec.num_points3D()}
+
+
+def _diagnose(pycolmap, db_path, scale):
+    """Why nothing registers: how far features move between matched frames and how often a pair is
+    explained by a pure rotation (homography)."""
+    try:
+        db = pycolmap.Database.open(db_path)
+        pair_ids, geoms = db.read_two_view_geometries()
+        kps, motions, panoramic, verified = {}, [], 0, 0
+        pan = {pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
+               pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC}
+        for pid, g in zip(pair_ids, geoms):
+            m = g.inlier_matches
+            if m is None or len(m) == 0:
+                continue
+            verified += 1
+            if g.config in pan:
+                panoramic += 1
+            i1, i2 = pycolmap.pair_id_to_image_pair(pid)
+            for i in (i1, i2):
+                if i not in kps:
+                    kps[i] = db.read_keypoints(i)[:, :2]
+            d = np.linalg.norm(kps[i1][m[:, 0]] - kps[i2][m[:, 1]], axis=1)
+            motions.append(float(np.median(d)) / scale)
+        db.close()
+        return {"verified_pairs": verified, "panoramic_pairs": panoramic,
+                "median_motion_px": float(np.median(motions)) if motions else None}
+    except Exception as e:  # diagnostics must never hide the real failure
+        log(f"poses: diagnostics failed: {type(e).__name__}: {e}")
+        return {}
+
+
+def _run_sfm(request, pycolmap):
+    params = request["params"]
+    inputs = request.get("inputs", {})
+    out_dir = request["out_dir"]
+    frames_dir = inputs.get("frames")
+    if not frames_dir:
+        raise WorkerError("poses: the request has no frames input")
+    frames = _read_frames(frames_dir)
+    names = [os.path.basename(f["file"]) for f in frames]
+    n = len(frames)
+    masks_dir = inputs.get("masks") if params.get("use_masks", True) else None
+    seed = int(params.get("seed", 0))
+    num_threads = int(params.get("num_threads", -1))
+    min_reg = float(params.get("min_registered", 0.9))
+    min_ratio = float(params.get("min_baseline_ratio", 0.01))
+    max_runtime = params.get("max_runtime_s")
+    ladder = params.get("ladder") or DEFAULT_LADDER
+    t0 = time.monotonic()
+    pycolmap.set_random_seed(seed)
+
+    work = tempfile.mkdtemp(prefix="d2rf-poses-")
+    try:
+        first = _load_image(os.path.join(frames_dir, frames[0]["file"]))
+        h0, w0 = first.shape[:2]
+        prepared = {}  # feature_min_size -> (scale, img_dir, mask_dir)
+        extracted = {}  # (scale, features, peak) -> db path
+        matched = {}  # (extraction key, matching, overlap, min matches) -> db path
+        attempts, best = [], None
+        for ai, rung in enumerate(ladder):
+            s = _rung_settings(rung, params)
+            ta = time.monotonic()
+            scale = max(1, int(math.ceil(float(s["feature_min_size"]) / max(w0, h0))))
+            if scale not in prepared:
+                sub = os.path.join(work, f"s{scale}")
+                os.makedirs(sub)
+                img_dir, mask_dir, w, h = _prepare_images(frames_dir, frames, scale, sub, masks_dir,
+                                                          int(params.get("mask_dilate", 2)))
+                prepared[scale] = (img_dir, mask_dir)
+            img_dir, mask_dir = prepared[scale]
+            reader, fixed = _camera_setup(pycolmap, params, scale, w0, h0)
+            if mask_dir is not None:
+                reader.mask_path = mask_dir
+            ekey = (scale, int(s["max_num_features"]), float(s["peak_threshold"]))
+            progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): features")
+            if ekey not in extracted:
+                db = os.path.join(work, f"features-{len(extracted)}.db")
+                _extract(pycolmap, db, img_dir, names, reader, s, num_threads)
+                extracted[ekey] = db
+            mkey = ekey + (s["matching"], int(s["overlap"]), int(s["min_num_matches"]))
+            if mkey not in matched:
+                db = os.path.join(work, f"matches-{len(matched)}.db")
+                shutil.copyfile(extracted[ekey], db)
+                progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): matching")
+                _match(pycolmap, db, s, num_threads, n)
+                matched[mkey] = db
+            db = matched[mkey]
+            progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): mapping")
+            run_seed = seed + int(s["seed_offset"])
+            pycolmap.set_random_seed(run_seed)
+            try:
+                rec = _map(pycolmap, db, img_dir, work, s, run_seed, names, fixed, num_threads,
+                           max_runtime)
+                failure = None
+            except WorkerError:
+                raise
+            except Exception as e:  # a mapper failure is a failed attempt, not a crash
+                rec, failure = None, f"{type(e).__name__}: {e}"
+            ev = _evaluate(rec, names)
+            ok = ev["registered"] >= min_reg * n and (ev["baseline_ratio"] or 0.0) >= min_ratio
+            att = {"name": s["name"], "settings": {k: s[k] for k in sorted(s) if k != "name"},
+                   "registered": ev["registered"], "of": n,
+                   "registered_fraction": ev["registered"] / n,
+                   "reproj_error": ev["reproj_error"], "baseline_ratio": ev["baseline_ratio"],
+                   "points": ev["points"], "ok": ok, "time_s": round(time.monotonic() - ta, 3)}
+            if failure:
+                att["failure"] = failure
+            attempts.append(att)
+            log(f"poses: attempt {ai + 1}/{len(ladder)} '{s['name']}': {ev['registered']}/{n} frames "
+                f"registered, reprojection error {_fmt(ev['reproj_error'])} px, baseline/depth "
+                f"{_fmt(ev['baseline_ratio'])}" + (" -> ok" if ok else " -> not good enough")
+                + (f" ({failure})" if failure else ""))
+            cand = (ok, ev["registered"], -(ev["reproj_error"] or 1e9))
+            if rec is not None and (best is None or cand > best[0]):
+                best = (cand, rec, scale, ai, db)
+            if ok:
+                break
+        progress(len(ladder), len(ladder), "poses done", force=True)
+        if best is None or not best[0][0]:
+            diag = _diagnose(pycolmap, (best[4] if best else db), best[2] if best else 1)
+            raise WorkerError(_failure_message(n, attempts, diag, min_reg, min_ratio))
+        _, rec, scale, ai, _ = best
+        result = _result_from_reconstruction(rec, frames, scale, out_dir, params)
+        result["summary"].update({
+            "source": "colmap",
+            "masked": mask_dir is not None,
+            "attempts": attempts,
+            "chosen_attempt": attempts[ai]["name"],
+            "feature_scale": scale,
+            "seed": seed,
+            "time_s": round(time.monotonic() - t0, 3),
+            "baseline_ratio": attempts[ai]["baseline_ratio"],
+        })
+        return result
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _fmt(v):
+    return "n/a" if v is None else f"{v:.3g}"
+
+
+def _failure_message(n, attempts, diag, min_reg, min_ratio):
+    best = max(attempts, key=lambda a: a["registered"]) if attempts else None
+    got = best["registered"] if best else 0
+    tried = ", ".join(f"{a['name']}: {a['registered']}/{n}" for a in attempts)
+    lines = [f"camera poses failed: at best {got} of {n} frames registered "
+             f"(need {math.ceil(min_reg * n)}; attempts: {tried})."]
+    motion = diag.get("median_motion_px")
+    ratio = best["baseline_ratio"] if best else None
+    if motion is not None and motion < 0.5:
+        lines.append(f"The camera does not seem to move: features move a median {motion:.2f} px "
+                     "between matched frames.")
+    elif (ratio is not None and ratio < min_ratio and got >= min_reg * n) or (
+            diag.get("verified_pairs") and diag["panoramic_pairs"] > 0.5 * diag["verified_pairs"]):
+        lines.append("The camera seems to rotate in place with almost no sideways motion (no parallax): "
+                     + (f"{diag['panoramic_pairs']} of {diag['verified_pairs']} matched frame pairs are "
+                        "explained by a pure rotation" if diag.get("verified_pairs") else "")
+                     + (f"; camera baseline / scene depth = {ratio:.2g} (need {min_ratio:g})"
+                        if ratio is not None else "")
+                     + ". Depth cannot be recovered from such a clip.")
+    elif diag.get("verified_pairs") == 0:
+        lines.append("No pair of frames could be matched: the frames may be too blurred, too dark or "
+                     "too different.")
+    lines.append("What you can do: give known cameras with --poses FILE (transforms.json or "
+                 "poses_bounds.npy); use a clip where the camera moves sideways (more parallax); "
+                 "use a shorter clip; or lower poses.min_registered to accept fewer frames.")
+    return " ".join(lines)
+
+
+def _camera_dict(cam, scale):
+    model = cam.model_name if hasattr(cam, "model_name") else str(cam.model).split(".")[-1]
+    p = [float(v) for v in cam.params]
+    if model == "SIMPLE_RADIAL":
+        f, cx, cy, k1 = p
+        fx = fy = f
+    elif model == "SIMPLE_PINHOLE":
+        f, cx, cy = p
+        fx = fy = f
+        k1 = None
+    elif model == "PINHOLE":
+        fx, fy, cx, cy = p
+        k1 = None
+    else:
+        raise WorkerError(f"poses: unexpected camera model {model}")
+    return {"model": model, "width": int(cam.width) // scale, "height": int(cam.height) // scale,
+            "fx": fx / scale, "fy": fy / scale, "cx": cx / scale, "cy": cy / scale, "k1": k1}
+
+
+def _c2w_gl(image):
+    P = image.cam_from_world().matrix()  # 3x4 world -> camera (OpenCV axes)
+    R, t = P[:, :3], P[:, 3]
+    c2w = np.eye(4)
+    c2w[:3, :3] = R.T @ np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes -> OpenGL
+    c2w[:3, 3] = -R.T @ t
+    return c2w
+
+
+def _bounds(rec, image, all_depths):
+    P = image.cam_from_world().matrix()
+    ids = [p.point3D_id for p in image.points2D if p.has_point3D()]
+    if len(ids) >= 1:
+        X = np.array([rec.points3D[i].xyz for i in ids])
+        z = X @ P[2, :3] + P[2, 3]
+    else:
+        z = np.array(all_depths)
+    z = z[z > 0]
+    if len(z) == 0:
+        return None
+    return [float(np.percentile(z, 5)), float(np.percentile(z, 95))]  # as NSFF's save_poses_nerf.py
+
+
+def _result_from_reconstruction(rec, frames, scale, out_dir, params):
+    cams = list(rec.cameras.values())
+    by_name = {img.name: img for img in rec.images.values() if img.has_pose}
+    camera = _camera_dict(cams[0], scale)
+    all_depths = []
+    for img in by_name.values():
+        P = img.cam_from_world().matrix()
+        ids = [p.point3D_id for p in img.points2D if p.has_point3D()]
+        if ids:
+            X = np.array([rec.points3D[i].xyz for i in ids])
+            all_depths.extend((X @ P[2, :3] + P[2, 3]).tolist())
+    out_frames, unregistered = [], []
+    for f in frames:
+        nm = os.path.basename(f["file"])
+        img = by_name.get(nm)
+        if img is None:
+            unregistered.append(f["file"])
+            continue
+        out_frames.append({"file_path": f["file"], "c2w": _c2w_gl(img).tolist(), "time": f["time"],
+                           "bounds": _bounds(rec, img, all_depths)})
+    os.makedirs(out_dir, exist_ok=True)
+    _write_ply(rec, os.path.join(out_dir, "points.ply"))
+    n = len(frames)
+    summary = {
+        "registered": len(out_frames), "frames": n, "registered_fraction": len(out_frames) / n,
+        "dropped": unregistered,
+        "mean_reprojection_error_px": (rec.compute_mean_reprojection_error() / scale
+                                       if rec.num_points3D() else None),
+        "points": rec.num_points3D(), "focal_px": [camera["fx"], camera["fy"]],
+        "camera_model": camera["model"], "pycolmap": _pycolmap_version(),
+    }
+    return {"camera": camera, "frames": out_frames, "unregistered": unregistered, "summary": summary}
+
+
+def _pycolmap_version():
+    import pycolmap
+
+    return getattr(pycolmap, "__version__", "unknown")
+
+
+def _write_ply(rec, path):
+    """points.ply: binary little-endian xyz (float) + rgb (uchar), in the reconstruction's world frame."""
+    pts = list(rec.points3D.values())
+    xyz = np.array([p.xyz for p in pts], np.float32).reshape(-1, 3)
+    rgb = np.array([p.color for p in pts], np.uint8).reshape(-1, 3)
+    _write_ply_arrays(path, xyz, rgb)
+
+
+def _write_ply_arrays(path, xyz, rgb):
+    rec = np.zeros(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                    ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    if len(xyz):
+        rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        rec["red"], rec["green"], rec["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    header = ("ply\nformat binary_little_endian 1.0\n"
+              f"element vertex {len(xyz)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    with open(path, "wb") as fh:
+        fh.write(header.encode("ascii"))
+        fh.write(rec.tobytes())
+
+
+# ------------------------------------------------------------------------------------ triangulate
+
+def _run_triangulate(request, pycolmap):
+    """Points and per-frame bounds for known cameras (an imported poses file)."""
+    params = request["params"]
+    out_dir = request["out_dir"]
+    frames_dir = request.get("inputs", {}).get("frames")
+    cams = params.get("cameras")
+    if not frames_dir or not cams:
+        raise WorkerError("poses triangulate: needs the frames input and params.cameras")
+    frames = cams["frames"]
+    names = [os.path.basename(f["file_path"]) for f in frames]
+    w0, h0 = int(cams["width"]), int(cams["height"])
+    scale = max(1, int(math.ceil(float(params.get("feature_min_size", BASE["feature_min_size"])) / max(w0, h0))))
+    s = _rung_settings({}, params)
+    t0 = time.monotonic()
+    work = tempfile.mkdtemp(prefix="d2rf-tri-")
+    try:
+        img_dir, _, w, h = _prepare_images(frames_dir, [{"file": f["file_path"]} for f in frames], scale,
+                                           work, None, 0)
+        if (w, h) != (w0, h0):
+            raise WorkerError(f"poses triangulate: frames are {w}x{h}, cameras {w0}x{h0}")
+        fx, fy, cx, cy = (float(cams[k]) * scale for k in ("fx", "fy", "cx", "cy"))
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = f"{fx},{fy},{cx},{cy}"
+        if cams.get("k1") is not None:
+            reader.camera_model = "SIMPLE_RADIAL"
+            reader.camera_params = f"{(fx + fy) / 2},{cx},{cy},{float(cams['k1'])}"
+        db_path = os.path.join(work, "db.db")
+        _extract(pycolmap, db_path, img_dir, names, reader, s, int(params.get("num_threads", -1)))
+        _match(pycolmap, db_path, s, int(params.get("num_threads", -1)), len(names))
+        # A reconstruction with the given poses, built from the database's camera and images.
+        db = pycolmap.Database.open(db_path)
+        rec = pycolmap.Reconstruction()
+        cam = db.read_all_cameras()[0]
+        rec.add_camera_with_trivial_rig(cam)
+        images = {im.name: im for im in db.read_all_images()}
+        db.close()
+        for f, nm in zip(frames, names):
+            dbim = images[nm]
+            c2w = np.array(f["c2w"], float)
+            R_cv = c2w[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # OpenGL camera axes -> OpenCV
+            R = R_cv.T
+            t = -R @ c2w[:3, 3]
+            im = pycolmap.Image(name=nm, camera_id=cam.camera_id, image_id=dbim.image_id)
+            rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
+        out = os.path.join(work, "tri")
+        os.makedirs(out)
+        rec = pycolmap.triangulate_points(rec, db_path, img_dir, out, clear_points=True)
+        ev = _evaluate(rec, names)
+        res = _result_from_reconstruction(rec, [{"file": f["file_path"], "time": f.get("time", 0.0)}
+                                                for f in frames], scale, out_dir, params)
+        bounds = [fr["bounds"] for fr in res["frames"]]
+        return {"bounds": bounds, "points": ev["points"],
+                "mean_reprojection_error_px": res["summary"]["mean_reprojection_error_px"],
+                "time_s": round(time.monotonic() - t0, 3)}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)

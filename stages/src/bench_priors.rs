@@ -1,0 +1,76 @@
+//! Benchmarks of the priors (flow, depth, masks): time and error side by side, for `d2rf bench`.
+//!
+//! Each function drives the Python worker `bench_priors` and returns its JSON (`rows`) and a markdown
+//! table. Data: Middlebury *Motorcycle* (scikit-image, offline; rectified, so GT flow is u = −d, v = 0),
+//! synthetic scenes with ground truth (`opts.scenes` in the `d2rf synth` layout; when empty, small
+//! scenes are generated at `opts.sizes`), and for masks optionally a real clip (`opts.video`, e.g.
+//! `vtest.avi`) whose masks are saved as a PNG montage to look at.
+
+use std::path::{Path, PathBuf};
+
+use d2rf_pipeline::{Progress, PythonEnv, StageError};
+use serde_json::{json, Value};
+
+/// What to measure on.
+#[derive(Debug, Clone)]
+pub struct PriorsBenchOptions {
+    /// Synthetic scene directories (frames/, frames.json, transforms.json, gt/).
+    pub scenes: Vec<PathBuf>,
+    /// Sizes of generated scenes when `scenes` is empty.
+    pub sizes: Vec<(u32, u32)>,
+    /// Frames per generated scene.
+    pub frames: u32,
+    /// A real clip with a moving subject (masks bench only).
+    pub video: Option<PathBuf>,
+    /// Flow configurations to compare (empty = all: dis-medium, dis (default), deepflow, farneback).
+    pub flow_methods: Vec<String>,
+}
+
+impl Default for PriorsBenchOptions {
+    fn default() -> Self {
+        PriorsBenchOptions { scenes: vec![], sizes: vec![(192, 108), (480, 270)], frames: 8, video: None, flow_methods: vec![] }
+    }
+}
+
+/// A finished benchmark: the worker's JSON (`rows`, `table`) and the markdown table.
+#[derive(Debug, Clone)]
+pub struct PriorsBench {
+    pub json: Value,
+    pub table: String,
+}
+
+fn run(what: &str, env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &PriorsBenchOptions) -> Result<PriorsBench, StageError> {
+    std::fs::create_dir_all(out_dir).map_err(|e| StageError::io(format!("creating {}", out_dir.display()), e))?;
+    let request = json!({
+        "params": {
+            "what": what,
+            "scenes": opts.scenes,
+            "sizes": opts.sizes.iter().map(|(w, h)| [*w, *h]).collect::<Vec<_>>(),
+            "frames": opts.frames,
+            "video": opts.video,
+            "methods": opts.flow_methods,
+        },
+        "inputs": {},
+        "files": {},
+        "out_dir": out_dir,
+    });
+    let json = env.run_worker("bench_priors", &request, progress, None)?;
+    let table = json.get("table").and_then(Value::as_str).unwrap_or_default().to_string();
+    Ok(PriorsBench { json, table })
+}
+
+/// Flow EPE and seconds per pair on Motorcycle and synthetic scenes, per flow configuration.
+pub fn bench_flow(env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &PriorsBenchOptions) -> Result<PriorsBench, StageError> {
+    run("flow", env, progress, out_dir, opts)
+}
+
+/// Classical depth AbsRel (after per-frame scale and shift of the disparity) and seconds per frame on
+/// synthetic scenes and Motorcycle (with OpenCV SGBM on the rectified pair as the anchor).
+pub fn bench_depth(env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &PriorsBenchOptions) -> Result<PriorsBench, StageError> {
+    run("depth", env, progress, out_dir, opts)
+}
+
+/// Mask IoU against synthetic GT, seconds per frame of flow, depth and masks; masks on a real clip.
+pub fn bench_masks(env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &PriorsBenchOptions) -> Result<PriorsBench, StageError> {
+    run("masks", env, progress, out_dir, opts)
+}

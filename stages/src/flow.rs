@@ -1,0 +1,242 @@
+//! `flow` stage: forward and backward optical flow between consecutive frames, with NSFF's
+//! forward-backward consistency masks.
+//!
+//! Reads the `frames` artifact; optional file `flow_model` (an ONNX model, two images in, flow out).
+//! Writes `flow/000000_fwd.npy` (frame 0→1), `flow/000001_bwd.npy` (frame 1→0), H×W×2 float32 pixels
+//! at the frames' resolution; `flow/<same>_mask.png` (255 = consistent:
+//! `|f + b(x+f)| < α(|f| + |b(x+f)|) + β`); colour-wheel previews in `flow_preview/`; `summary.json`.
+//! The work is done by the Python worker `flow` (OpenCV / onnxruntime), pairs in parallel threads.
+
+use d2rf_pipeline::{Stage, StageContext, StageError};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+/// The Python files of the depth/flow/masks workers and their helpers (for the lead's worker bundle).
+pub const VISION_WORKER_FILES: &[(&str, &str)] = &[
+    ("d2rf_workers/flow.py", include_str!("../python/d2rf_workers/flow.py")),
+    ("d2rf_workers/depth.py", include_str!("../python/d2rf_workers/depth.py")),
+    ("d2rf_workers/masks.py", include_str!("../python/d2rf_workers/masks.py")),
+    ("d2rf_workers/bench_priors.py", include_str!("../python/d2rf_workers/bench_priors.py")),
+    ("d2rf_workers/vision_io.py", include_str!("../python/d2rf_workers/vision_io.py")),
+    ("d2rf_workers/vision_onnx.py", include_str!("../python/d2rf_workers/vision_onnx.py")),
+    ("d2rf_workers/vision_flow.py", include_str!("../python/d2rf_workers/vision_flow.py")),
+    ("d2rf_workers/vision_geom.py", include_str!("../python/d2rf_workers/vision_geom.py")),
+    ("d2rf_workers/vision_synth.py", include_str!("../python/d2rf_workers/vision_synth.py")),
+];
+
+/// OpenCV DIS optical flow settings (OpenCV's names). Defaults are tuned (see the README's bench).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct DisParams {
+    /// Starting preset the other settings modify: ultrafast | fast | medium.
+    pub preset: String,
+    /// Finest pyramid level used (0 = full resolution).
+    pub finest_scale: u32,
+    pub patch_size: u32,
+    pub patch_stride: u32,
+    /// Gradient-descent iterations per patch.
+    pub grad_iters: u32,
+    /// Variational refinement iterations per scale (0 = off).
+    pub var_iters: u32,
+    pub var_alpha: f64,
+    pub var_delta: f64,
+    pub var_gamma: f64,
+    pub mean_normalization: bool,
+    pub spatial_propagation: bool,
+}
+
+impl Default for DisParams {
+    fn default() -> Self {
+        DisParams {
+            preset: "medium".into(),
+            finest_scale: 0,
+            patch_size: 8,
+            patch_stride: 4,
+            grad_iters: 12,
+            var_iters: 5,
+            var_alpha: 20.0,
+            var_delta: 5.0,
+            var_gamma: 10.0,
+            mean_normalization: true,
+            spatial_propagation: true,
+        }
+    }
+}
+
+impl DisParams {
+    pub fn validate(&self, stage: &str) -> Result<(), StageError> {
+        if !["ultrafast", "fast", "medium"].contains(&self.preset.as_str()) {
+            return Err(StageError::Params(format!("{stage}: dis.preset must be ultrafast, fast or medium, got {:?}", self.preset)));
+        }
+        if self.finest_scale > 6 || self.patch_size < 2 || self.patch_size > 64 || self.patch_stride < 1 || self.patch_stride > self.patch_size {
+            return Err(StageError::Params(format!(
+                "{stage}: dis needs finest_scale ≤ 6, 2 ≤ patch_size ≤ 64 and 1 ≤ patch_stride ≤ patch_size"
+            )));
+        }
+        for (k, v) in [("var_alpha", self.var_alpha), ("var_delta", self.var_delta), ("var_gamma", self.var_gamma)] {
+            if !v.is_finite() || v < 0.0 {
+                return Err(StageError::Params(format!("{stage}: dis.{k} must be a finite number ≥ 0")));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Pre-processing of a user's ONNX model. `None` = from the model's metadata (`d2rf.<key>`), else the
+/// stage's documented default (see `vision_onnx.py`).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct OnnxParams {
+    /// Long side of the model input for models with dynamic H/W.
+    pub input_size: Option<u32>,
+    /// Input H and W are rounded to a multiple of this.
+    pub multiple_of: Option<u32>,
+    /// Per-channel mean and std applied after `scale`: x = (pixel·scale − mean) / std.
+    pub mean: Option<Vec<f64>>,
+    pub std: Option<Vec<f64>>,
+    pub scale: Option<f64>,
+    /// rgb | bgr channel order.
+    pub color: Option<String>,
+    /// nchw | nhwc (detected from the input shape when absent).
+    pub layout: Option<String>,
+    /// depth: disparity | depth (depth is inverted); flow: flow; seg: classes.
+    pub output: Option<String>,
+    /// Which output to use when the model has several.
+    pub output_name: Option<String>,
+}
+
+impl OnnxParams {
+    pub fn validate(&self, stage: &str) -> Result<(), StageError> {
+        let bad = |m: &str| Err(StageError::Params(format!("{stage}: onnx.{m}")));
+        for (k, v) in [("mean", &self.mean), ("std", &self.std)] {
+            if let Some(v) = v {
+                if v.len() != 3 && v.len() != 1 || v.iter().any(|x| !x.is_finite()) {
+                    return bad(&format!("{k} must be 1 or 3 finite numbers"));
+                }
+            }
+        }
+        if self.std.as_ref().is_some_and(|s| s.iter().any(|x| *x == 0.0)) {
+            return bad("std must not contain 0");
+        }
+        if let Some(c) = &self.color {
+            if c != "rgb" && c != "bgr" {
+                return bad("color must be rgb or bgr");
+            }
+        }
+        if let Some(l) = &self.layout {
+            if l != "nchw" && l != "nhwc" {
+                return bad("layout must be nchw or nhwc");
+            }
+        }
+        if self.input_size.is_some_and(|s| !(8..=8192).contains(&s)) || self.multiple_of == Some(0) {
+            return bad("input_size must be in 8..=8192 and multiple_of ≥ 1");
+        }
+        Ok(())
+    }
+}
+
+pub(crate) fn default_providers() -> Vec<String> {
+    vec!["CPUExecutionProvider".into()]
+}
+
+pub struct Flow;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct FlowParams {
+    /// auto (ONNX if `--flow-model` is given, else dis) | onnx | dis | farneback | deepflow | rlof | tvl1.
+    pub method: String,
+    /// Classical flow is computed at this scale of the frames and rescaled back (u·W/w, v·H/h).
+    pub scale: f64,
+    pub dis: DisParams,
+    /// NSFF's consistency check: |f + b(x+f)| < alpha·(|f| + |b(x+f)|) + beta.
+    pub consistency_alpha: f64,
+    pub consistency_beta: f64,
+    pub onnx: OnnxParams,
+    /// onnxruntime execution providers in order of preference (e.g. CUDAExecutionProvider first on a CUDA build).
+    pub providers: Vec<String>,
+    /// Write colour-wheel previews.
+    pub previews: bool,
+}
+
+impl Default for FlowParams {
+    fn default() -> Self {
+        FlowParams {
+            method: "auto".into(),
+            scale: 1.0,
+            dis: DisParams::default(),
+            consistency_alpha: 0.5,
+            consistency_beta: 0.5,
+            onnx: OnnxParams::default(),
+            providers: default_providers(),
+            previews: true,
+        }
+    }
+}
+
+pub const FLOW_METHODS: &[&str] = &["auto", "onnx", "dis", "farneback", "deepflow", "rlof", "tvl1"];
+
+impl FlowParams {
+    pub fn validate(&self) -> Result<(), StageError> {
+        if !FLOW_METHODS.contains(&self.method.as_str()) {
+            return Err(StageError::Params(format!("flow: method must be one of {}, got {:?}", FLOW_METHODS.join(", "), self.method)));
+        }
+        if !(self.scale.is_finite() && (0.1..=4.0).contains(&self.scale)) {
+            return Err(StageError::Params(format!("flow: scale must be in [0.1, 4], got {}", self.scale)));
+        }
+        if !(self.consistency_alpha.is_finite() && self.consistency_alpha >= 0.0 && self.consistency_beta.is_finite() && self.consistency_beta >= 0.0) {
+            return Err(StageError::Params("flow: consistency_alpha and consistency_beta must be ≥ 0".into()));
+        }
+        if self.providers.is_empty() {
+            return Err(StageError::Params("flow: providers must name at least one onnxruntime execution provider".into()));
+        }
+        self.dis.validate("flow")?;
+        self.onnx.validate("flow")
+    }
+}
+
+/// Checks that a given model file exists and is readable before starting Python.
+pub(crate) fn check_model_file(stage: &str, ctx: &StageContext, key: &str) -> Result<(), StageError> {
+    if let Some(p) = ctx.file(key) {
+        match std::fs::metadata(p) {
+            Ok(m) if m.is_file() => {}
+            Ok(_) => return Err(StageError::input(p, format!("{stage}: the {key} is not a file"))),
+            Err(e) => return Err(StageError::input(p, format!("{stage}: cannot read the {key}: {e}"))),
+        }
+    }
+    Ok(())
+}
+
+impl Stage for Flow {
+    fn name(&self) -> &'static str {
+        "flow"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["frames"]
+    }
+    fn file_inputs(&self) -> &'static [&'static str] {
+        &["flow_model"]
+    }
+    fn default_params(&self) -> Value {
+        serde_json::to_value(FlowParams::default()).expect("params serialise")
+    }
+    fn uses_python(&self) -> bool {
+        true
+    }
+    fn about(&self) -> &'static str {
+        "forward/backward optical flow between consecutive frames + consistency masks (OpenCV DIS… or an ONNX model)"
+    }
+    fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let p: FlowParams = ctx.params()?;
+        p.validate()?;
+        if p.method == "onnx" && ctx.file("flow_model").is_none() {
+            return Err(StageError::Params("flow: method=onnx needs a model (--flow-model FILE.onnx)".into()));
+        }
+        check_model_file("flow", ctx, "flow_model")?;
+        ctx.run_worker("flow", &serde_json::to_value(&p).expect("params serialise"))?;
+        Ok(())
+    }
+}

@@ -1,0 +1,5 @@
+pub fn placeholder() {}
+pub mod depth;
+pub mod flow;
+pub mod masks;
+pub mod bench_priors;

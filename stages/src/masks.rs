@@ -1,0 +1,156 @@
+//! `masks` stage: moving-region masks from flow against the camera's own motion.
+//!
+//! Reads `frames`, `flow`, `sfm` (poses) and `depth`; optional file `seg_model` (ONNX segmentation).
+//! Per frame and neighbour (i±1): the Sampson distance of the flow correspondences to the epipolar
+//! geometry of the relative pose (needs no depth), and the residual against the rigid flow induced by the
+//! disparity after a robust per-frame fit of its unknown scale and shift; thresholded, max-combined over
+//! both neighbours, cleaned morphologically, optionally OR-ed with segmentation classes.
+//! Writes `masks/000000.png` (255 = moving), `colmap_masks/<frame file>.png` (COLMAP's convention:
+//! 0 = ignore features, so moving = 0), `preview/000000.png`, `summary.json` (`moving_fraction` = mean
+//! fraction of moving pixels).
+
+use d2rf_pipeline::{Stage, StageContext, StageError};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::flow::{check_model_file, default_providers};
+
+pub struct Masks;
+
+/// Segmentation model settings (with `--seg-model`); `None` = metadata, else defaults (long side 520,
+/// multiple of 8, ImageNet mean/std, RGB).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegParams {
+    pub input_size: Option<u32>,
+    pub multiple_of: Option<u32>,
+    pub mean: Option<Vec<f64>>,
+    pub std: Option<Vec<f64>>,
+    pub scale: Option<f64>,
+    pub color: Option<String>,
+    pub layout: Option<String>,
+    pub output_name: Option<String>,
+    /// Class indices of an (N,C,H,W) output counted as movable (default: Pascal VOC person = 15).
+    pub classes: Vec<i64>,
+    /// Probability threshold of a one-channel output.
+    pub threshold: f64,
+}
+
+impl Default for SegParams {
+    fn default() -> Self {
+        SegParams {
+            input_size: None,
+            multiple_of: None,
+            mean: None,
+            std: None,
+            scale: None,
+            color: None,
+            layout: None,
+            output_name: None,
+            classes: vec![15],
+            threshold: 0.5,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct MasksParams {
+    /// poses: relative poses from the sfm artifact (default); flow: epipolar geometry estimated from
+    /// the flow itself (MAGSAC), no rigid-flow term. Frames without a pose always use flow.
+    pub geometry: String,
+    /// Sampson distance (px) counted as one unit of motion evidence.
+    pub epipolar_px: f64,
+    /// Use the depth-induced rigid flow (catches motion along epipolar lines).
+    pub rigid: bool,
+    /// Rigid-flow residual threshold: rigid_px + rigid_rel · (depth-induced parallax in px).
+    pub rigid_px: f64,
+    pub rigid_rel: f64,
+    /// Morphology (disk radii in px) and the smallest kept component (fraction of the image).
+    pub open_radius: u32,
+    pub close_radius: u32,
+    pub dilate_radius: u32,
+    pub min_area: f64,
+    pub fill_holes: bool,
+    pub seg: SegParams,
+    pub providers: Vec<String>,
+    pub previews: bool,
+}
+
+impl Default for MasksParams {
+    fn default() -> Self {
+        MasksParams {
+            geometry: "poses".into(),
+            epipolar_px: 1.0,
+            rigid: true,
+            rigid_px: 1.5,
+            rigid_rel: 0.3,
+            open_radius: 1,
+            close_radius: 2,
+            dilate_radius: 1,
+            min_area: 0.002,
+            fill_holes: true,
+            seg: SegParams::default(),
+            providers: default_providers(),
+            previews: true,
+        }
+    }
+}
+
+impl MasksParams {
+    pub fn validate(&self) -> Result<(), StageError> {
+        let bad = |m: String| Err(StageError::Params(format!("masks: {m}")));
+        if self.geometry != "poses" && self.geometry != "flow" {
+            return bad(format!("geometry must be poses or flow, got {:?}", self.geometry));
+        }
+        for (k, v) in [("epipolar_px", self.epipolar_px), ("rigid_px", self.rigid_px)] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("{k} must be > 0, got {v}"));
+            }
+        }
+        if !(self.rigid_rel.is_finite() && self.rigid_rel >= 0.0) {
+            return bad("rigid_rel must be ≥ 0".into());
+        }
+        if !(0.0..1.0).contains(&self.min_area) {
+            return bad("min_area must be in [0, 1)".into());
+        }
+        if self.open_radius > 32 || self.close_radius > 32 || self.dilate_radius > 32 {
+            return bad("morphology radii must be ≤ 32".into());
+        }
+        if !(0.0..=1.0).contains(&self.seg.threshold) || self.providers.is_empty() {
+            return bad("seg.threshold must be in [0, 1] and providers non-empty".into());
+        }
+        Ok(())
+    }
+}
+
+impl Stage for Masks {
+    fn name(&self) -> &'static str {
+        "masks"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["frames", "flow", "sfm", "depth"]
+    }
+    fn file_inputs(&self) -> &'static [&'static str] {
+        &["seg_model"]
+    }
+    fn default_params(&self) -> Value {
+        serde_json::to_value(MasksParams::default()).expect("params serialise")
+    }
+    fn uses_python(&self) -> bool {
+        true
+    }
+    fn about(&self) -> &'static str {
+        "moving-region masks: flow against the camera's motion (epipolar + rigid flow), cleaned; COLMAP copies"
+    }
+    fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let p: MasksParams = ctx.params()?;
+        p.validate()?;
+        check_model_file("masks", ctx, "seg_model")?;
+        ctx.run_worker("masks", &serde_json::to_value(&p).expect("params serialise"))?;
+        Ok(())
+    }
+}

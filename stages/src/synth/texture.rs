@@ -1,0 +1,124 @@
+//! Procedural textures: multi-scale value noise mapped through a palette, a checker and coloured
+//! blobs — rich, high-frequency detail at several scales, so blur is measurable and SfM/flow have
+//! something to track.
+
+use glam::{Vec2, Vec3};
+use serde::{Deserialize, Serialize};
+
+use super::rng::{mix64, Rng};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TextureParams {
+    pub seed: u64,
+    /// Four colours the noise is mapped through.
+    pub palette: [Vec3; 4],
+    /// Texture-space frequency of the coarsest noise octave (cycles per texture unit).
+    pub base_freq: f32,
+    /// Checker cells per texture unit; 0 = no checker.
+    pub checker_freq: f32,
+    /// Strength of the checker modulation in [0, 1].
+    pub checker_amp: f32,
+    /// Blob cells per texture unit.
+    pub blob_freq: f32,
+}
+
+impl TextureParams {
+    pub fn random(rng: &mut Rng) -> Self {
+        let hue0 = rng.f32();
+        let palette = std::array::from_fn(|i| {
+            let h = (hue0 + 0.23 * i as f32 + rng.range(-0.06, 0.06)).rem_euclid(1.0);
+            hsv(h, rng.range(0.35, 0.9), rng.range(0.3, 0.95))
+        });
+        TextureParams {
+            seed: rng.next_u64(),
+            palette,
+            base_freq: rng.range(1.5, 3.0),
+            checker_freq: if rng.f32() < 0.5 { rng.range(2.0, 4.0) } else { 0.0 },
+            checker_amp: rng.range(0.15, 0.35),
+            blob_freq: rng.range(2.0, 5.0),
+        }
+    }
+
+    /// Albedo in [0, 1]^3 at texture coordinate `p`.
+    pub fn albedo(&self, p: Vec2) -> Vec3 {
+        // fractal value noise, 4 octaves
+        let mut n = 0.0;
+        let mut amp = 0.5;
+        let mut f = self.base_freq;
+        for o in 0..4u64 {
+            n += amp * value_noise(p * f, self.seed.wrapping_add(o));
+            amp *= 0.55;
+            f *= 2.17;
+        }
+        let n = (n / 0.93).clamp(0.0, 1.0);
+        let mut c = palette(&self.palette, n);
+        // fine grain: independent high-frequency luminance detail
+        let g = value_noise(p * (self.base_freq * 9.3), self.seed ^ 0xA5A5);
+        c *= 0.8 + 0.4 * g;
+        if self.checker_freq > 0.0 {
+            let q = (p * self.checker_freq).floor();
+            let odd = ((q.x as i64 + q.y as i64) & 1) == 1;
+            c *= if odd { 1.0 - self.checker_amp } else { 1.0 };
+        }
+        // blobs: one disc of random colour and radius per cell, in some cells
+        let q = p * self.blob_freq;
+        let cell = q.floor();
+        let h = hash2(cell.x as i64, cell.y as i64, self.seed ^ 0x51ED);
+        if h & 3 == 0 {
+            let cx = ((h >> 8) & 0xFFFF) as f32 / 65535.0;
+            let cy = ((h >> 24) & 0xFFFF) as f32 / 65535.0;
+            let r = 0.15 + 0.25 * ((h >> 40) & 0xFF) as f32 / 255.0;
+            let centre = cell + Vec2::new(0.2 + 0.6 * cx, 0.2 + 0.6 * cy);
+            if (q - centre).length() < r {
+                let hue = ((h >> 48) & 0xFFFF) as f32 / 65535.0;
+                c = hsv(hue, 0.8, 0.9);
+            }
+        }
+        c.clamp(Vec3::ZERO, Vec3::ONE)
+    }
+}
+
+fn palette(p: &[Vec3; 4], t: f32) -> Vec3 {
+    let x = t * 3.0;
+    let i = (x.floor() as usize).min(2);
+    let f = x - i as f32;
+    p[i].lerp(p[i + 1], f)
+}
+
+fn hash2(x: i64, y: i64, seed: u64) -> u64 {
+    mix64((x as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ mix64((y as u64) ^ seed.rotate_left(17)))
+}
+
+fn lattice(x: i64, y: i64, seed: u64) -> f32 {
+    (hash2(x, y, seed) >> 40) as f32 / (1u64 << 24) as f32
+}
+
+/// Smoothly interpolated lattice noise in [0, 1].
+fn value_noise(p: Vec2, seed: u64) -> f32 {
+    let f = p.floor();
+    let (x0, y0) = (f.x as i64, f.y as i64);
+    let t = p - f;
+    let s = t * t * (Vec2::splat(3.0) - 2.0 * t);
+    let a = lattice(x0, y0, seed);
+    let b = lattice(x0 + 1, y0, seed);
+    let c = lattice(x0, y0 + 1, seed);
+    let d = lattice(x0 + 1, y0 + 1, seed);
+    let top = a + (b - a) * s.x;
+    let bot = c + (d - c) * s.x;
+    top + (bot - top) * s.y
+}
+
+pub fn hsv(h: f32, s: f32, v: f32) -> Vec3 {
+    let h6 = h.rem_euclid(1.0) * 6.0;
+    let i = h6.floor();
+    let f = h6 - i;
+    let (p, q, t) = (v * (1.0 - s), v * (1.0 - s * f), v * (1.0 - s * (1.0 - f)));
+    match i as i32 {
+        0 => Vec3::new(v, t, p),
+        1 => Vec3::new(q, v, p),
+        2 => Vec3::new(p, v, t),
+        3 => Vec3::new(p, q, v),
+        4 => Vec3::new(t, p, v),
+        _ => Vec3::new(v, p, q),
+    }
+}

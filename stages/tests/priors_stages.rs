@@ -1,0 +1,281 @@
+//! Integration tests of the depth, flow and masks stages through the real worker protocol.
+//!
+//! The interpreter comes from `D2RF_PYTHON` (CI sets it; falls back to /work/devvenv/bin/python,
+//! else the tests are skipped with a note). Tiny ONNX models are built with the `onnx` package and run
+//! through the real loading, checking, pre-processing, inference and post-processing code.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use d2rf_pipeline::{Progress, PythonEnv, PythonLayout, Stage, StageContext, StageError, WorkerBundle};
+use d2rf_stages::{depth::Depth, flow::Flow, masks::Masks};
+use serde_json::{json, Value};
+
+fn python() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("D2RF_PYTHON").filter(|v| !v.is_empty()) {
+        return Some(PathBuf::from(p));
+    }
+    let dev = PathBuf::from("/work/devvenv/bin/python");
+    if dev.exists() {
+        return Some(dev);
+    }
+    eprintln!("skipping: set D2RF_PYTHON to an interpreter with the pinned worker packages");
+    None
+}
+
+fn bundle() -> WorkerBundle {
+    let mut files: Vec<(&'static str, &'static str)> = vec![
+        ("d2rf_workers/__init__.py", include_str!("../python/d2rf_workers/__init__.py")),
+        ("d2rf_workers/__main__.py", include_str!("../python/d2rf_workers/__main__.py")),
+        ("d2rf_workers/protocol.py", include_str!("../python/d2rf_workers/protocol.py")),
+    ];
+    files.extend_from_slice(d2rf_stages::flow::VISION_WORKER_FILES);
+    WorkerBundle { requirements: include_str!("../python/requirements.txt"), files: Box::leak(files.into_boxed_slice()) }
+}
+
+struct Env {
+    env: PythonEnv,
+    py: PathBuf,
+    _home: tempfile::TempDir,
+}
+
+fn env() -> Option<Env> {
+    let py = python()?;
+    let home = tempfile::tempdir().unwrap();
+    let b = bundle();
+    let layout = PythonLayout::resolve(&b, home.path(), Some(py.clone()));
+    let env = PythonEnv::open(&b, layout, false, &Progress::hidden()).expect("python env");
+    Some(Env { env, py, _home: home })
+}
+
+/// Runs `stage` with `params` (merged over its defaults), `inputs` and `files`; returns its out_dir.
+fn run_stage(
+    e: &Env,
+    stage: &dyn Stage,
+    params: Value,
+    inputs: &[(&str, &Path)],
+    files: &[(&str, &Path)],
+    out: &Path,
+) -> Result<(), StageError> {
+    let mut p = stage.default_params();
+    if let (Some(obj), Some(over)) = (p.as_object_mut(), params.as_object()) {
+        for (k, v) in over {
+            obj.insert(k.clone(), v.clone());
+        }
+    }
+    std::fs::create_dir_all(out).unwrap();
+    let scratch = out.with_extension("scratch");
+    std::fs::create_dir_all(&scratch).unwrap();
+    let inputs: BTreeMap<String, PathBuf> = inputs.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
+    let files: BTreeMap<String, PathBuf> = files.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
+    let progress = Progress::hidden();
+    let ctx = StageContext {
+        stage: stage.name(),
+        out_dir: out,
+        scratch_dir: &scratch,
+        params: &p,
+        inputs: &inputs,
+        files: &files,
+        progress: &progress,
+        python: Some(&e.env),
+        log_file: None,
+    };
+    stage.run(&ctx)
+}
+
+/// A synthetic scene (frames + poses + GT) written by the bench worker's scene maker.
+fn scene(e: &Env, dir: &Path, w: u32, h: u32, n: u32) {
+    let req = json!({"params": {"what": "make_scene", "w": w, "h": h, "frames": n, "seed": 1},
+                     "inputs": {}, "files": {}, "out_dir": dir});
+    e.env.run_worker("bench_priors", &req, &Progress::hidden(), None).expect("make scene");
+}
+
+/// Runs a Python snippet with the worker interpreter (for building ONNX models and reading .npy).
+fn py(e: &Env, code: &str, args: &[&str]) -> String {
+    let out = Command::new(&e.py).arg("-c").arg(code).args(args).output().expect("run python");
+    assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).trim().to_string()
+}
+
+const MAKE_MODELS: &str = r#"
+import sys, onnx, numpy as np
+from onnx import helper as h, TensorProto as T, numpy_helper as nh
+out = sys.argv[1]
+def save(name, nodes, inputs, outputs, inits, meta=None):
+    g = h.make_graph(nodes, name, inputs, outputs, [nh.from_array(v, k) for k, v in inits.items()])
+    m = h.make_model(g, opset_imports=[h.make_opsetid("", 17)])
+    m.ir_version = 8
+    for k, v in (meta or {}).items():
+        e = m.metadata_props.add(); e.key = k; e.value = v
+    onnx.checker.check_model(m)
+    onnx.save(m, f"{out}/{name}.onnx")
+rng = np.random.default_rng(0)
+img = lambda n, c=3: h.make_tensor_value_info(n, T.FLOAT, ["N", c, "H", "W"])
+# depth: conv 3->1 with dynamic N/H/W, relu + 0.1 (a positive "disparity")
+w = (rng.random((1, 3, 3, 3)) * 0.1).astype(np.float32)
+save("depth", [h.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]),
+               h.make_node("Relu", ["c"], ["r"]), h.make_node("Add", ["r", "b"], ["y"])],
+     [img("x")], [h.make_tensor_value_info("y", T.FLOAT, ["N", 1, "H", "W"])],
+     {"w": w, "b": np.array([0.1], np.float32)}, {"d2rf.input_size": "64", "d2rf.multiple_of": "16"})
+# depth with NaN output: sqrt(-1 - relu(conv))
+save("depth_nan", [h.make_node("Conv", ["x", "w"], ["c"], pads=[1, 1, 1, 1]),
+                   h.make_node("Relu", ["c"], ["r"]), h.make_node("Sub", ["m", "r"], ["s"]),
+                   h.make_node("Sqrt", ["s"], ["y"])],
+     [img("x")], [h.make_tensor_value_info("y", T.FLOAT, ["N", 1, "H", "W"])],
+     {"w": w, "m": np.array([-1.0], np.float32)})
+# wrong input rank: (3, H, W)
+save("depth_rank3", [h.make_node("ReduceMean", ["x"], ["y"], keepdims=1, axes=[0])],
+     [h.make_tensor_value_info("x", T.FLOAT, [3, "H", "W"])],
+     [h.make_tensor_value_info("y", T.FLOAT, [1, "H", "W"])], {})
+# flow: two images -> concat -> strided conv (zero weights, bias u=1, v=-0.5) at half resolution:
+# at frame size the flow must come out as u=2, v=-1 (values are pixels of the output grid)
+save("flow", [h.make_node("Concat", ["a", "b"], ["ab"], axis=1),
+              h.make_node("Conv", ["ab", "w", "bias"], ["y"], strides=[2, 2], kernel_shape=[2, 2])],
+     [img("a"), img("b")], [h.make_tensor_value_info("y", T.FLOAT, ["N", 2, "h", "w"])],
+     {"w": np.zeros((2, 6, 2, 2), np.float32), "bias": np.array([1.0, -0.5], np.float32)},
+     {"d2rf.multiple_of": "8"})
+print("ok")
+"#;
+
+const NPY_INFO: &str = r#"
+import sys, numpy as np
+a = np.load(sys.argv[1])
+print(" ".join(str(s) for s in a.shape), a.dtype, float(np.nanmean(a[..., 0] if a.ndim == 3 else a)),
+      float(np.nanmean(a[..., 1])) if a.ndim == 3 else 0.0, bool(np.isfinite(a).all()))
+"#;
+
+fn err_text(r: Result<(), StageError>) -> String {
+    match r {
+        Ok(()) => panic!("expected an error"),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn onnx_depth_and_flow_models_run_end_to_end() {
+    let Some(e) = env() else { return };
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    scene(&e, &sc, 80, 48, 3);
+    let models = t.path().join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    assert_eq!(py(&e, MAKE_MODELS, &[models.to_str().unwrap()]), "ok");
+
+    // depth: dynamic H/W model, input size from metadata, resized back to 80x48
+    let out = t.path().join("depth");
+    run_stage(&e, &Depth, json!({}), &[("frames", &sc), ("sfm", &sc)], &[("depth_model", &models.join("depth.onnx"))], &out)
+        .expect("onnx depth");
+    let info = py(&e, NPY_INFO, &[out.join("depth/000002.npy").to_str().unwrap()]);
+    assert!(info.starts_with("48 80 float32"), "{info}");
+    assert!(info.ends_with("True"), "{info}");
+    assert!(out.join("confidence/000000.npy").exists() && out.join("preview/000000.png").exists());
+    let summary: Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["method"], "onnx");
+    assert_eq!(summary["model"]["settings"]["multiple_of"], 16, "metadata read: {summary}");
+
+    // flow: two-input model at half resolution: values rescaled to the frames' size (u=2, v=-1)
+    let out = t.path().join("flow");
+    run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[("flow_model", &models.join("flow.onnx"))], &out).expect("onnx flow");
+    let info = py(&e, NPY_INFO, &[out.join("flow/000000_fwd.npy").to_str().unwrap()]);
+    let v: Vec<&str> = info.split_whitespace().collect();
+    assert_eq!(&v[..4], &["48", "80", "2", "float32"], "{info}");
+    let (u, vv): (f64, f64) = (v[4].parse().unwrap(), v[5].parse().unwrap());
+    assert!((u - 2.0).abs() < 1e-3 && (vv + 1.0).abs() < 1e-3, "flow rescaling: {info}");
+    assert!(out.join("flow/000001_bwd.npy").exists() && out.join("flow/000000_fwd_mask.png").exists());
+}
+
+#[test]
+fn bad_models_fail_clearly() {
+    let Some(e) = env() else { return };
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    scene(&e, &sc, 64, 48, 2);
+    let models = t.path().join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    assert_eq!(py(&e, MAKE_MODELS, &[models.to_str().unwrap()]), "ok");
+    let not_onnx = models.join("not.onnx");
+    std::fs::write(&not_onnx, b"this is not a protobuf").unwrap();
+    let inputs = [("frames", sc.as_path()), ("sfm", sc.as_path())];
+    let depth = |m: &Path, tag: &str| run_stage(&e, &Depth, json!({}), &inputs, &[("depth_model", m)], &t.path().join(tag));
+
+    let msg = err_text(depth(&models.join("depth_rank3.onnx"), "rank"));
+    assert!(msg.contains("depth") && msg.contains("rank 3") && msg.contains("expected"), "{msg}");
+    let msg = err_text(depth(&models.join("depth_nan.onnx"), "nan"));
+    assert!(msg.contains("NaN") && msg.contains("depth_nan.onnx"), "{msg}");
+    assert!(!t.path().join("nan/depth/000000.npy").exists(), "nothing written on NaN");
+    let msg = err_text(depth(&not_onnx, "notonnx"));
+    assert!(msg.contains("not a valid ONNX model") || msg.contains("cannot load"), "{msg}");
+    let msg = err_text(depth(&models.join("missing.onnx"), "missing"));
+    assert!(msg.contains("missing.onnx"), "{msg}");
+    // a depth model where a flow model belongs: named expectation
+    let msg = err_text(run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[("flow_model", &models.join("depth.onnx"))], &t.path().join("f")));
+    assert!(msg.contains("flow") && msg.contains("two image inputs"), "{msg}");
+    // bad params never reach Python
+    let msg = err_text(run_stage(&e, &Flow, json!({"method": "magic"}), &[("frames", &sc)], &[], &t.path().join("g")));
+    assert!(msg.contains("method"), "{msg}");
+}
+
+#[test]
+fn classical_flow_depth_masks_on_a_synthetic_scene() {
+    let Some(e) = env() else { return };
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    scene(&e, &sc, 128, 72, 4);
+    let flow = t.path().join("flow");
+    run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[], &flow).expect("flow");
+    for f in ["flow/000000_fwd.npy", "flow/000003_bwd.npy", "flow/000002_fwd_mask.png", "flow_preview/000000_fwd.png"] {
+        assert!(flow.join(f).exists(), "{f}");
+    }
+    assert!(!flow.join("flow/000003_fwd.npy").exists() && !flow.join("flow/000000_bwd.npy").exists());
+    let epe = py(&e, "import sys,numpy as np; a=np.load(sys.argv[1]); b=np.load(sys.argv[2]); print(float(np.sqrt(((a-b)**2).sum(-1)).mean()))",
+        &[flow.join("flow/000001_fwd.npy").to_str().unwrap(), sc.join("gt/flow_fwd/000001.npy").to_str().unwrap()]);
+    let epe: f64 = epe.parse().unwrap();
+    assert!(epe < 1.5, "flow EPE {epe}");
+
+    // flow computed at half resolution is rescaled to the frames' size
+    let half = t.path().join("flow_half");
+    run_stage(&e, &Flow, json!({"scale": 0.5}), &[("frames", &sc)], &[], &half).expect("flow half");
+    let epe2: f64 = py(&e, "import sys,numpy as np; a=np.load(sys.argv[1]); b=np.load(sys.argv[2]); print(float(np.sqrt(((a-b)**2).sum(-1)).mean()))",
+        &[half.join("flow/000001_fwd.npy").to_str().unwrap(), sc.join("gt/flow_fwd/000001.npy").to_str().unwrap()]).parse().unwrap();
+    assert!(epe2 < 3.0, "half-res flow EPE {epe2}");
+
+    let depth = t.path().join("depth");
+    run_stage(&e, &Depth, json!({}), &[("frames", &sc), ("sfm", &sc)], &[], &depth).expect("classical depth");
+    let ar: f64 = py(&e, r#"
+import sys, numpy as np
+d = np.load(sys.argv[1]).astype(float); z = np.load(sys.argv[2]).astype(float)
+A = np.stack([d.ravel(), np.ones(d.size)], 1); (s, t), *_ = np.linalg.lstsq(A, 1/z.ravel(), rcond=None)
+print(float(np.mean(np.abs(1/np.clip(s*d+t, 1e-6, None) - z) / z)))"#,
+        &[depth.join("depth/000001.npy").to_str().unwrap(), sc.join("gt/depth/000001.npy").to_str().unwrap()]).parse().unwrap();
+    assert!(ar < 0.15, "depth AbsRel {ar}");
+
+    let masks = t.path().join("masks");
+    run_stage(&e, &Masks, json!({}), &[("frames", &sc), ("flow", &flow), ("sfm", &sc), ("depth", &depth)], &[], &masks).expect("masks");
+    let s: Value = serde_json::from_str(&std::fs::read_to_string(masks.join("summary.json")).unwrap()).unwrap();
+    let mf = s["moving_fraction"].as_f64().unwrap();
+    assert!(mf > 0.0 && mf < 0.5, "moving fraction {mf}");
+    let inv = py(&e, "import sys,cv2; a=cv2.imread(sys.argv[1],0); b=cv2.imread(sys.argv[2],0); print(bool(((a.astype(int)+b)==255).all()))",
+        &[masks.join("masks/000001.png").to_str().unwrap(), masks.join("colmap_masks/000001.png.png").to_str().unwrap()]);
+    assert_eq!(inv, "True", "COLMAP masks are the inverse");
+}
+
+#[test]
+fn frames_of_different_sizes_and_missing_poses() {
+    let Some(e) = env() else { return };
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    scene(&e, &sc, 64, 48, 3);
+    // drop frame 1 from the SfM result: classical depth interpolates its pose and still succeeds
+    py(&e, "import sys,json; p=sys.argv[1]; j=json.load(open(p)); j['frames']=[f for f in j['frames'] if '000001' not in f['file_path']]; json.dump(j,open(p,'w'))",
+        &[sc.join("transforms.json").to_str().unwrap()]);
+    let d = t.path().join("depth");
+    run_stage(&e, &Depth, json!({"neighbors": 1}), &[("frames", &sc), ("sfm", &sc)], &[], &d).expect("depth with a missing pose");
+    let s: Value = serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(s["registered_frames"], 2);
+    // a frame of another size
+    py(&e, "import sys,cv2; cv2.imwrite(sys.argv[1], cv2.resize(cv2.imread(sys.argv[1]), (32, 24)))",
+        &[sc.join("frames/000002.png").to_str().unwrap()]);
+    let msg = err_text(run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[], &t.path().join("f")));
+    assert!(msg.contains("flow") && msg.contains("000002") && msg.contains("same size"), "{msg}");
+}
