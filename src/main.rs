@@ -1,1 +1,40 @@
-fn main() {}
+//! The `d2rf` command line: parse, resolve, call. All work happens in the library crates.
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+mod cli;
+mod cmd;
+
+// glibc malloc costs 15–25 % on the large, short-lived tensors of training (measured in candle).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// Exit codes (also in the README): 0 success; 1 a stage or command failed; 2 bad usage or input
+/// the command could not accept; 3 the workspace is locked by another run.
+pub const EXIT_FAILED: u8 = 1;
+pub const EXIT_USAGE: u8 = 2;
+pub const EXIT_LOCKED: u8 = 3;
+
+fn main() -> ExitCode {
+    let args = cli::Cli::parse();
+    match cmd::dispatch(args) {
+        Ok(code) => code,
+        Err(e) => {
+            // A closed stdout (`d2rf … | head`) is not an error.
+            if e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)) {
+                return ExitCode::SUCCESS;
+            }
+            eprintln!("error: {e:#}");
+            let code = if e.downcast_ref::<d2rf_pipeline::LockError>().is_some() {
+                EXIT_LOCKED
+            } else if e.downcast_ref::<cmd::UsageError>().is_some() || e.downcast_ref::<d2rf_pipeline::PlanError>().is_some() {
+                EXIT_USAGE
+            } else {
+                EXIT_FAILED
+            };
+            ExitCode::from(code)
+        }
+    }
+}

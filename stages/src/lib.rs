@@ -1,5 +1,53 @@
-pub fn placeholder() {}
+//! d2rf's concrete stages, each one file implementing the engine's [`Stage`] interface, plus
+//! the tools that measure them (`synth`, `eval`, benches).
+//!
+//! [`graph`] is the pipeline: the stages and their order. [`presets`] are named param sets.
+//! [`WORKERS`] is the Python worker package embedded in the binary.
+
+use d2rf_pipeline::{Graph, Preset, Stage, WorkerBundle};
+use serde_json::json;
+
+pub mod frames;
 pub mod depth;
 pub mod flow;
 pub mod masks;
 pub mod bench_priors;
+
+/// The Python worker package and its pinned requirements, embedded (see build.rs).
+pub const WORKERS: WorkerBundle = WorkerBundle {
+    requirements: include_str!("../python/requirements.txt"),
+    files: include!(concat!(env!("OUT_DIR"), "/workers.rs")),
+};
+
+/// Every stage of the pipeline (the engine orders them by their inputs).
+pub fn all_stages() -> Vec<Box<dyn Stage>> {
+    vec![
+        Box::new(frames::Frames),
+        Box::new(flow::Flow),
+    ]
+}
+
+/// The pipeline's stage graph.
+pub fn graph() -> Graph {
+    Graph::new(all_stages()).expect("the built-in stage graph is valid")
+}
+
+/// Named param sets: `smoke` (seconds; tests), `fast` (the CPU default), `paper` (the published
+/// configuration, for a GPU).
+pub fn presets() -> Vec<Preset> {
+    vec![
+        Preset { name: "fast", about: "the CPU default: minutes on a laptop-class CPU", overrides: vec![] },
+        Preset {
+            name: "smoke",
+            about: "seconds: tests and fault injection",
+            overrides: vec![("frames.max_frames", json!(8)), ("frames.long_side", json!(96))],
+        },
+        Preset {
+            name: "paper",
+            about: "the published configuration (940×360, 8×256 MLPs, 128 samples): for a GPU",
+            overrides: vec![("frames.long_side", json!(940)), ("frames.max_frames", json!(0))],
+        },
+    ]
+}
+pub mod synth;
+pub mod eval;

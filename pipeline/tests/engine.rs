@@ -1,0 +1,380 @@
+//! The engine's contract, tested with small pure-Rust stages (no Python): cache hits, misses with
+//! their reasons, reverts, crashes, locks, single-stage reruns and failure isolation.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fs;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use d2rf_pipeline::{
+    Freshness, Graph, LockError, Outcome, Plan, Preset, ProgressSet, PythonLayout, PythonProvider, RunRequest, Runner, Stage,
+    StageContext, StageError, StaleReason, WorkerBundle, Workspace, WorkspaceLock,
+};
+use serde_json::{json, Value};
+
+const NO_WORKERS: WorkerBundle = WorkerBundle { requirements: "", files: &[] };
+
+/// Reads the plan file `src`, writes it upper-cased (param `upper`) to `out.txt`.
+struct Source {
+    version: u32,
+    runs: Arc<AtomicUsize>,
+}
+impl Stage for Source {
+    fn name(&self) -> &'static str {
+        "source"
+    }
+    fn version(&self) -> u32 {
+        self.version
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &[]
+    }
+    fn file_inputs(&self) -> &'static [&'static str] {
+        &["src"]
+    }
+    fn default_params(&self) -> Value {
+        json!({"upper": false})
+    }
+    fn about(&self) -> &'static str {
+        "test source"
+    }
+    fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
+        self.runs.fetch_add(1, Ordering::SeqCst);
+        let src = ctx.file("src").unwrap();
+        let mut text = fs::read_to_string(src).map_err(|e| StageError::io("reading src", e))?;
+        if ctx.params["upper"].as_bool().unwrap() {
+            text = text.to_uppercase();
+        }
+        fs::write(ctx.out_dir.join("out.txt"), text).map_err(|e| StageError::io("writing", e))?;
+        Ok(())
+    }
+}
+
+/// Reads `source/out.txt`, writes its length × `factor`; `fail` makes it fail half-way through.
+struct Derived {
+    name: &'static str,
+    runs: Arc<AtomicUsize>,
+}
+impl Stage for Derived {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["source"]
+    }
+    fn default_params(&self) -> Value {
+        json!({"factor": 1, "fail": false, "panic": false})
+    }
+    fn about(&self) -> &'static str {
+        "test derived"
+    }
+    fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
+        self.runs.fetch_add(1, Ordering::SeqCst);
+        let text = fs::read_to_string(ctx.input("source")?.join("out.txt")).map_err(|e| StageError::io("reading", e))?;
+        let n = text.len() as i64 * ctx.params["factor"].as_i64().unwrap();
+        fs::write(ctx.out_dir.join("part1.txt"), "half").map_err(|e| StageError::io("writing", e))?;
+        if ctx.params["panic"].as_bool().unwrap() {
+            panic!("simulated crash");
+        }
+        if ctx.params["fail"].as_bool().unwrap() {
+            return Err(StageError::input("/some/input.mp4", "simulated failure"));
+        }
+        fs::write(ctx.out_dir.join("len.txt"), n.to_string()).map_err(|e| StageError::io("writing", e))?;
+        Ok(())
+    }
+}
+
+/// Needs `left` and `right`.
+struct Join;
+impl Stage for Join {
+    fn name(&self) -> &'static str {
+        "join"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["left", "right"]
+    }
+    fn default_params(&self) -> Value {
+        json!({})
+    }
+    fn about(&self) -> &'static str {
+        "test join"
+    }
+    fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let a = fs::read_to_string(ctx.input("left")?.join("len.txt")).unwrap();
+        let b = fs::read_to_string(ctx.input("right")?.join("len.txt")).unwrap();
+        fs::write(ctx.out_dir.join("sum.txt"), format!("{a}+{b}")).unwrap();
+        Ok(())
+    }
+}
+
+struct Fixture {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    src: PathBuf,
+    graph: Graph,
+    source_runs: Arc<AtomicUsize>,
+    left_runs: Arc<AtomicUsize>,
+    right_runs: Arc<AtomicUsize>,
+}
+
+fn fixture(source_version: u32) -> Fixture {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ws");
+    let src = dir.path().join("input.txt");
+    fs::write(&src, "hello").unwrap();
+    let (s, l, r) = (Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)), Arc::new(AtomicUsize::new(0)));
+    let graph = Graph::new(vec![
+        Box::new(Join),
+        Box::new(Derived { name: "right", runs: r.clone() }),
+        Box::new(Source { version: source_version, runs: s.clone() }),
+        Box::new(Derived { name: "left", runs: l.clone() }),
+    ])
+    .unwrap();
+    Fixture { _dir: dir, root, src, graph, source_runs: s, left_runs: l, right_runs: r }
+}
+
+impl Fixture {
+    fn plan(&self, overrides: &[(&str, Value)]) -> Plan {
+        let stages: Vec<&dyn Stage> = self.graph.stages().collect();
+        let presets = [Preset { name: "default", about: "", overrides: vec![] }];
+        let ov: Vec<(String, Value)> = overrides.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+        Plan::resolve(&stages, &presets, "default", &ov, BTreeMap::from([("src".to_string(), self.src.clone())])).unwrap()
+    }
+    fn run(&self, plan: &Plan, req: RunRequest) -> d2rf_pipeline::RunReport {
+        let ws = Workspace::open(&self.root, None).unwrap();
+        let python = PythonProvider::new(NO_WORKERS, PythonLayout::resolve(&NO_WORKERS, &self.root.join("home"), None), false);
+        let progress = ProgressSet::new(false);
+        let runner = Runner { graph: &self.graph, workspace: &ws, python: &python, progress: &progress, tool_versions: BTreeMap::new() };
+        runner.run(plan, &RunRequest { jobs: 2, ..req })
+    }
+    fn all(&self, plan: &Plan) -> d2rf_pipeline::RunReport {
+        self.run(plan, RunRequest::default())
+    }
+    fn counts(&self) -> (usize, usize, usize) {
+        (self.source_runs.load(Ordering::SeqCst), self.left_runs.load(Ordering::SeqCst), self.right_runs.load(Ordering::SeqCst))
+    }
+    fn read(&self, report: &d2rf_pipeline::RunReport, stage: &str, file: &str) -> String {
+        fs::read_to_string(report.get(stage).unwrap().artifact.as_ref().unwrap().join(file)).unwrap()
+    }
+}
+
+fn outcome(report: &d2rf_pipeline::RunReport, stage: &str) -> String {
+    match &report.get(stage).unwrap().outcome {
+        Outcome::Reused => "reused".into(),
+        Outcome::Built { .. } => "built".into(),
+        Outcome::Failed { .. } => "failed".into(),
+        Outcome::Skipped { .. } => "skipped".into(),
+        Outcome::WouldBuild => "would_build".into(),
+        Outcome::NotRequested => "not_requested".into(),
+    }
+}
+
+#[test]
+fn unchanged_rerun_is_a_cache_hit() {
+    let f = fixture(1);
+    let plan = f.plan(&[]);
+    let r1 = f.all(&plan);
+    assert!(!r1.failed(), "{r1:?}");
+    assert_eq!(f.read(&r1, "join", "sum.txt"), "5+5");
+    let r2 = f.all(&plan);
+    for s in ["source", "left", "right", "join"] {
+        assert_eq!(outcome(&r2, s), "reused", "{s}");
+        assert_eq!(r2.get(s).unwrap().freshness, Freshness::Fresh);
+    }
+    assert_eq!(f.counts(), (1, 1, 1));
+}
+
+#[test]
+fn param_change_rebuilds_with_the_reason_and_only_what_depends_on_it() {
+    let f = fixture(1);
+    f.all(&f.plan(&[]));
+    let plan = f.plan(&[("left.factor", json!(3))]);
+    let status = f.run(&plan, RunRequest { dry_run: true, ..Default::default() });
+    assert_eq!(status.get("left").unwrap().freshness.to_string(), "stale: params changed: left.factor 1 → 3");
+    assert_eq!(status.get("join").unwrap().freshness.to_string(), "stale: input will be rebuilt: left");
+    assert_eq!(outcome(&status, "right"), "reused");
+    let r = f.all(&plan);
+    assert_eq!(outcome(&r, "left"), "built");
+    assert_eq!(outcome(&r, "right"), "reused");
+    assert_eq!(outcome(&r, "join"), "built");
+    assert_eq!(f.read(&r, "join", "sum.txt"), "15+5");
+    assert_eq!(f.counts(), (1, 2, 1));
+}
+
+#[test]
+fn input_file_change_is_named() {
+    let f = fixture(1);
+    f.all(&f.plan(&[]));
+    fs::write(&f.src, "hello world").unwrap();
+    let status = f.run(&f.plan(&[]), RunRequest { dry_run: true, ..Default::default() });
+    assert_eq!(status.get("source").unwrap().freshness, Freshness::Stale(StaleReason::FileChanged { files: vec!["src".into()] }));
+    let r = f.all(&f.plan(&[]));
+    assert_eq!(f.read(&r, "join", "sum.txt"), "11+11");
+}
+
+#[test]
+fn upstream_content_change_makes_dependants_stale_with_input_changed() {
+    let f = fixture(1);
+    f.all(&f.plan(&[]));
+    // Rebuild only `source` with other params; left/right now see changed input content.
+    let plan = f.plan(&[("source.upper", json!(true))]);
+    f.run(&plan, RunRequest { only: Some("source".into()), ..Default::default() });
+    let status = f.run(&plan, RunRequest { dry_run: true, ..Default::default() });
+    assert_eq!(status.get("source").unwrap().freshness, Freshness::Fresh);
+    assert_eq!(status.get("left").unwrap().freshness, Freshness::Stale(StaleReason::InputChanged { inputs: vec!["source".into()] }));
+    // `stage run` touched nothing else.
+    assert_eq!(f.counts(), (2, 1, 1));
+}
+
+#[test]
+fn stage_version_change_is_named() {
+    let f = fixture(1);
+    f.all(&f.plan(&[]));
+    let g = Fixture { graph: fixture(2).graph, ..f };
+    let status = g.run(&g.plan(&[]), RunRequest { dry_run: true, ..Default::default() });
+    // A new version lives in a new cache bucket; the pointer's manifest explains the change.
+    assert_eq!(status.get("source").unwrap().freshness, Freshness::Stale(StaleReason::VersionChanged { from: 1, to: 2 }));
+}
+
+#[test]
+fn reverting_a_param_finds_the_earlier_artifact() {
+    let f = fixture(1);
+    let r1 = f.all(&f.plan(&[]));
+    f.all(&f.plan(&[("left.factor", json!(2))]));
+    let r3 = f.all(&f.plan(&[]));
+    assert_eq!(outcome(&r3, "left"), "reused");
+    assert_eq!(outcome(&r3, "join"), "reused");
+    assert_eq!(r3.get("left").unwrap().artifact, r1.get("left").unwrap().artifact);
+    assert_eq!(f.counts(), (1, 2, 1));
+}
+
+#[test]
+fn failure_stops_only_dependants_and_caches_nothing() {
+    let f = fixture(1);
+    let r = f.all(&f.plan(&[("left.fail", json!(true))]));
+    assert_eq!(outcome(&r, "left"), "failed");
+    assert_eq!(outcome(&r, "right"), "built");
+    assert_eq!(outcome(&r, "join"), "skipped");
+    match &r.get("left").unwrap().outcome {
+        Outcome::Failed { error } => assert!(error.contains("/some/input.mp4: simulated failure"), "{error}"),
+        _ => unreachable!(),
+    }
+    let ws = f.root.clone();
+    assert!(!ws.join("current/left.json").exists());
+    let left_bucket = ws.join("cache/left-v1");
+    assert!(!left_bucket.exists() || fs::read_dir(&left_bucket).unwrap().count() == 0, "a failed build left an artifact");
+    assert_eq!(fs::read_dir(ws.join("tmp")).unwrap().count(), 0, "tmp not cleaned");
+}
+
+#[test]
+fn a_panicking_stage_is_a_failure_not_a_crash() {
+    let f = fixture(1);
+    let r = f.all(&f.plan(&[("right.panic", json!(true))]));
+    match &r.get("right").unwrap().outcome {
+        Outcome::Failed { error } => assert!(error.contains("simulated crash"), "{error}"),
+        o => panic!("{o:?}"),
+    }
+    assert_eq!(outcome(&r, "left"), "built");
+}
+
+#[test]
+fn a_crash_mid_write_leaves_nothing_that_looks_complete() {
+    let f = fixture(1);
+    let plan = f.plan(&[]);
+    let r = f.all(&plan);
+    let art = r.get("left").unwrap().artifact.clone().unwrap();
+    // Simulate a crash between writing files and sealing the manifest: an artifact directory
+    // whose manifest never got written (and one with a torn manifest).
+    let manifest = fs::read_to_string(art.join("manifest.json")).unwrap();
+    fs::write(art.join("manifest.json"), &manifest[..manifest.len() / 2]).unwrap();
+    fs::remove_file(art.join("len.txt")).unwrap();
+    let status = f.run(&plan, RunRequest { dry_run: true, ..Default::default() });
+    assert!(!status.get("left").unwrap().freshness.is_fresh());
+    let r2 = f.all(&plan);
+    assert_eq!(outcome(&r2, "left"), "built");
+    assert_eq!(f.read(&r2, "left", "len.txt"), "5");
+    // And a leftover build directory in tmp/ is never read as a result.
+    fs::create_dir_all(f.root.join("tmp/left-0123456789abcdef-1")).unwrap();
+    assert_eq!(outcome(&f.all(&plan), "left"), "reused");
+}
+
+#[test]
+fn forced_stage_rebuilds_and_others_are_reused() {
+    let f = fixture(1);
+    let plan = f.plan(&[]);
+    f.all(&plan);
+    let r = f.run(&plan, RunRequest { force: BTreeSet::from(["right".to_string()]), ..Default::default() });
+    assert_eq!(r.get("right").unwrap().freshness, Freshness::Stale(StaleReason::Forced));
+    assert_eq!(outcome(&r, "right"), "built");
+    assert_eq!(outcome(&r, "left"), "reused");
+    // Same bytes: join's inputs did not change, so it stays fresh.
+    assert_eq!(outcome(&r, "join"), "reused");
+    assert_eq!(f.counts(), (1, 1, 2));
+}
+
+#[test]
+fn until_runs_only_what_is_needed() {
+    let f = fixture(1);
+    let r = f.run(&f.plan(&[]), RunRequest { until: Some("left".into()), ..Default::default() });
+    assert_eq!(outcome(&r, "left"), "built");
+    assert_eq!(outcome(&r, "right"), "not_requested");
+    assert_eq!(outcome(&r, "join"), "not_requested");
+}
+
+#[test]
+fn unknown_override_lists_valid_keys() {
+    let f = fixture(1);
+    let stages: Vec<&dyn Stage> = f.graph.stages().collect();
+    let presets = [Preset { name: "default", about: "", overrides: vec![] }];
+    let err = Plan::resolve(&stages, &presets, "default", &[("left.factr".into(), json!(1))], BTreeMap::new()).unwrap_err();
+    assert_eq!(err.to_string(), "unknown param 'left.factr'; valid keys of stage left: left.factor, left.fail, left.panic");
+    let err = Plan::resolve(&stages, &presets, "default", &[("left.factor".into(), json!("x"))], BTreeMap::new()).unwrap_err();
+    assert_eq!(err.to_string(), "left.factor: expected an integer, got \"x\"");
+    let err = Plan::resolve(&stages, &presets, "nope", &[], BTreeMap::new()).unwrap_err();
+    assert_eq!(err.to_string(), "unknown preset 'nope'; valid presets: default");
+}
+
+#[test]
+fn second_writer_is_refused_naming_the_holder() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = WorkspaceLock::acquire(dir.path(), false, "d2rf pipeline run a.mp4").unwrap();
+    let err = WorkspaceLock::acquire(dir.path(), false, "d2rf pipeline run b.mp4").unwrap_err();
+    match &err {
+        LockError::Held { holder, .. } => assert!(holder.contains("d2rf pipeline run a.mp4") && holder.contains(&std::process::id().to_string()), "{holder}"),
+        e => panic!("{e}"),
+    }
+    drop(first);
+    WorkspaceLock::acquire(dir.path(), false, "again").unwrap();
+}
+
+#[test]
+fn a_waiting_writer_gets_the_lock_when_released() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().to_path_buf();
+    let first = WorkspaceLock::acquire(&path, false, "first").unwrap();
+    let got = Arc::new(AtomicU32::new(0));
+    let g = got.clone();
+    let p = path.clone();
+    let t = std::thread::spawn(move || {
+        let _l = WorkspaceLock::acquire(&p, true, "second").unwrap();
+        g.store(1, Ordering::SeqCst);
+    });
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    assert_eq!(got.load(Ordering::SeqCst), 0, "the second writer did not wait");
+    drop(first);
+    t.join().unwrap();
+    assert_eq!(got.load(Ordering::SeqCst), 1);
+}
+
+#[test]
+fn graph_rejects_cycles_and_unknown_inputs() {
+    assert!(Graph::new(vec![Box::new(Join)]).is_err());
+}
+

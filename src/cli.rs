@@ -1,0 +1,176 @@
+//! The command-line surface (clap derive); doc comments become `--help`.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "d2rf", version, about = "Sharp space-time radiance fields from defocused monocular video (D²RF)")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run, inspect or batch the whole pipeline.
+    #[command(subcommand)]
+    Pipeline(PipelineCmd),
+    /// List stages, or rerun one stage from cached inputs.
+    #[command(subcommand)]
+    Stage(StageCmd),
+    /// Check the installation: Python environment, packages, devices.
+    Doctor(DoctorArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum PipelineCmd {
+    /// Run the pipeline on a video or image folder (the bundled demo when none is given).
+    Run(RunArgs),
+    /// Each stage's state (fresh / stale and why / missing) and its current artifact.
+    Status(StatusArgs),
+    /// Run every video of a folder, each in its own workspace; one failure stops no other video.
+    Batch(BatchArgs),
+}
+
+#[derive(Debug, Subcommand)]
+pub enum StageCmd {
+    /// The stages, their inputs and versions.
+    List(JsonFlag),
+    /// Rerun one stage from its inputs' cached artifacts, and nothing else.
+    Run(StageRunArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct JsonFlag {
+    /// Machine-readable output on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What a run is made of: preset, config, overrides and input files.
+#[derive(Debug, Args, Clone, Default)]
+pub struct PlanArgs {
+    /// Named param set: fast (CPU default), smoke (seconds), paper (the published setup, GPU).
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+    /// A JSON file of overrides: {"stage.key": value, …}; applied before --set.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Override a param: --set frames.max_frames=8 (repeatable).
+    #[arg(long = "set", value_name = "STAGE.KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Known cameras (transforms.json or poses_bounds.npy): COLMAP is skipped.
+    #[arg(long, value_name = "FILE")]
+    pub poses: Option<PathBuf>,
+    /// A monocular depth model (ONNX; MiDaS/DPT/Depth-Anything exports).
+    #[arg(long, value_name = "FILE.onnx")]
+    pub depth_model: Option<PathBuf>,
+    /// An optical flow model (ONNX; RAFT-style exports).
+    #[arg(long, value_name = "FILE.onnx")]
+    pub flow_model: Option<PathBuf>,
+    /// A segmentation model (ONNX) whose object masks are added to the motion masks.
+    #[arg(long, value_name = "FILE.onnx")]
+    pub seg_model: Option<PathBuf>,
+    /// Train an ablation of the paper's Table 2: no-layered, no-kernel-opt, no-static, no-cross-time, no-defocus.
+    #[arg(long, value_name = "NAME")]
+    pub ablation: Option<String>,
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// A video file (anything OpenCV's FFmpeg decodes) or a folder of images.
+    pub input: Option<PathBuf>,
+    /// Where the run's artifacts live (default: runs/<stem of INPUT>).
+    #[arg(long, short = 'w')]
+    pub workspace: Option<PathBuf>,
+    #[command(flatten)]
+    pub plan: PlanArgs,
+    /// Stop after this stage.
+    #[arg(long, value_name = "STAGE")]
+    pub until: Option<String>,
+    /// Rebuild this stage even if fresh (repeatable).
+    #[arg(long, value_name = "STAGE")]
+    pub force: Vec<String>,
+    /// Print the resolved plan and each stage's freshness; build nothing.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Machine-readable output on stdout.
+    #[arg(long)]
+    pub json: bool,
+    /// Wait for another run holding the workspace instead of exiting.
+    #[arg(long)]
+    pub wait: bool,
+    /// Share artifacts between workspaces through this cache directory.
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    /// Stages built side by side.
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+}
+
+#[derive(Debug, Args)]
+pub struct StatusArgs {
+    #[arg(long, short = 'w')]
+    pub workspace: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BatchArgs {
+    /// A folder of videos (and image folders).
+    pub dir: PathBuf,
+    /// Each input gets the workspace OUT/<stem>.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub plan: PlanArgs,
+    /// Videos processed at once.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// Run every video even after a failure (the default).
+    #[arg(long, default_value_t = true, overrides_with = "fail_fast")]
+    pub keep_going: bool,
+    /// Start no further video after the first failure (running ones finish).
+    #[arg(long)]
+    pub fail_fast: bool,
+    /// Process only the i-th of n shards (0-based): --shard 0/4. Shards are independent jobs.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<String>,
+    /// Stop each video after this stage.
+    #[arg(long, value_name = "STAGE")]
+    pub until: Option<String>,
+    /// Share artifacts between the videos' workspaces.
+    #[arg(long, value_name = "DIR")]
+    pub cache: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct StageRunArgs {
+    /// The stage to rerun.
+    pub stage: String,
+    #[arg(long, short = 'w')]
+    pub workspace: PathBuf,
+    /// Rebuild even if its artifact is fresh.
+    #[arg(long)]
+    pub force: bool,
+    /// Override a param of the workspace's plan (recorded in it).
+    #[arg(long = "set", value_name = "STAGE.KEY=VALUE")]
+    pub set: Vec<String>,
+    #[arg(long)]
+    pub json: bool,
+    #[arg(long)]
+    pub wait: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct DoctorArgs {
+    /// Create the managed Python environment if it is missing.
+    #[arg(long)]
+    pub install: bool,
+    #[arg(long)]
+    pub json: bool,
+}

@@ -1,0 +1,121 @@
+//! One module per command group; each turns parsed arguments into library calls.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use d2rf_pipeline::{Plan, PythonLayout, PythonProvider, Runner, RunReport, Workspace};
+
+use crate::cli::{Cli, Command, PipelineCmd, PlanArgs, StageCmd};
+
+mod doctor;
+mod pipeline;
+mod stage;
+
+/// Input the command could not accept (exit code 2).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct UsageError(pub String);
+
+pub fn dispatch(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Pipeline(PipelineCmd::Run(a)) => pipeline::run(a),
+        Command::Pipeline(PipelineCmd::Status(a)) => pipeline::status(a),
+        Command::Pipeline(PipelineCmd::Batch(a)) => pipeline::batch(a),
+        Command::Stage(StageCmd::List(a)) => stage::list(a),
+        Command::Stage(StageCmd::Run(a)) => stage::run(a),
+        Command::Doctor(a) => doctor::run(a),
+    }
+}
+
+/// The Python side as the environment variables say (`D2RF_HOME`, `D2RF_PYTHON`).
+pub fn python_provider(install: bool) -> PythonProvider {
+    let layout = PythonLayout::resolve(&d2rf_stages::WORKERS, &PythonLayout::default_home(), PythonLayout::external_from_env());
+    PythonProvider::new(d2rf_stages::WORKERS, layout, install)
+}
+
+pub fn tool_versions() -> BTreeMap<String, String> {
+    [("d2rf".to_string(), env!("CARGO_PKG_VERSION").to_string())].into()
+}
+
+/// `--config FILE` then `--set` overrides, parsed.
+fn overrides(plan: &PlanArgs) -> Result<Vec<(String, serde_json::Value)>> {
+    let mut out = Vec::new();
+    if let Some(path) = &plan.config {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+        let doc: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| UsageError(format!("{}: not JSON: {e}", path.display())))?;
+        let obj = doc
+            .as_object()
+            .ok_or_else(|| UsageError(format!("{}: expected an object of \"stage.key\": value", path.display())))?;
+        for (k, v) in obj {
+            out.push((k.clone(), v.clone()));
+        }
+    }
+    if let Some(a) = &plan.ablation {
+        out.push(("train.ablation".into(), serde_json::Value::String(a.clone())));
+    }
+    for s in &plan.set {
+        out.push(d2rf_pipeline::plan::parse_override(s)?);
+    }
+    Ok(out)
+}
+
+/// An input path made absolute, or a clear error if it is not there.
+fn existing(path: &Path, what: &str) -> Result<PathBuf> {
+    if !path.exists() {
+        return Err(UsageError(format!("{what} {}: no such file or folder", path.display())).into());
+    }
+    path.canonicalize().with_context(|| format!("resolving {}", path.display()))
+}
+
+/// Resolves a plan from arguments for `input`.
+fn resolve_plan(input: &Path, plan: &PlanArgs) -> Result<Plan> {
+    let mut files = BTreeMap::new();
+    files.insert("video".to_string(), existing(input, "input")?);
+    for (name, p) in [("poses", &plan.poses), ("depth_model", &plan.depth_model), ("flow_model", &plan.flow_model), ("seg_model", &plan.seg_model)] {
+        if let Some(p) = p {
+            files.insert(name.to_string(), existing(p, &format!("--{}", name.replace('_', "-")))?);
+        }
+    }
+    let graph = d2rf_stages::graph();
+    let stages: Vec<_> = graph.stages().collect();
+    Ok(Plan::resolve(&stages, &d2rf_stages::presets(), &plan.preset, &overrides(plan)?, files)?)
+}
+
+/// The human-readable table of a run or status.
+fn print_report(report: &RunReport, workspace: &Workspace) {
+    println!("{:<8} {:<48} {:<12} artifact", "stage", "state", "outcome");
+    for s in &report.stages {
+        let outcome = match &s.outcome {
+            d2rf_pipeline::Outcome::Reused => "reused".to_string(),
+            d2rf_pipeline::Outcome::WouldBuild => "would build".to_string(),
+            d2rf_pipeline::Outcome::Built { seconds } => format!("built {seconds:.1}s"),
+            d2rf_pipeline::Outcome::Failed { .. } => "FAILED".to_string(),
+            d2rf_pipeline::Outcome::Skipped { .. } => "skipped".to_string(),
+            d2rf_pipeline::Outcome::NotRequested => "-".to_string(),
+        };
+        let artifact = s
+            .artifact
+            .as_ref()
+            .map(|a| a.strip_prefix(&workspace.root).unwrap_or(a).display().to_string())
+            .unwrap_or_else(|| "-".into());
+        let mut state = s.freshness.to_string();
+        if state.chars().count() > 48 {
+            state = state.chars().take(47).collect::<String>() + "…";
+        }
+        println!("{:<8} {:<48} {:<12} {artifact}", s.stage, state, outcome);
+    }
+    for s in &report.stages {
+        match &s.outcome {
+            d2rf_pipeline::Outcome::Failed { error } => eprintln!("error: stage {}: {error}", s.stage),
+            d2rf_pipeline::Outcome::Skipped { because } => eprintln!("note: stage {} skipped: {because}", s.stage),
+            _ => {}
+        }
+    }
+}
+
+fn runner<'a>(graph: &'a d2rf_pipeline::Graph, ws: &'a Workspace, python: &'a PythonProvider, progress: &'a d2rf_pipeline::ProgressSet) -> Runner<'a> {
+    Runner { graph, workspace: ws, python, progress, tool_versions: tool_versions() }
+}

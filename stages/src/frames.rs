@@ -1,0 +1,89 @@
+//! frames: the input video or image folder → evenly spaced exact frames at the working resolution.
+//!
+//! Artifact: `frames/000000.png…` and `frames.json`
+//! (`{"width", "height", "frames": [{"file", "source_index", "timestamp", "time"}], "notes"}`).
+//! Decoding is OpenCV's (its wheel bundles FFmpeg), in the `frames` worker.
+
+use d2rf_pipeline::{Stage, StageContext, StageError};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+pub struct Frames;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FramesParams {
+    /// At most this many frames, spread evenly in time (0: all).
+    pub max_frames: u32,
+    /// Every n-th frame instead of an even spread (0: off).
+    pub stride: u32,
+    /// Time range in seconds of the source (for a video).
+    pub start_s: Option<f64>,
+    pub end_s: Option<f64>,
+    /// Downscale so the longer side is at most this many pixels (0: keep the size).
+    pub long_side: u32,
+}
+
+impl Default for FramesParams {
+    fn default() -> Self {
+        FramesParams { max_frames: 32, stride: 0, start_s: None, end_s: None, long_side: 320 }
+    }
+}
+
+impl Stage for Frames {
+    fn name(&self) -> &'static str {
+        "frames"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &[]
+    }
+    fn file_inputs(&self) -> &'static [&'static str] {
+        &["video", "poses"]
+    }
+    fn default_params(&self) -> Value {
+        serde_json::to_value(FramesParams::default()).expect("params serialise")
+    }
+    fn uses_python(&self) -> bool {
+        true
+    }
+    fn about(&self) -> &'static str {
+        "video or image folder → evenly spaced frames at the working resolution"
+    }
+    fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let params: FramesParams = ctx.params()?;
+        if ctx.file("video").is_none() {
+            return Err(StageError::Params("frames: no input video or image folder in the plan".into()));
+        }
+        ctx.run_worker("frames", &serde_json::to_value(params).expect("params serialise"))?;
+        Ok(())
+    }
+}
+
+/// `frames.json`, as other stages read it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FramesIndex {
+    pub width: u32,
+    pub height: u32,
+    pub frames: Vec<FrameRecord>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FrameRecord {
+    /// Relative to the artifact, e.g. `frames/000000.png`.
+    pub file: String,
+    pub source_index: u64,
+    pub timestamp: f64,
+    /// In [0, 1].
+    pub time: f64,
+}
+
+impl FramesIndex {
+    pub fn read(artifact: &std::path::Path) -> Result<Self, StageError> {
+        let path = artifact.join("frames.json");
+        let bytes = std::fs::read(&path).map_err(|e| StageError::io(format!("reading {}", path.display()), e))?;
+        serde_json::from_slice(&bytes).map_err(|e| StageError::input(&path, format!("invalid frames.json: {e}")))
+    }
+}
