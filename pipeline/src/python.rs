@@ -117,7 +117,8 @@ impl PythonLayout {
         }
     }
 
-    fn python(&self) -> &Path {
+    /// The interpreter that runs the workers.
+    pub fn python(&self) -> &Path {
         match &self.interpreter {
             Interpreter::Managed(p) | Interpreter::External(p) => p,
         }

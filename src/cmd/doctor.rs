@@ -9,11 +9,12 @@ use serde_json::{json, Value};
 use crate::cli::DoctorArgs;
 
 pub fn run(a: DoctorArgs) -> Result<ExitCode> {
-    let layout = PythonLayout::resolve(&d2rf_stages::WORKERS, &PythonLayout::default_home(), PythonLayout::external_from_env());
+    let layout = d2rf_stages::python_layout();
     let mut report = json!({
         "d2rf": env!("CARGO_PKG_VERSION"),
         "home": PythonLayout::default_home(),
         "interpreter": format!("{:?}", layout.interpreter),
+        "python_path": layout.python(),
         "venv": layout.venv_dir,
         "installed": layout.is_installed(),
         "fingerprint": layout.fingerprint,

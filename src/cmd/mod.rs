@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
-use d2rf_pipeline::{Plan, PythonLayout, PythonProvider, Runner, RunReport, Workspace};
+use d2rf_pipeline::{Plan, PythonProvider, Runner, RunReport, Workspace};
 
 use crate::cli::{Cli, Command, PipelineCmd, PlanArgs, StageCmd};
 
@@ -31,8 +31,7 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
 
 /// The Python side as the environment variables say (`D2RF_HOME`, `D2RF_PYTHON`).
 pub fn python_provider(install: bool) -> PythonProvider {
-    let layout = PythonLayout::resolve(&d2rf_stages::WORKERS, &PythonLayout::default_home(), PythonLayout::external_from_env());
-    PythonProvider::new(d2rf_stages::WORKERS, layout, install)
+    PythonProvider::new(d2rf_stages::WORKERS, d2rf_stages::python_layout(), install)
 }
 
 pub fn tool_versions() -> BTreeMap<String, String> {
@@ -84,9 +83,13 @@ fn resolve_plan(input: &Path, plan: &PlanArgs) -> Result<Plan> {
     Ok(Plan::resolve(&stages, &d2rf_stages::presets(), &plan.preset, &overrides(plan)?, files)?)
 }
 
-/// The human-readable table of a run or status.
-fn print_report(report: &RunReport, workspace: &Workspace) {
-    println!("{:<8} {:<48} {:<12} artifact", "stage", "state", "outcome");
+/// The human-readable table of a run (`status = false`) or of `status` (no outcome column).
+fn print_report(report: &RunReport, workspace: &Workspace, status: bool) {
+    if status {
+        println!("{:<8} {:<60} artifact", "stage", "state");
+    } else {
+        println!("{:<8} {:<48} {:<12} artifact", "stage", "state", "outcome");
+    }
     for s in &report.stages {
         let outcome = match &s.outcome {
             d2rf_pipeline::Outcome::Reused => "reused".to_string(),
@@ -96,16 +99,23 @@ fn print_report(report: &RunReport, workspace: &Workspace) {
             d2rf_pipeline::Outcome::Skipped { .. } => "skipped".to_string(),
             d2rf_pipeline::Outcome::NotRequested => "-".to_string(),
         };
+        // The artifact in use now (for a stale stage, the one it would replace).
         let artifact = s
             .artifact
-            .as_ref()
-            .map(|a| a.strip_prefix(&workspace.root).unwrap_or(a).display().to_string())
+            .clone()
+            .or_else(|| workspace.pointer(&s.stage).map(|p| workspace.artifact_dir(&p)))
+            .map(|a| a.strip_prefix(&workspace.root).map(Path::to_path_buf).unwrap_or(a).display().to_string())
             .unwrap_or_else(|| "-".into());
+        let width = if status { 60 } else { 48 };
         let mut state = s.freshness.to_string();
-        if state.chars().count() > 48 {
-            state = state.chars().take(47).collect::<String>() + "…";
+        if state.chars().count() > width {
+            state = state.chars().take(width - 1).collect::<String>() + "…";
         }
-        println!("{:<8} {:<48} {:<12} {artifact}", s.stage, state, outcome);
+        if status {
+            println!("{:<8} {:<60} {artifact}", s.stage, state);
+        } else {
+            println!("{:<8} {:<48} {:<12} {artifact}", s.stage, state, outcome);
+        }
     }
     for s in &report.stages {
         match &s.outcome {

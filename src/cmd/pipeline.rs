@@ -62,7 +62,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
             println!("plan (preset {}):", plan.preset);
             println!("{}", serde_json::to_string_pretty(&plan)?);
         }
-        print_report(&report, &ws);
+        print_report(&report, &ws, false);
     }
     Ok(if report.failed() { ExitCode::from(crate::EXIT_FAILED) } else { ExitCode::SUCCESS })
 }
@@ -80,7 +80,7 @@ pub fn status(a: StatusArgs) -> Result<ExitCode> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({"workspace": ws.root, "report": report}))?);
     } else {
-        print_report(&report, &ws);
+        print_report(&report, &ws, true);
     }
     Ok(ExitCode::SUCCESS)
 }

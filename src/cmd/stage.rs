@@ -58,7 +58,7 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({"run": report, "status": status}))?);
     } else {
-        print_report(&report, &ws);
+        print_report(&report, &ws, false);
         let stale: Vec<String> = status
             .stages
             .iter()

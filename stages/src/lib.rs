@@ -4,7 +4,7 @@
 //! [`graph`] is the pipeline: the stages and their order. [`presets`] are named param sets.
 //! [`WORKERS`] is the Python worker package embedded in the binary.
 
-use d2rf_pipeline::{Graph, Preset, Stage, WorkerBundle};
+use d2rf_pipeline::{Graph, Preset, Progress, PythonEnv, PythonLayout, Stage, WorkerBundle, WorkerError};
 use serde_json::json;
 
 pub mod frames;
@@ -18,6 +18,17 @@ pub const WORKERS: WorkerBundle = WorkerBundle {
     requirements: include_str!("../python/requirements.txt"),
     files: include!(concat!(env!("OUT_DIR"), "/workers.rs")),
 };
+
+/// Where the workers run, as `D2RF_HOME` and `D2RF_PYTHON` say (no process is started).
+pub fn python_layout() -> PythonLayout {
+    PythonLayout::resolve(&WORKERS, &PythonLayout::default_home(), PythonLayout::external_from_env())
+}
+
+/// The worker environment, created on first need when `install` (tests and benches use this too,
+/// so `cargo test` on a fresh machine builds the same pinned environment a user gets).
+pub fn open_python(install: bool) -> Result<PythonEnv, WorkerError> {
+    PythonEnv::open(&WORKERS, python_layout(), install, &Progress::hidden())
+}
 
 /// Every stage of the pipeline (the engine orders them by their inputs).
 pub fn all_stages() -> Vec<Box<dyn Stage>> {

@@ -110,7 +110,7 @@ def select(n, p, timestamps):
         if timestamps is not None and len(idx) > 1:
             # Even in time, not in index: right for variable-frame-rate video too.
             targets = np.linspace(timestamps[idx[0]], timestamps[idx[-1]], max_frames)
-            pick = np.unique(np.searchsorted(timestamps[idx], targets).clip(0, len(idx) - 1))
+            pick = np.unique(np.abs(timestamps[idx][None, :] - targets[:, None]).argmin(axis=1))
             idx = idx[pick]
         else:
             idx = idx[np.unique(np.linspace(0, len(idx) - 1, max_frames).round().astype(int))]

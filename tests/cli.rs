@@ -1,0 +1,257 @@
+//! End-to-end tests of the `d2rf` binary: what a user types, what a user sees.
+//!
+//! They run the real frames stage through the real Python environment (created on first need
+//! under `$D2RF_HOME`, or `$D2RF_PYTHON`), on tiny videos made here with OpenCV.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use serde_json::Value;
+
+fn d2rf(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d2rf")).args(args).output().expect("the binary runs")
+}
+
+fn text(o: &Output) -> (String, String) {
+    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+/// The worker environment's interpreter (bootstrapping the managed one if needed, once).
+fn python() -> &'static Path {
+    static PY: OnceLock<PathBuf> = OnceLock::new();
+    PY.get_or_init(|| {
+        let o = d2rf(&["doctor", "--install", "--json"]);
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "d2rf doctor --install failed:\n{out}\n{err}");
+        let v: Value = serde_json::from_str(&out).unwrap();
+        PathBuf::from(v["python_path"].as_str().unwrap())
+    })
+}
+
+/// A small test video (mp4v) of a textured image panning: `frames` frames of w×h.
+fn make_video(path: &Path, frames: usize, w: u32, h: u32) {
+    let code = format!(
+        "import cv2, numpy as np\n\
+         rng = np.random.default_rng(1)\n\
+         base = (rng.random(({hh}, {ww}, 3)) * 255).astype(np.uint8)\n\
+         vw = cv2.VideoWriter({p:?}, cv2.VideoWriter_fourcc(*'mp4v'), 10, ({w}, {h}))\n\
+         assert vw.isOpened()\n\
+         for i in range({frames}):\n    vw.write(np.ascontiguousarray(base[:{h}, i:i + {w}]))\n\
+         vw.release()\n",
+        hh = h + 4,
+        ww = w as usize + frames + 4,
+        p = path.to_str().unwrap(),
+    );
+    let o = Command::new(python()).args(["-c", &code]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn make_image(path: &Path, w: u32, h: u32) {
+    let code = format!("import cv2, numpy as np\ncv2.imwrite({:?}, (np.random.default_rng(2).random(({h}, {w}, 3)) * 255).astype(np.uint8))\n", path.to_str().unwrap());
+    let o = Command::new(python()).args(["-c", &code]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// Replaces what differs between runs: temp paths, cache keys, seconds.
+fn redact(s: &str, tmp: &Path) -> String {
+    let s = s.replace(&tmp.canonicalize().unwrap().display().to_string(), "[TMP]").replace(&tmp.display().to_string(), "[TMP]");
+    let mut out = String::new();
+    for word in s.split_inclusive(|c: char| c.is_whitespace() || c == '/') {
+        let core = word.trim_end_matches(|c: char| c.is_whitespace() || c == '/');
+        let tail = &word[core.len()..];
+        if core.len() == 64 && core.chars().all(|c| c.is_ascii_hexdigit()) {
+            out.push_str("[KEY]");
+        } else if core.ends_with('s') && core.starts_with("built") {
+            out.push_str(core);
+        } else if core.ends_with('s') && core[..core.len() - 1].parse::<f64>().is_ok() {
+            out.push_str("[T]s");
+        } else {
+            out.push_str(core);
+        }
+        out.push_str(tail);
+    }
+    out
+}
+
+fn artifacts(ws: &Path, stage: &str) -> usize {
+    std::fs::read_dir(ws.join("cache").join(format!("{stage}-v1"))).map(|d| d.count()).unwrap_or(0)
+}
+
+#[test]
+fn run_status_and_rerun_are_cached_and_explained() {
+    let tmp = tempfile::tempdir().unwrap();
+    let video = tmp.path().join("clip.mp4");
+    make_video(&video, 12, 64, 48);
+    let ws = tmp.path().join("ws");
+    let ws_s = ws.to_str().unwrap();
+    let o = d2rf(&["pipeline", "run", video.to_str().unwrap(), "-w", ws_s, "--until", "frames", "--set", "frames.max_frames=4"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let frames_json: Value = serde_json::from_slice(&std::fs::read(ws.join("current/frames.json")).unwrap()).unwrap();
+    let key = frames_json["key"].as_str().unwrap();
+    let index: Value = serde_json::from_slice(&std::fs::read(ws.join(format!("cache/frames-v1/{key}/frames.json"))).unwrap()).unwrap();
+    let src: Vec<u64> = index["frames"].as_array().unwrap().iter().map(|f| f["source_index"].as_u64().unwrap()).collect();
+    assert_eq!(src, vec![0, 4, 7, 11], "evenly spaced exact frames (nearest to linspace(0, 11, 4))");
+    assert_eq!((index["width"].as_u64(), index["height"].as_u64()), (Some(64), Some(48)));
+
+    // Unchanged rerun: everything reused.
+    let o = d2rf(&["pipeline", "run", video.to_str().unwrap(), "-w", ws_s, "--until", "frames", "--set", "frames.max_frames=4"]);
+    let (out, _) = text(&o);
+    assert!(out.contains("frames   fresh"), "{out}");
+    assert!(out.contains("reused"), "{out}");
+
+    // A param change is explained by --dry-run and status, before anything runs.
+    let o = d2rf(&["pipeline", "run", video.to_str().unwrap(), "-w", ws_s, "--until", "frames", "--set", "frames.max_frames=5", "--dry-run"]);
+    let (out, _) = text(&o);
+    assert!(out.contains("stale: params changed: frames.max_frames 4 → 5"), "{out}");
+    assert_eq!(artifacts(&ws, "frames"), 1, "a dry run builds nothing");
+
+    let o = d2rf(&["pipeline", "status", "-w", ws_s]);
+    let (out, _) = text(&o);
+    assert_eq!(
+        redact(&out, tmp.path()).lines().next().unwrap().split_whitespace().collect::<Vec<_>>(),
+        vec!["stage", "state", "artifact"]
+    );
+    assert!(redact(&out, tmp.path()).contains("frames   fresh"), "{out}");
+    assert!(redact(&out, tmp.path()).contains("cache/frames-v1/[KEY]"), "{out}");
+
+    let o = d2rf(&["pipeline", "status", "-w", ws_s, "--json"]);
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["report"]["stages"][0]["stage"], "frames");
+    assert_eq!(v["report"]["stages"][0]["freshness"]["state"], "fresh");
+}
+
+#[test]
+fn stage_list_snapshot() {
+    let o = d2rf(&["stage", "list"]);
+    let (out, _) = text(&o);
+    assert!(o.status.success());
+    let first: Vec<&str> = out.lines().next().unwrap().split_whitespace().collect();
+    assert_eq!(first, vec!["stage", "ver", "inputs", "about"]);
+    assert!(out.lines().any(|l| l.starts_with("frames   v1") && l.contains("video or image folder")), "{out}");
+}
+
+#[test]
+fn unknown_keys_and_presets_are_usage_errors_listing_valid_ones() {
+    let tmp = tempfile::tempdir().unwrap();
+    let f = tmp.path().join("x.mp4");
+    std::fs::write(&f, b"x").unwrap();
+    let o = d2rf(&["pipeline", "run", f.to_str().unwrap(), "-w", tmp.path().join("ws").to_str().unwrap(), "--set", "frames.max_frame=8"]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("unknown param 'frames.max_frame'") && err.contains("frames.max_frames"), "{err}");
+    let o = d2rf(&["pipeline", "run", f.to_str().unwrap(), "--preset", "turbo", "--dry-run"]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(err.contains("unknown preset 'turbo'; valid presets: fast, smoke, paper"), "{err}");
+}
+
+/// Each bad input: a clear error naming the file, a non-zero exit, nothing cached.
+#[test]
+fn bad_inputs_name_the_file_and_cache_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let empty = dir.join("empty.mp4");
+    std::fs::write(&empty, b"").unwrap();
+    let textfile = dir.join("notes.mp4");
+    std::fs::write(&textfile, b"this is not a video\n").unwrap();
+    let good = dir.join("good.mp4");
+    make_video(&good, 30, 96, 64);
+    let truncated = dir.join("truncated.mp4");
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
+    let no_images = dir.join("no_images");
+    std::fs::create_dir(&no_images).unwrap();
+    std::fs::write(no_images.join("readme.txt"), b"hi").unwrap();
+    let mixed = dir.join("mixed");
+    std::fs::create_dir(&mixed).unwrap();
+    make_image(&mixed.join("a.png"), 32, 24);
+    make_image(&mixed.join("b.png"), 40, 24);
+    let cases: Vec<(PathBuf, &str)> = vec![
+        (dir.join("missing.mp4"), "no such file"),
+        (empty.clone(), "empty"),
+        (textfile.clone(), "not a video"),
+        (truncated.clone(), "truncated"),
+        (no_images.clone(), "no images"),
+        (mixed.clone(), "differs"),
+    ];
+    for (i, (input, expect)) in cases.iter().enumerate() {
+        let ws = dir.join(format!("ws{i}"));
+        let o = d2rf(&["pipeline", "run", input.to_str().unwrap(), "-w", ws.to_str().unwrap(), "--until", "frames"]);
+        let (out, err) = text(&o);
+        assert!(!o.status.success(), "{}: expected failure\n{out}\n{err}", input.display());
+        let name = input.file_name().unwrap().to_str().unwrap();
+        assert!(err.contains(name), "{}: the error does not name the file:\n{err}", input.display());
+        assert!(err.to_lowercase().contains(expect), "{}: expected '{expect}' in:\n{err}", input.display());
+        assert_eq!(artifacts(&ws, "frames"), 0, "{}: something was cached", input.display());
+        assert!(!ws.join("current/frames.json").exists());
+    }
+}
+
+#[test]
+fn a_locked_workspace_is_refused_naming_the_holder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let video = tmp.path().join("clip.mp4");
+    std::fs::write(&video, b"whatever").unwrap();
+    let ws = tmp.path().join("ws");
+    let _held = d2rf_pipeline::WorkspaceLock::acquire(&ws, false, "d2rf pipeline run other.mp4").unwrap();
+    let o = d2rf(&["pipeline", "run", video.to_str().unwrap(), "-w", ws.to_str().unwrap()]);
+    let (_, err) = text(&o);
+    assert_eq!(o.status.code(), Some(3), "{err}");
+    assert!(err.contains("in use by another d2rf run") && err.contains("d2rf pipeline run other.mp4"), "{err}");
+}
+
+#[test]
+fn batch_isolates_a_corrupt_video() {
+    let tmp = tempfile::tempdir().unwrap();
+    let videos = tmp.path().join("videos");
+    std::fs::create_dir(&videos).unwrap();
+    make_video(&videos.join("a.mp4"), 8, 48, 32);
+    make_video(&videos.join("c.mp4"), 8, 48, 32);
+    std::fs::write(videos.join("b.mp4"), b"corrupt").unwrap();
+    let out = tmp.path().join("runs");
+    let o = d2rf(&["pipeline", "batch", videos.to_str().unwrap(), "--out", out.to_str().unwrap(), "--until", "frames", "--jobs", "2", "--json"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o).1);
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["inputs"], 3);
+    assert_eq!(v["failed"], 1);
+    let results = v["results"].as_array().unwrap();
+    let ok: Vec<bool> = results.iter().map(|r| r["ok"].as_bool().unwrap()).collect();
+    assert_eq!(ok, vec![true, false, true]);
+    assert!(results[1]["error"].as_str().unwrap().contains("b.mp4"));
+    assert_eq!(artifacts(&out.join("a"), "frames"), 1);
+    assert_eq!(artifacts(&out.join("c"), "frames"), 1);
+    assert!(out.join("batch-summary.json").exists());
+    // Shards split the inputs between independent jobs.
+    let o = d2rf(&["pipeline", "batch", videos.to_str().unwrap(), "--out", out.to_str().unwrap(), "--until", "frames", "--shard", "1/2", "--json"]);
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["inputs"], 1);
+    assert!(v["results"][0]["input"].as_str().unwrap().ends_with("b.mp4"));
+}
+
+#[test]
+fn a_fresh_python_environment_bootstraps_and_round_trips() {
+    // A private D2RF_HOME: the venv is created from scratch (empty requirements would be faster,
+    // but the embedded ones are the real thing; pip reuses its wheel cache).
+    let home = tempfile::tempdir().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_d2rf"))
+        .args(["doctor", "--install", "--json"])
+        .env("D2RF_HOME", home.path())
+        .env_remove("D2RF_PYTHON")
+        .output()
+        .unwrap();
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["installed"], true);
+    assert_eq!(v["python"]["versions"]["pycolmap"], "4.2.1");
+    assert!(v["python"]["missing"].as_object().unwrap().is_empty(), "{out}");
+    let venv = PathBuf::from(v["venv"].as_str().unwrap());
+    assert!(venv.join(".d2rf-complete").exists());
+    // Reused, not reinstalled: the second doctor is quick and finds the same venv.
+    let t0 = std::time::Instant::now();
+    let o = Command::new(env!("CARGO_BIN_EXE_d2rf")).args(["doctor", "--json"]).env("D2RF_HOME", home.path()).env_remove("D2RF_PYTHON").output().unwrap();
+    assert!(o.status.success());
+    assert!(t0.elapsed().as_secs() < 30);
+}
