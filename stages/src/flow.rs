@@ -115,7 +115,7 @@ impl OnnxParams {
                 }
             }
         }
-        if self.std.as_ref().is_some_and(|s| s.iter().any(|x| *x == 0.0)) {
+        if self.std.as_ref().is_some_and(|s| s.contains(&0.0)) {
             return bad("std must not contain 0");
         }
         if let Some(c) = &self.color {

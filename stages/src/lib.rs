@@ -7,7 +7,11 @@
 use d2rf_pipeline::{Graph, Preset, Progress, PythonEnv, PythonLayout, Stage, WorkerBundle, WorkerError};
 use serde_json::json;
 
+pub mod cameras;
 pub mod frames;
+pub mod render;
+pub mod train;
+pub mod video;
 pub mod depth;
 pub mod flow;
 pub mod masks;

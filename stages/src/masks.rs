@@ -59,8 +59,12 @@ pub struct MasksParams {
     /// poses: relative poses from the sfm artifact (default); flow: epipolar geometry estimated from
     /// the flow itself (MAGSAC), no rigid-flow term. Frames without a pose always use flow.
     pub geometry: String,
-    /// Sampson distance (px) counted as one unit of motion evidence.
+    /// Sampson distance (px) counted as one unit of motion evidence: the floor of the threshold, which
+    /// is max(epipolar_px, noise_k · robust spread of the frame's Sampson distances).
     pub epipolar_px: f64,
+    pub noise_k: f64,
+    /// Flow that triangulates behind the camera or much nearer than the SfM near bound is motion.
+    pub range_check: bool,
     /// Use the depth-induced rigid flow (catches motion along epipolar lines).
     pub rigid: bool,
     /// Rigid-flow residual threshold: rigid_px + rigid_rel · (depth-induced parallax in px).
@@ -81,13 +85,15 @@ impl Default for MasksParams {
     fn default() -> Self {
         MasksParams {
             geometry: "poses".into(),
-            epipolar_px: 1.0,
+            epipolar_px: 0.4,
+            noise_k: 4.0,
+            range_check: true,
             rigid: true,
             rigid_px: 1.5,
             rigid_rel: 0.3,
             open_radius: 1,
             close_radius: 2,
-            dilate_radius: 1,
+            dilate_radius: 0,
             min_area: 0.002,
             fill_holes: true,
             seg: SegParams::default(),
@@ -108,8 +114,8 @@ impl MasksParams {
                 return bad(format!("{k} must be > 0, got {v}"));
             }
         }
-        if !(self.rigid_rel.is_finite() && self.rigid_rel >= 0.0) {
-            return bad("rigid_rel must be ≥ 0".into());
+        if !(self.rigid_rel.is_finite() && self.rigid_rel >= 0.0 && self.noise_k.is_finite() && self.noise_k >= 0.0) {
+            return bad("rigid_rel and noise_k must be ≥ 0".into());
         }
         if !(0.0..1.0).contains(&self.min_area) {
             return bad("min_area must be in [0, 1)".into());

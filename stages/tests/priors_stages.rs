@@ -134,7 +134,12 @@ save("flow", [h.make_node("Concat", ["a", "b"], ["ab"], axis=1),
               h.make_node("Conv", ["ab", "w", "bias"], ["y"], strides=[2, 2], kernel_shape=[2, 2])],
      [img("a"), img("b")], [h.make_tensor_value_info("y", T.FLOAT, ["N", 2, "h", "w"])],
      {"w": np.zeros((2, 6, 2, 2), np.float32), "bias": np.array([1.0, -0.5], np.float32)},
-     {"d2rf.multiple_of": "8"})
+     {"d2rf.multiple_of": "8", "d2rf.input_size": "80"})
+# segmentation: 2 classes, class 1 wins everywhere (bias), dynamic H/W
+save("seg", [h.make_node("Conv", ["x", "w", "bias"], ["y"], kernel_shape=[1, 1])],
+     [img("x")], [h.make_tensor_value_info("y", T.FLOAT, ["N", 2, "H", "W"])],
+     {"w": np.zeros((2, 3, 1, 1), np.float32), "bias": np.array([0.0, 1.0], np.float32)},
+     {"d2rf.input_size": "32"})
 print("ok")
 "#;
 
@@ -183,6 +188,14 @@ fn onnx_depth_and_flow_models_run_end_to_end() {
     let (u, vv): (f64, f64) = (v[4].parse().unwrap(), v[5].parse().unwrap());
     assert!((u - 2.0).abs() < 1e-3 && (vv + 1.0).abs() < 1e-3, "flow rescaling: {info}");
     assert!(out.join("flow/000001_bwd.npy").exists() && out.join("flow/000000_fwd_mask.png").exists());
+
+    // masks with a segmentation model whose class 1 covers everything: all moving
+    let flow = out;
+    let masks = t.path().join("masks");
+    run_stage(&e, &Masks, json!({"seg": {"classes": [1]}}), &[("frames", &sc), ("flow", &flow), ("sfm", &sc)],
+        &[("seg_model", &models.join("seg.onnx"))], &masks).expect("masks with seg model");
+    let s: Value = serde_json::from_str(&std::fs::read_to_string(masks.join("summary.json")).unwrap()).unwrap();
+    assert!(s["moving_fraction"].as_f64().unwrap() > 0.99, "{s}");
 }
 
 #[test]
@@ -244,11 +257,15 @@ fn classical_flow_depth_masks_on_a_synthetic_scene() {
     run_stage(&e, &Depth, json!({}), &[("frames", &sc), ("sfm", &sc)], &[], &depth).expect("classical depth");
     let ar: f64 = py(&e, r#"
 import sys, numpy as np
+import cv2
 d = np.load(sys.argv[1]).astype(float); z = np.load(sys.argv[2]).astype(float)
+st = cv2.imread(sys.argv[3], 0) < 128  # static pixels: triangulation cannot know a mover's depth
+d, z = d[st], z[st]
 A = np.stack([d.ravel(), np.ones(d.size)], 1); (s, t), *_ = np.linalg.lstsq(A, 1/z.ravel(), rcond=None)
 print(float(np.mean(np.abs(1/np.clip(s*d+t, 1e-6, None) - z) / z)))"#,
-        &[depth.join("depth/000001.npy").to_str().unwrap(), sc.join("gt/depth/000001.npy").to_str().unwrap()]).parse().unwrap();
-    assert!(ar < 0.15, "depth AbsRel {ar}");
+        &[depth.join("depth/000001.npy").to_str().unwrap(), sc.join("gt/depth/000001.npy").to_str().unwrap(),
+          sc.join("gt/masks_left/000001.png").to_str().unwrap()]).parse().unwrap();
+    assert!(ar < 0.08, "depth AbsRel (static pixels) {ar}");
 
     let masks = t.path().join("masks");
     run_stage(&e, &Masks, json!({}), &[("frames", &sc), ("flow", &flow), ("sfm", &sc), ("depth", &depth)], &[], &masks).expect("masks");

@@ -97,7 +97,7 @@ def bench_flow(p, out):
         log(f"bench flow: motorcycle {name}: EPE {e.mean():.3f} px, {dt:.3f} s")
         progress(len(rows), len(configs) * 3, "bench flow")
     for sd in scene_dirs(p, out):
-        imgs, (w, h), _, _ = load_frames(sd, "bench")
+        imgs, (w, h), _, _ = load_frames(sd, "bench", allow_listing=True)
         gts = _gt_flows(sd, len(imgs))
         for name in configs:
             algo = _flow_fn(name)
@@ -142,7 +142,7 @@ def bench_depth(p, out):
     rows = []
     dp = p.get("depth") or {}
     for sd in scene_dirs(p, out):
-        imgs, (w, h), paths, _ = load_frames(sd, "bench")
+        imgs, (w, h), paths, _ = load_frames(sd, "bench", allow_listing=True)
         cams = load_cameras(sd, paths, (w, h), "bench")
         t = time.perf_counter()
         disps, confs, st = classical_depth(imgs, cams, dp)
@@ -213,13 +213,19 @@ def bench_masks(p, out):
     import shutil
     rows = []
     for sd in scene_dirs(p, out):
-        imgs, (w, h), paths, _ = load_frames(sd, "bench")
+        imgs, (w, h), paths, _ = load_frames(sd, "bench", allow_listing=True)
         n = len(imgs)
         work = os.path.join(out, "work", os.path.basename(sd))
         shutil.rmtree(work, ignore_errors=True)
-        rf, tf = _run_worker("flow", p.get("flow") or {}, {"frames": sd}, os.path.join(work, "flow"))
-        rd, td = _run_worker("depth", p.get("depth") or {}, {"frames": sd, "sfm": sd}, os.path.join(work, "depth"))
-        rm, tm = _run_worker("masks", p.get("masks") or {}, {"frames": sd, "sfm": sd, "flow": os.path.join(work, "flow"),
+        fd = sd
+        if not os.path.exists(os.path.join(sd, "frames.json")):  # a d2rf synth folder: index its frames
+            fd = os.path.join(work, "frames")
+            write_json(os.path.join(fd, "frames.json"), {"width": w, "height": h, "frames": [
+                {"file": os.path.abspath(pth), "source_index": i, "timestamp": 0, "time": 0}
+                for i, pth in enumerate(paths)]})
+        rf, tf = _run_worker("flow", p.get("flow") or {}, {"frames": fd}, os.path.join(work, "flow"))
+        rd, td = _run_worker("depth", p.get("depth") or {}, {"frames": fd, "sfm": sd}, os.path.join(work, "depth"))
+        rm, tm = _run_worker("masks", p.get("masks") or {}, {"frames": fd, "sfm": sd, "flow": os.path.join(work, "flow"),
                              "depth": os.path.join(work, "depth")}, os.path.join(work, "masks"))
         ious, inter, union = [], 0, 0
         for i in range(n):

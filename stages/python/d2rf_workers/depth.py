@@ -81,8 +81,8 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
         # robust: drop neighbours' values far from the weighted-median-ish consensus
         if len(rhos) > 2:
             with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            med = np.nanmedian(np.where(wts > 0, rhos, np.nan), axis=0)
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med = np.nanmedian(np.where(wts > 0, rhos, np.nan), axis=0)
             med = np.where(np.isfinite(med), med, 0)
             wts = wts * (np.abs(rhos - med) <= 0.25 * np.abs(med) + 1e-12)
         sw = wts.sum(0)

@@ -9,6 +9,8 @@ For frame i and each neighbour j = i±1 with a flow (flow artifact) and a pose (
    with a small epipolar residual). The rigid flow induced by the fitted depth and the relative pose is
    then compared with the observed flow. Its threshold grows with the depth-induced (parallax) part of
    the flow, since depth errors scale with it.
+   3rd evidence (``range_check``): flow that triangulates behind the camera (ρ < 0) or much nearer than
+   the SfM's near bound (ρ > 2/near) cannot be static; its excess (px of flow) counts like a Sampson distance.
    score = max(sampson / epipolar_px, residual / (rigid_px + rigid_rel · parallax)), on pixels whose flow
    passed the forward-backward check; the scores of both neighbours are max-combined (as NSFF does).
 3. score > 1, then morphological cleaning: opening (disk ``open_radius``), components smaller than
@@ -27,7 +29,7 @@ import numpy as np
 
 from .protocol import WorkerError, log, progress
 from .vision_geom import fundamental, project, sampson, triangulate
-from .vision_io import (cv2, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
+from .vision_io import (cv2, load_bounds, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
                         write_json, n_threads)
 
 STAGE = "masks"
@@ -62,7 +64,7 @@ def clean(mask, p):
         small = np.array([i not in border and st2[i, c.CC_STAT_AREA] < 0.05 * h * w for i in range(n2)])
         if n2 > 1:
             m = np.where(small[lab2] & (inv > 0), 1, m).astype(np.uint8)
-    k = _disk(p.get("dilate_radius", 1))
+    k = _disk(p.get("dilate_radius", 0))
     if k is not None:
         m = c.dilate(m, k)
     return m > 0
@@ -129,7 +131,7 @@ def fundamental_from_flow(flow, ok, max_pts=3000, thr=0.5):
 def evidence(i, j, flow, ok, cams, disp, p, use_poses):
     """Motion score map (>1 = moving) of frame i from its flow towards j, and fit info."""
     h, w = flow.shape[:2]
-    epi_px = float(p.get("epipolar_px", 1.0))
+    epi_px = float(p.get("epipolar_px", 0.4))
     info = {"neighbor": j}
     if use_poses:
         R, t = cams.relative(i, j)
@@ -147,12 +149,32 @@ def evidence(i, j, flow, ok, cams, disp, p, use_poses):
         rho_obs, lever, resid, valid = triangulate(flow, K_i, K_j, R, t)
         has_baseline = np.linalg.norm(t) > 1e-9
         if has_baseline:
-            score = np.maximum(score, sampson(flow, F) / epi_px)
-        rigid_on = p.get("rigid", True) and disp is not None
+            samp = sampson(flow, F)
+            # adaptive threshold: the flow's own noise (robust spread of the Sampson distance on
+            # consistent pixels) times noise_k, never below epipolar_px
+            sel = ok & valid
+            noise = 1.4826 * float(np.median(samp[sel])) if sel.any() else epi_px
+            epi_px = max(epi_px, float(p.get("noise_k", 4.0)) * noise)
+            info["epipolar_threshold_px"] = round(epi_px, 4)
+            along = np.zeros_like(samp)
+            if p.get("range_check", True):
+                # a static point lies in front of the camera (ρ ≥ 0) and not much nearer than the SfM's
+                # near bound: flow that needs ρ outside that range is motion (scale-free: ρ and the
+                # bounds share the poses' scale). Evidence in px of flow = |ρ excess| · leverage.
+                rho_max = p.get("_rho_max")
+                over = np.maximum(0.0, -rho_obs)
+                if rho_max:
+                    over = np.maximum(over, rho_obs - rho_max)
+                along = np.where(valid, over * lever, 0.0)
+            # off-line (Sampson) and along-line (range excess) displacements are orthogonal
+            score = np.maximum(score, np.sqrt(samp ** 2 + along ** 2) / epi_px)
+        # without a baseline the rigid flow is the rotation's homography and needs no depth
+        rigid_on = p.get("rigid", True) and (disp is not None or not has_baseline)
         if rigid_on:
-            static = ok & valid & (resid < epi_px) & np.isfinite(disp)
-            wt = np.where(static, lever ** 2, 0.0)
-            fit = fit_scale_shift(rho_obs, disp, wt) if has_baseline and lever.mean() > 1e-6 else None
+            fit = None
+            if disp is not None and has_baseline and lever.mean() > 1e-6:
+                static = ok & valid & (resid < epi_px) & np.isfinite(disp)
+                fit = fit_scale_shift(rho_obs, disp, np.where(static, lever ** 2, 0.0))
             if fit is None:
                 rho = np.zeros((h, w))  # no baseline: rigid flow is the rotation's homography
                 info["depth_fit"] = None
@@ -167,7 +189,10 @@ def evidence(i, j, flow, ok, cams, disp, p, use_poses):
             thr = float(p.get("rigid_px", 1.5)) + float(p.get("rigid_rel", 0.3)) * parallax
             score = np.maximum(score, res / thr)
     else:
-        score = sampson(flow, F) / epi_px
+        samp = sampson(flow, F)
+        noise = 1.4826 * float(np.median(samp[ok])) if ok.any() else epi_px
+        epi_px = max(epi_px, float(p.get("noise_k", 4.0)) * noise)
+        score = samp / epi_px
     score = np.where(ok, score, 0.0)
     return score.astype(np.float32), info
 
@@ -192,6 +217,10 @@ def run(request):
             raise WorkerError(f"{STAGE}: masks.geometry=poses needs the sfm input")
         cams = load_cameras(inputs["sfm"], paths, (w, h), STAGE)
     depth_dir = inputs.get("depth")
+    p = dict(p)
+    if cams is not None and p.get("range_check", True):
+        b = load_bounds(inputs["sfm"])
+        p["_rho_max"] = float(1.0 / (0.5 * b[:, 0].min())) if b is not None and b[:, 0].min() > 0 else None
     seg = None
     if files.get("seg_model"):
         from .vision_onnx import OnnxModel

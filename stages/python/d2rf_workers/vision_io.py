@@ -24,9 +24,17 @@ def cv2():
 
 # --------------------------------------------------------------------------- frames
 
-def load_frames_index(frames_dir, stage):
-    """Reads ``frames.json`` of the frames artifact; returns (W, H, [abs paths], [entries])."""
+def load_frames_index(frames_dir, stage, allow_listing=False):
+    """Reads ``frames.json`` of the frames artifact; returns (W, H, [abs paths], [entries]).
+    ``allow_listing`` (benches on ``d2rf synth`` folders, which have no frames.json): list frames/*.png."""
     path = os.path.join(frames_dir, "frames.json")
+    if allow_listing and not os.path.exists(path) and os.path.isdir(os.path.join(frames_dir, "frames")):
+        names = sorted(n for n in os.listdir(os.path.join(frames_dir, "frames")) if n.endswith(".png"))
+        if names:
+            img = cv2().imread(os.path.join(frames_dir, "frames", names[0]))
+            if img is not None:
+                entries = [{"file": f"frames/{n}"} for n in names]
+                return img.shape[1], img.shape[0], [os.path.join(frames_dir, e["file"]) for e in entries], entries
     try:
         with open(path) as f:
             meta = json.load(f)
@@ -60,9 +68,9 @@ def read_rgb(path, stage, size=None):
     return c.cvtColor(img, c.COLOR_BGR2RGB)
 
 
-def load_frames(frames_dir, stage, threads=0):
+def load_frames(frames_dir, stage, threads=0, allow_listing=False):
     """All frames of the artifact as a list of RGB arrays, plus (W, H) and the entries."""
-    w, h, files, entries = load_frames_index(frames_dir, stage)
+    w, h, files, entries = load_frames_index(frames_dir, stage, allow_listing)
     imgs = parallel_map(lambda p: read_rgb(p, stage, (w, h)), files, threads)
     return imgs, (w, h), files, entries
 

@@ -1,0 +1,212 @@
+//! train: the D²RF model of `d2rf-models`, trained on the frames with their poses and priors.
+//!
+//! Inputs: `frames` (images), `poses` (cameras; only the frames it lists are used), `depth`
+//! (disparity), `flow` (forward/backward flow + consistency masks), `masks` (moving regions, for
+//! hard-mining rays early on). Params: every field of `d2rf_models::TrainConfig` (the preset
+//! sets them all; `--set train.iterations=…` overrides one) plus `device`.
+//! Checkpoints go to the stage's scratch directory, so an interrupted run resumes.
+//! Artifact: `model/` (`model.safetensors`, `model.json`), `train_log.jsonl`, `summary.json`.
+
+use std::path::Path;
+
+use d2rf_models::{Dataset, Device, Frame, TrainConfig};
+use d2rf_pipeline::{Stage, StageContext, StageError};
+use ndarray::{Array2, Array3};
+use serde_json::Value;
+
+use crate::cameras::Cameras;
+use crate::frames::FramesIndex;
+
+pub struct Train;
+
+/// The train stage's params: the model's config, flattened, plus the device.
+pub fn default_params(preset: &str) -> Value {
+    let cfg = TrainConfig::preset(preset).unwrap_or_default();
+    let mut v = serde_json::to_value(cfg).expect("configs serialise");
+    v["device"] = Value::String("cpu".into());
+    v
+}
+
+/// The `--set` overrides a pipeline preset makes to the train stage: every field of that model preset.
+pub fn preset_overrides(preset: &'static str) -> Vec<(&'static str, Value)> {
+    let v = default_params(preset);
+    let keys: Vec<&'static str> = v
+        .as_object()
+        .expect("an object")
+        .keys()
+        .filter(|k| *k != "device")
+        .map(|k| &*Box::leak(format!("train.{k}").into_boxed_str()))
+        .collect();
+    keys.into_iter().map(|k| (k, v[&k["train.".len()..]].clone())).collect()
+}
+
+impl Stage for Train {
+    fn name(&self) -> &'static str {
+        "train"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["frames", "poses", "depth", "flow", "masks"]
+    }
+    fn default_params(&self) -> Value {
+        default_params("fast")
+    }
+    fn about(&self) -> &'static str {
+        "D²RF training (candle): static/dynamic fields, sparse blur kernel, layered DoF rendering"
+    }
+    fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let mut params = ctx.params.clone();
+        let device_name = params.as_object_mut().and_then(|m| m.remove("device")).and_then(|d| d.as_str().map(str::to_string)).unwrap_or_else(|| "cpu".into());
+        let cfg: TrainConfig = serde_json::from_value(params).map_err(|e| StageError::Params(format!("train: {e}")))?;
+        cfg.validate().map_err(|e| StageError::Params(format!("train: {e}")))?;
+        let device = device(&device_name)?;
+        let dataset = load_dataset(ctx)?;
+        let total = cfg.iterations as u64;
+        ctx.progress.set_length(total);
+        let mut on_progress = |p: &d2rf_models::TrainProgress| {
+            ctx.progress.set_position(p.step as u64);
+            ctx.progress.set_message(format!("{} loss {:.4} psnr {:.2}", p.stage, p.loss, p.psnr));
+        };
+        let summary = d2rf_models::train(&dataset, &cfg, ctx.scratch_dir, &device, &mut on_progress).map_err(|e| StageError::Internal(format!("training: {e}")))?;
+        if !summary.completed {
+            return Err(StageError::Internal(format!("training stopped at step {} of {} (it resumes from its checkpoint on the next run)", summary.step, summary.iterations)));
+        }
+        d2rf_models::export(ctx.scratch_dir, &ctx.out_dir.join("model")).map_err(|e| StageError::Internal(format!("exporting the model: {e}")))?;
+        let log = ctx.scratch_dir.join(d2rf_models::LOG_FILE);
+        if log.exists() {
+            std::fs::copy(&log, ctx.out_dir.join("train_log.jsonl")).map_err(|e| StageError::io("copying the training log", e))?;
+        }
+        let mut s = serde_json::to_value(&summary).expect("summaries serialise");
+        s["frames"] = Value::from(dataset.frames.len());
+        s["device"] = Value::String(device_name);
+        if let Some(m) = s.as_object_mut() {
+            m.remove("model_dir");
+        }
+        std::fs::write(ctx.out_dir.join("summary.json"), serde_json::to_vec_pretty(&s).expect("JSON")).map_err(|e| StageError::io("writing summary.json", e))?;
+        Ok(())
+    }
+}
+
+/// `cpu`, or `cuda` / `cuda:N` in a build with the `cuda` feature.
+pub fn device(name: &str) -> Result<Device, StageError> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        n if n.starts_with("cuda") => {
+            let ordinal = n.strip_prefix("cuda:").and_then(|o| o.parse().ok()).unwrap_or(0);
+            Device::new_cuda(ordinal).map_err(|e| StageError::Params(format!("device {n}: {e} (build with --features cuda)")))
+        }
+        other => Err(StageError::Params(format!("unknown device '{other}' (cpu, cuda, cuda:N)"))),
+    }
+}
+
+fn read_rgb(path: &Path) -> Result<(usize, usize, Vec<f32>), StageError> {
+    let img = image::open(path).map_err(|e| StageError::input(path, format!("unreadable image: {e}")))?.to_rgb8();
+    let (w, h) = img.dimensions();
+    Ok((w as usize, h as usize, img.into_raw().into_iter().map(|v| v as f32 / 255.0).collect()))
+}
+
+fn read_gray(path: &Path) -> Result<Vec<f32>, StageError> {
+    let img = image::open(path).map_err(|e| StageError::input(path, format!("unreadable mask: {e}")))?.to_luma8();
+    Ok(img.into_raw().into_iter().map(|v| v as f32 / 255.0).collect())
+}
+
+fn read_npy2(path: &Path, w: usize, h: usize) -> Result<Vec<f32>, StageError> {
+    let a: Array2<f32> = ndarray_npy::read_npy(path).map_err(|e| StageError::input(path, format!("unreadable .npy: {e}")))?;
+    if a.dim() != (h, w) {
+        return Err(StageError::input(path, format!("shape {:?}, expected ({h}, {w})", a.dim())));
+    }
+    Ok(a.iter().copied().collect())
+}
+
+fn read_flow(path: &Path, w: usize, h: usize) -> Result<Vec<f32>, StageError> {
+    let a: Array3<f32> = ndarray_npy::read_npy(path).map_err(|e| StageError::input(path, format!("unreadable .npy: {e}")))?;
+    if a.dim() != (h, w, 2) {
+        return Err(StageError::input(path, format!("shape {:?}, expected ({h}, {w}, 2)", a.dim())));
+    }
+    Ok(a.iter().copied().collect())
+}
+
+/// The name stem of `frames/000012.png` → `000012`.
+fn stem(file: &str) -> String {
+    Path::new(file).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// Builds the model's dataset from the artifacts: the frames `poses` lists, in order, with the
+/// priors whose neighbours survived (a flow to a dropped frame is dropped too).
+pub fn load_dataset(ctx: &StageContext) -> Result<Dataset, StageError> {
+    let frames_dir = ctx.input("frames")?;
+    let index = FramesIndex::read(frames_dir)?;
+    let poses_dir = ctx.input("poses")?;
+    let cams = Cameras::read_transforms(&poses_dir.join("transforms.json")).map_err(|e| StageError::input(&e.path, &e.message))?;
+    let (w, h) = (index.width as usize, index.height as usize);
+    let cams = if (cams.width as usize, cams.height as usize) != (w, h) {
+        cams.rescaled(w as u32, h as u32).map_err(|m| StageError::input(poses_dir.join("transforms.json"), m))?
+    } else {
+        cams
+    };
+    let frame_pos: std::collections::HashMap<String, usize> = index.frames.iter().enumerate().map(|(i, f)| (stem(&f.file), i)).collect();
+    let mut chosen = Vec::new();
+    for c in &cams.frames {
+        let s = stem(&c.file_path);
+        let i = *frame_pos.get(&s).ok_or_else(|| StageError::input(poses_dir.join("transforms.json"), format!("camera {} has no frame {s} in the frames artifact", c.file_path)))?;
+        chosen.push((i, c));
+    }
+    if chosen.len() < 2 {
+        return Err(StageError::Input { message: format!("train: only {} posed frame(s); at least 2 are needed", chosen.len()), file: None });
+    }
+    let (depth_dir, flow_dir, masks_dir) = (ctx.input("depth")?, ctx.input("flow")?, ctx.input("masks")?);
+    let n_frames = chosen.len();
+    let mut frames = Vec::with_capacity(n_frames);
+    for (k, (i, cam)) in chosen.iter().enumerate() {
+        let name = stem(&index.frames[*i].file);
+        let (fw, fh, rgb) = read_rgb(&frames_dir.join(&index.frames[*i].file))?;
+        if (fw, fh) != (w, h) {
+            return Err(StageError::input(frames_dir.join(&index.frames[*i].file), format!("size {fw}×{fh}, expected {w}×{h}")));
+        }
+        let c2w = cam.c2w.map(|r| r.map(|v| v as f32));
+        let next_is_neighbour = chosen.get(k + 1).is_some_and(|(j, _)| *j == i + 1);
+        let prev_is_neighbour = k > 0 && chosen[k - 1].0 + 1 == *i;
+        let opt = |p: std::path::PathBuf| p.exists().then_some(p);
+        let flow_fwd = match opt(flow_dir.join(format!("flow/{name}_fwd.npy"))).filter(|_| next_is_neighbour) {
+            Some(p) => Some(read_flow(&p, w, h)?),
+            None => None,
+        };
+        let flow_bwd = match opt(flow_dir.join(format!("flow/{name}_bwd.npy"))).filter(|_| prev_is_neighbour) {
+            Some(p) => Some(read_flow(&p, w, h)?),
+            None => None,
+        };
+        let flow_fwd_mask = match opt(flow_dir.join(format!("flow/{name}_fwd_mask.png"))).filter(|_| flow_fwd.is_some()) {
+            Some(p) => Some(read_gray(&p)?),
+            None => None,
+        };
+        let flow_bwd_mask = match opt(flow_dir.join(format!("flow/{name}_bwd_mask.png"))).filter(|_| flow_bwd.is_some()) {
+            Some(p) => Some(read_gray(&p)?),
+            None => None,
+        };
+        let disparity = match opt(depth_dir.join(format!("depth/{name}.npy"))) {
+            Some(p) => Some(read_npy2(&p, w, h)?),
+            None => None,
+        };
+        let motion_mask = match opt(masks_dir.join(format!("masks/{name}.png"))) {
+            Some(p) => Some(read_gray(&p)?.into_iter().map(|v| v > 0.5).collect()),
+            None => None,
+        };
+        let near_far = cams.bounds.as_ref().and_then(|b| b.get(k)).map(|b| [b[0] as f32, b[1] as f32]);
+        let time = if n_frames > 1 { k as f32 / (n_frames - 1) as f32 } else { 0.0 };
+        let time = if cam.time.is_finite() { cam.time as f32 } else { time };
+        frames.push(Frame { rgb, c2w, time, disparity, flow_fwd, flow_bwd, flow_fwd_mask, flow_bwd_mask, motion_mask, near_far });
+        ctx.progress.set_message(format!("loading {}/{}", k + 1, n_frames));
+    }
+    let (near, far) = match &cams.bounds {
+        Some(b) if !b.is_empty() => (
+            b.iter().map(|x| x[0]).fold(f64::INFINITY, f64::min) as f32,
+            b.iter().map(|x| x[1]).fold(0.0, f64::max) as f32,
+        ),
+        _ => return Err(StageError::input(poses_dir.join("transforms.json"), "no scene bounds (poses_bounds.npy) for the cameras")),
+    };
+    let ds = Dataset::new(w, h, cams.fx as f32, cams.fy as f32, cams.cx as f32, cams.cy as f32, near, far, frames);
+    ds.validate().map_err(|e| StageError::Internal(format!("train: {e}")))?;
+    Ok(ds)
+}
