@@ -19,8 +19,108 @@ pub enum Command {
     /// List stages, or rerun one stage from cached inputs.
     #[command(subcommand)]
     Stage(StageCmd),
+    /// Render sharp images from a workspace's trained model at given cameras and times.
+    Render(RenderArgs),
+    /// Make a synthetic defocused dynamic scene with ground truth (the measuring stick).
+    Synth(SynthArgs),
+    /// Score renders against ground truth: PSNR/SSIM (whole and moving region), and a run's priors.
+    Eval(EvalArgs),
+    /// Benchmarks: time against error, on this machine.
+    #[command(subcommand)]
+    Bench(BenchCmd),
     /// Check the installation: Python environment, packages, devices.
     Doctor(DoctorArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct RenderArgs {
+    #[arg(long, short = 'w')]
+    pub workspace: PathBuf,
+    /// Cameras in transforms.json convention, in the poses' world frame (default: the training cameras).
+    #[arg(long, value_name = "FILE")]
+    pub cameras: Option<PathBuf>,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Rays per batch (bounds memory).
+    #[arg(long, default_value_t = 4096)]
+    pub chunk: usize,
+    /// cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Output folder (the synth layout: video.mp4, frames/, transforms.json, test_cameras.json, gt/, scene.json).
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long, default_value_t = 24)]
+    pub frames: usize,
+    /// WxH.
+    #[arg(long, default_value = "192x108")]
+    pub size: String,
+    /// Largest circle-of-confusion radius over the clip, in pixels.
+    #[arg(long, default_value_t = 5.0)]
+    pub blur: f32,
+    /// Focal distance at the first and last frame, A:B (default: pulled from near to far).
+    #[arg(long, value_name = "A:B")]
+    pub focus_sweep: Option<String>,
+    /// none | slow | fast.
+    #[arg(long, default_value = "slow")]
+    pub motion: String,
+    /// static | pan | handheld.
+    #[arg(long, default_value = "pan")]
+    pub camera: String,
+    /// No defocus: the input video is the sharp left view.
+    #[arg(long)]
+    pub sharp: bool,
+    /// Take the options of scene NAME of a benchmark suite instead (e.g. examples/bench/suite.json).
+    #[arg(long, value_name = "FILE")]
+    pub suite: Option<PathBuf>,
+    #[arg(long, value_name = "NAME", requires = "suite")]
+    pub scene: Option<String>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A run to score: its model renders the scene's test cameras (needs --gt SCENE_DIR).
+    #[arg(long, short = 'w', conflicts_with = "renders")]
+    pub workspace: Option<PathBuf>,
+    /// A folder of renders to score (files matched by name with --gt).
+    #[arg(long)]
+    pub renders: Option<PathBuf>,
+    /// A synth scene folder (with --workspace), or a folder of ground-truth images (with --renders).
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Moving-region masks (PNG, 255 = moving), matched by name (with --renders).
+    #[arg(long)]
+    pub masks: Option<PathBuf>,
+    /// Where --workspace renders go (default: <workspace>/eval).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCmd {
+    /// The engine: no-op rerun and status of a complete workspace, frames on a 640×360 10 s clip.
+    Engine(BenchEngineArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchEngineArgs {
+    /// Where the bench's clip and workspace go.
+    #[arg(long, default_value = "runs/bench-engine")]
+    pub dir: PathBuf,
+    /// Repetitions of each timed command (the median is reported).
+    #[arg(long, default_value_t = 7)]
+    pub repeat: usize,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Subcommand)]

@@ -7,11 +7,13 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use d2rf_pipeline::{Plan, PythonProvider, Runner, RunReport, Workspace};
 
-use crate::cli::{Cli, Command, PipelineCmd, PlanArgs, StageCmd};
+use crate::cli::{BenchCmd, Cli, Command, PipelineCmd, PlanArgs, StageCmd};
 
+mod bench;
 mod doctor;
 mod pipeline;
 mod stage;
+mod tools;
 
 /// Input the command could not accept (exit code 2).
 #[derive(Debug, thiserror::Error)]
@@ -25,6 +27,10 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Pipeline(PipelineCmd::Batch(a)) => pipeline::batch(a),
         Command::Stage(StageCmd::List(a)) => stage::list(a),
         Command::Stage(StageCmd::Run(a)) => stage::run(a),
+        Command::Render(a) => tools::render(a),
+        Command::Synth(a) => tools::synth(a),
+        Command::Eval(a) => tools::eval(a),
+        Command::Bench(BenchCmd::Engine(a)) => bench::engine(a),
         Command::Doctor(a) => doctor::run(a),
     }
 }

@@ -41,7 +41,7 @@ def run(request):
         if (img.shape[1], img.shape[0]) != (w, h):
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         name = f"frames/{i:06d}.png"
-        if not cv2.imwrite(os.path.join(out_dir, name), img):
+        if not cv2.imwrite(os.path.join(out_dir, name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
             raise WorkerError(f"could not write {name}")
         t = f.get("time")
         if t is None:

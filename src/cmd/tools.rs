@@ -1,0 +1,124 @@
+//! `d2rf render`, `d2rf synth`, `d2rf eval`: the model and the measuring stick, from the shell.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use d2rf_pipeline::{ProgressSet, Workspace};
+use d2rf_stages::synth::{self, SynthOptions};
+use serde_json::json;
+
+use super::UsageError;
+use crate::cli::{EvalArgs, RenderArgs, SynthArgs};
+
+/// The current artifact of `stage` in a workspace, or a clear error.
+fn current_artifact(workspace: &Path, stage: &str) -> Result<PathBuf> {
+    if !Workspace::exists(workspace) {
+        return Err(UsageError(format!("{}: not a d2rf workspace", workspace.display())).into());
+    }
+    let ws = Workspace::open(workspace, None)?;
+    let p = ws.pointer(stage).ok_or_else(|| UsageError(format!("{}: no {stage} artifact yet; run `d2rf pipeline run` first", workspace.display())))?;
+    Ok(ws.artifact_dir(&p))
+}
+
+pub fn render(a: RenderArgs) -> Result<ExitCode> {
+    let train = current_artifact(&a.workspace, "train")?;
+    let progress = ProgressSet::new(true);
+    let bar = progress.stage("render");
+    let cameras = match &a.cameras {
+        Some(c) => c.clone(),
+        None => current_artifact(&a.workspace, "poses")?.join("transforms.json"),
+    };
+    let n = d2rf_stages::render::render_cameras(&train, &cameras, &a.out, a.chunk, &a.device, &bar)?;
+    bar.finish();
+    println!("rendered {n} views into {}", a.out.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn parse_size(s: &str) -> Result<(u32, u32)> {
+    let bad = || UsageError(format!("--size {s}: expected WxH, e.g. 192x108"));
+    let (w, h) = s.split_once(['x', 'X']).ok_or_else(bad)?;
+    Ok((w.trim().parse().map_err(|_| bad())?, h.trim().parse().map_err(|_| bad())?))
+}
+
+fn parse_enum<T: serde::de::DeserializeOwned>(flag: &str, v: &str, valid: &str) -> Result<T> {
+    serde_json::from_value(json!(v)).map_err(|_| UsageError(format!("{flag} {v}: expected one of {valid}")).into())
+}
+
+pub fn synth(a: SynthArgs) -> Result<ExitCode> {
+    let opts = match (&a.suite, &a.scene) {
+        (Some(suite), Some(name)) => {
+            let suite = synth::load_suite(suite)?;
+            let valid = suite.scenes.iter().map(|s| s.name.clone()).collect::<Vec<_>>().join(", ");
+            suite.scenes.into_iter().find(|s| &s.name == name).map(|s| s.options).ok_or_else(|| UsageError(format!("no scene '{name}' in the suite; scenes: {valid}")))?
+        }
+        (Some(_), None) => return Err(UsageError("--suite needs --scene NAME".into()).into()),
+        _ => {
+            let (width, height) = parse_size(&a.size)?;
+            let focus_sweep = match &a.focus_sweep {
+                Some(s) => {
+                    let bad = || UsageError(format!("--focus-sweep {s}: expected A:B (two distances)"));
+                    let (x, y) = s.split_once(':').ok_or_else(bad)?;
+                    Some((x.trim().parse().map_err(|_| bad())?, y.trim().parse().map_err(|_| bad())?))
+                }
+                None => None,
+            };
+            SynthOptions {
+                seed: a.seed,
+                frames: a.frames,
+                width,
+                height,
+                blur_px: a.blur,
+                focus_sweep,
+                motion: parse_enum("--motion", &a.motion, "none, slow, fast")?,
+                camera: parse_enum("--camera", &a.camera, "static, pan, handheld")?,
+                sharp: a.sharp,
+                ..SynthOptions::default()
+            }
+        }
+    };
+    opts.validate().map_err(|e| UsageError(e.to_string()))?;
+    let progress = ProgressSet::new(!a.json);
+    let bar = progress.stage("synth");
+    let summary = synth::generate(&opts, &a.out, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "{} frames {}×{} in {:.1} s → {}\nmean PSNR of the defocused input against the sharp frames: {:.2} dB (max CoC {:.1} px)",
+            summary.frames, summary.width, summary.height, summary.seconds, a.out.display(), summary.mean_psnr_defocused_vs_sharp, summary.max_coc_px
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub fn eval(a: EvalArgs) -> Result<ExitCode> {
+    let (renders, gt, masks) = match (&a.workspace, &a.renders) {
+        (Some(ws), None) => {
+            let train = current_artifact(ws, "train")?;
+            let cams = a.gt.join("test_cameras.json");
+            if !cams.exists() {
+                return Err(UsageError(format!("{}: not a synth scene (no test_cameras.json)", a.gt.display())).into());
+            }
+            let out = a.out.clone().unwrap_or_else(|| ws.join("eval").join("renders"));
+            let progress = ProgressSet::new(!a.json);
+            let bar = progress.stage("render");
+            d2rf_stages::render::render_cameras(&train, &cams, &out, 4096, "cpu", &bar).context("rendering the test cameras")?;
+            bar.finish();
+            (out, a.gt.join("gt/right_sharp"), Some(a.gt.join("gt/masks_right")))
+        }
+        (None, Some(r)) => (r.clone(), a.gt.clone(), a.masks.clone()),
+        _ => return Err(UsageError("give --workspace DIR --gt SCENE_DIR, or --renders DIR --gt DIR".into()).into()),
+    };
+    let report = d2rf_stages::eval::evaluate_renders(&renders, &gt, masks.as_deref())?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", report.to_table());
+    }
+    Ok(ExitCode::SUCCESS)
+}
