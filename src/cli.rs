@@ -109,6 +109,27 @@ pub struct EvalArgs {
 pub enum BenchCmd {
     /// The engine: no-op rerun and status of a complete workspace, frames on a 640×360 10 s clip.
     Engine(BenchEngineArgs),
+    /// Optical flow: EPE and seconds per pair on Middlebury Motorcycle and synth scenes.
+    Flow(BenchPriorsArgs),
+    /// Classical depth: AbsRel (scale-shift aligned) and seconds per frame.
+    Depth(BenchPriorsArgs),
+    /// Motion masks: IoU against synth ground truth, seconds per frame, a real clip's masks.
+    Masks(BenchPriorsArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchPriorsArgs {
+    /// Synth scene folders to measure on (default: scenes generated at 192×108 and 480×270).
+    #[arg(long = "scene", value_name = "DIR")]
+    pub scenes: Vec<PathBuf>,
+    /// A real clip with a moving subject (masks), e.g. opencv-doc's vtest.avi.
+    #[arg(long, value_name = "FILE")]
+    pub video: Option<PathBuf>,
+    /// Where previews and the JSON go.
+    #[arg(long, default_value = "runs/bench-priors")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 
-use crate::cli::BenchEngineArgs;
+use crate::cli::{BenchEngineArgs, BenchPriorsArgs};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -73,6 +73,28 @@ pub fn engine(a: BenchEngineArgs) -> Result<ExitCode> {
         println!("{:<44} {:>9.3}", "frames stage, 640×360 10 s clip (300 frames)", r["frames_stage_300_frames_640x360_s"].as_f64().unwrap());
         println!("{:<44} {:>9.3}  ≤ 0.5", "no-op rerun of the workspace", r["noop_rerun_s"].as_f64().unwrap());
         println!("{:<44} {:>9.3}  ≤ 0.2", "pipeline status", r["status_s"].as_f64().unwrap());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `d2rf bench flow | depth | masks`: the priors' error against time (stages/src/bench_priors.rs).
+pub fn priors(what: &str, a: BenchPriorsArgs) -> Result<ExitCode> {
+    use d2rf_stages::bench_priors::{bench_depth, bench_flow, bench_masks, PriorsBenchOptions};
+    let env = d2rf_stages::open_python(true)?;
+    let progress = d2rf_pipeline::ProgressSet::new(!a.json);
+    let bar = progress.stage(what);
+    let opts = PriorsBenchOptions { scenes: a.scenes.clone(), video: a.video.clone(), ..Default::default() };
+    let out = a.out.join(what);
+    let r = match what {
+        "flow" => bench_flow(&env, &bar, &out, &opts),
+        "depth" => bench_depth(&env, &bar, &out, &opts),
+        _ => bench_masks(&env, &bar, &out, &opts),
+    }?;
+    bar.finish();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r.json)?);
+    } else {
+        println!("{}", r.table);
     }
     Ok(ExitCode::SUCCESS)
 }

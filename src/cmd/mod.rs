@@ -31,6 +31,9 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Synth(a) => tools::synth(a),
         Command::Eval(a) => tools::eval(a),
         Command::Bench(BenchCmd::Engine(a)) => bench::engine(a),
+        Command::Bench(BenchCmd::Flow(a)) => bench::priors("flow", a),
+        Command::Bench(BenchCmd::Depth(a)) => bench::priors("depth", a),
+        Command::Bench(BenchCmd::Masks(a)) => bench::priors("masks", a),
         Command::Doctor(a) => doctor::run(a),
     }
 }
