@@ -20,6 +20,9 @@ pub struct TextureParams {
     pub checker_amp: f32,
     /// Blob cells per texture unit.
     pub blob_freq: f32,
+    /// A flat colour instead of the pattern (for tests and hand-built scenes).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flat: Option<Vec3>,
 }
 
 impl TextureParams {
@@ -32,15 +35,32 @@ impl TextureParams {
         TextureParams {
             seed: rng.next_u64(),
             palette,
-            base_freq: rng.range(1.5, 3.0),
-            checker_freq: if rng.f32() < 0.5 { rng.range(2.0, 4.0) } else { 0.0 },
+            base_freq: rng.range(0.6, 1.2),
+            checker_freq: if rng.f32() < 0.5 { rng.range(1.0, 2.5) } else { 0.0 },
             checker_amp: rng.range(0.15, 0.35),
-            blob_freq: rng.range(2.0, 5.0),
+            blob_freq: rng.range(1.0, 2.5),
+            flat: None,
+        }
+    }
+
+    /// A single flat colour.
+    pub fn flat(color: Vec3) -> Self {
+        TextureParams {
+            seed: 0,
+            palette: [color; 4],
+            base_freq: 0.0,
+            checker_freq: 0.0,
+            checker_amp: 0.0,
+            blob_freq: 0.0,
+            flat: Some(color),
         }
     }
 
     /// Albedo in [0, 1]^3 at texture coordinate `p`.
     pub fn albedo(&self, p: Vec2) -> Vec3 {
+        if let Some(c) = self.flat {
+            return c.clamp(Vec3::ZERO, Vec3::ONE);
+        }
         // fractal value noise, 4 octaves
         let mut n = 0.0;
         let mut amp = 0.5;
@@ -48,13 +68,13 @@ impl TextureParams {
         for o in 0..4u64 {
             n += amp * value_noise(p * f, self.seed.wrapping_add(o));
             amp *= 0.55;
-            f *= 2.17;
+            f *= 2.03;
         }
         let n = (n / 0.93).clamp(0.0, 1.0);
         let mut c = palette(&self.palette, n);
         // fine grain: independent high-frequency luminance detail
-        let g = value_noise(p * (self.base_freq * 9.3), self.seed ^ 0xA5A5);
-        c *= 0.8 + 0.4 * g;
+        let g = value_noise(p * (self.base_freq * 6.1), self.seed ^ 0xA5A5);
+        c *= 0.75 + 0.5 * g;
         if self.checker_freq > 0.0 {
             let q = (p * self.checker_freq).floor();
             let odd = ((q.x as i64 + q.y as i64) & 1) == 1;
