@@ -21,6 +21,7 @@ pub const VISION_WORKER_FILES: &[(&str, &str)] = &[
     ("d2rf_workers/vision_onnx.py", include_str!("../python/d2rf_workers/vision_onnx.py")),
     ("d2rf_workers/vision_flow.py", include_str!("../python/d2rf_workers/vision_flow.py")),
     ("d2rf_workers/vision_geom.py", include_str!("../python/d2rf_workers/vision_geom.py")),
+    ("d2rf_workers/vision_multiview.py", include_str!("../python/d2rf_workers/vision_multiview.py")),
     ("d2rf_workers/vision_synth.py", include_str!("../python/d2rf_workers/vision_synth.py")),
 ];
 

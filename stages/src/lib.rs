@@ -66,3 +66,5 @@ pub fn presets() -> Vec<Preset> {
 }
 pub mod synth;
 pub mod eval;
+pub mod poses;
+pub mod bench_poses;

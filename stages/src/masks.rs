@@ -5,6 +5,12 @@
 //! geometry of the relative pose (needs no depth), and the residual against the rigid flow induced by the
 //! disparity after a robust per-frame fit of its unknown scale and shift; thresholded, max-combined over
 //! both neighbours, cleaned morphologically, optionally OR-ed with segmentation classes.
+//! Multi-view evidence (`multiview_offsets`, default ±1, 2, 4, 8 frames; the stage computes these
+//! flows itself with DIS): the flow to each neighbour is triangulated against the poses and a static
+//! point must give one inverse depth from all of them; motion along the epipolar lines (a sideways
+//! object and a sideways camera), which the two-frame checks cannot see, shows up at the far
+//! neighbours (see `vision_multiview.py`). The score map is smoothed edge-aware with the frame as the
+//! guide (`refine_lambda`, fast global smoother) before the threshold, which snaps the masks to edges.
 //! Writes `masks/000000.png` (255 = moving), `colmap_masks/<frame file>.png` (COLMAP's convention:
 //! 0 = ignore features, so moving = 0), `preview/000000.png`, `summary.json` (`moving_fraction` = mean
 //! fraction of moving pixels).
@@ -13,7 +19,7 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::flow::{check_model_file, default_providers};
+use crate::flow::{check_model_file, default_providers, DisParams};
 
 pub struct Masks;
 
@@ -79,6 +85,18 @@ pub struct MasksParams {
     pub seg: SegParams,
     pub providers: Vec<String>,
     pub previews: bool,
+    /// Frame offsets (both sides) of the multi-view evidence; empty = off.
+    pub multiview_offsets: Vec<u32>,
+    /// Multi-view disagreement threshold: max(multiview_min_px, multiview_noise_k · robust spread).
+    pub multiview_noise_k: f64,
+    pub multiview_min_px: f64,
+    /// DIS settings of the multi-view flows.
+    pub dis: DisParams,
+    /// Also use the two-frame evidence on the flow artifact (Sampson, range, rigid residual).
+    pub pair_evidence: bool,
+    /// Edge-aware smoothing of the score map before the threshold (0 = off): FGS lambda and sigma.
+    pub refine_lambda: f64,
+    pub refine_sigma: f64,
 }
 
 impl Default for MasksParams {
@@ -99,6 +117,13 @@ impl Default for MasksParams {
             seg: SegParams::default(),
             providers: default_providers(),
             previews: true,
+            multiview_offsets: vec![1, 2, 4, 8],
+            multiview_noise_k: 4.0,
+            multiview_min_px: 0.3,
+            dis: DisParams::default(),
+            pair_evidence: true,
+            refine_lambda: 200.0,
+            refine_sigma: 8.0,
         }
     }
 }
@@ -126,6 +151,18 @@ impl MasksParams {
         if !(0.0..=1.0).contains(&self.seg.threshold) || self.providers.is_empty() {
             return bad("seg.threshold must be in [0, 1] and providers non-empty".into());
         }
+        if self.multiview_offsets.len() > 16 || self.multiview_offsets.iter().any(|&k| k == 0 || k > 1000) {
+            return bad("multiview_offsets: at most 16 offsets, each in 1..=1000".into());
+        }
+        for (k, v) in [("multiview_noise_k", self.multiview_noise_k), ("multiview_min_px", self.multiview_min_px), ("refine_sigma", self.refine_sigma)] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("{k} must be > 0, got {v}"));
+            }
+        }
+        if !(self.refine_lambda.is_finite() && self.refine_lambda >= 0.0) {
+            return bad(format!("refine_lambda must be ≥ 0, got {}", self.refine_lambda));
+        }
+        self.dis.validate("masks")?;
         Ok(())
     }
 }
@@ -135,7 +172,7 @@ impl Stage for Masks {
         "masks"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "flow", "sfm", "depth"]

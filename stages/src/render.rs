@@ -77,7 +77,7 @@ impl Stage for Render {
                 let dir = ctx.out_dir.join(format!("{name}_frames"));
                 render_views(&model, &views, &dir, None, p.chunk, ctx.progress)?;
                 let mp4 = ctx.out_dir.join(format!("{name}.mp4"));
-                videos[name] = match crate::video::encode_mp4(&dir, &mp4, p.fps) {
+                videos[name] = match crate::video::find_ffmpeg().and_then(|ff| crate::video::encode_mp4(&ff, &dir, p.fps, &mp4)) {
                     Ok(()) => json!(format!("{name}.mp4")),
                     Err(e) => json!(format!("no mp4 ({e}); frames in {name}_frames/")),
                 };

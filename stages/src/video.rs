@@ -1,5 +1,6 @@
 //! MP4 encoding through ffmpeg (a binary, never a shell): `$D2RF_FFMPEG`, else the one the
-//! `imageio-ffmpeg` wheel of the worker environment ships.
+//! `imageio-ffmpeg` wheel of the worker environment ships (`$D2RF_PYTHON`, else the managed
+//! environment, else `python3`).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -15,9 +16,9 @@ pub fn find_ffmpeg() -> Result<PathBuf, String> {
     let out = Command::new(&python)
         .args(["-c", "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"])
         .output()
-        .map_err(|e| format!("running {}: {e}", python.display()))?;
+        .map_err(|e| format!("could not run {} ({e}); set D2RF_FFMPEG to an ffmpeg binary", python.display()))?;
     if !out.status.success() {
-        return Err(format!("{} has no imageio-ffmpeg (set D2RF_FFMPEG, or run `d2rf doctor --install`)", python.display()));
+        return Err(format!("{} has no imageio-ffmpeg; set D2RF_FFMPEG, or run `d2rf doctor --install`", python.display()));
     }
     let p = PathBuf::from(String::from_utf8_lossy(&out.stdout).trim());
     if p.is_file() {
@@ -27,19 +28,25 @@ pub fn find_ffmpeg() -> Result<PathBuf, String> {
     }
 }
 
-/// Encodes `frames_dir/%06d.png` as H.264 (yuv420p, crf 12) into `out`.
-pub fn encode_mp4(frames_dir: &Path, out: &Path, fps: u32) -> Result<(), String> {
-    let ffmpeg = find_ffmpeg()?;
-    let o = Command::new(&ffmpeg)
-        .args(["-y", "-loglevel", "error", "-framerate", &fps.max(1).to_string(), "-i"])
+/// Encodes `frames_dir/%06d.png` as H.264 (yuv420p, crf 12, bit-exact: the same frames give the
+/// same file) into `out`.
+pub fn encode_mp4(ffmpeg: &Path, frames_dir: &Path, fps: u32, out: &Path) -> Result<(), String> {
+    let output = Command::new(ffmpeg)
+        .args(["-y", "-hide_banner", "-loglevel", "error", "-framerate"])
+        .arg(fps.max(1).to_string())
+        .arg("-i")
         .arg(frames_dir.join("%06d.png"))
-        .args(["-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "12", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"])
+        .args([
+            "-c:v", "libx264", "-preset", "slow", "-crf", "12", "-pix_fmt", "yuv420p", "-threads", "1",
+            "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+            "-map_metadata", "-1", "-fflags", "+bitexact", "-flags:v", "+bitexact", "-movflags", "+faststart",
+        ])
         .arg(out)
         .output()
-        .map_err(|e| format!("running {}: {e}", ffmpeg.display()))?;
-    if o.status.success() {
+        .map_err(|e| format!("could not run {}: {e}", ffmpeg.display()))?;
+    if output.status.success() {
         Ok(())
     } else {
-        Err(format!("ffmpeg failed: {}", String::from_utf8_lossy(&o.stderr).trim()))
+        Err(format!("{} failed ({}): {}", ffmpeg.display(), output.status, String::from_utf8_lossy(&output.stderr).trim()))
     }
 }

@@ -1,6 +1,6 @@
 //! The metrics against known values and against scikit-image / numpy (the golden numbers come from
-//! the Python snippet in `PY` below, run by the interpreter in $D2RF_PYTHON on .npy files this test
-//! writes; the test is skipped with a message only when D2RF_PYTHON is unset).
+//! the Python snippet in `PY` below, run by the worker environment's interpreter on .npy files this
+//! test writes).
 
 use std::path::Path;
 use std::process::Command;
@@ -170,10 +170,8 @@ print(json.dumps({"images": out, "ate": ate, "scale": s}))
 
 #[test]
 fn agrees_with_scikit_image_and_numpy() {
-    let Some(python) = std::env::var_os("D2RF_PYTHON") else {
-        println!("SKIPPED: D2RF_PYTHON is unset (set it to a Python with numpy and scikit-image)");
-        return;
-    };
+    // The worker environment's interpreter ($D2RF_PYTHON, or the managed one, created on first need).
+    let python = d2rf_stages::open_python(true).expect("the worker environment").layout().python().to_path_buf();
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let mut rng = Rng::new(3);

@@ -274,10 +274,8 @@ fn video_via_ffmpeg_or_a_clear_error() {
     }
     assert!(err.contains("ffmpeg") && err.contains("/nonexistent/ffmpeg"), "{err}");
     assert!(!dir.path().join("frames").exists(), "rendered before finding ffmpeg");
-    if std::env::var_os("D2RF_PYTHON").is_none() && std::env::var_os("D2RF_FFMPEG").is_none() {
-        println!("SKIPPED the encoding half: neither D2RF_PYTHON nor D2RF_FFMPEG is set");
-        return;
-    }
+    // The encoding half: ffmpeg from the worker environment (created on first need).
+    d2rf_stages::open_python(true).expect("the worker environment");
     let s = synth::generate(&o, dir.path(), &|_, _| {}).unwrap();
     let video = s.video.expect("a video path");
     let bytes = std::fs::read(&video).unwrap();

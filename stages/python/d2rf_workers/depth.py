@@ -14,15 +14,13 @@ Output: depth/000000.npy (float32 H×W disparity), confidence/000000.npy (float3
 preview/000000.png (turbo colour map), summary.json.
 """
 import os
-import threading
-import warnings
 import time
 
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_flow import ClassicalFlow
-from .vision_geom import fill_edge_aware, triangulate
+from .vision_geom import fill_edge_aware
+from .vision_multiview import FlowCache, motion_score, neighbours, observe, refine_score, weighted_median
 from .vision_io import (check_finite, consistency_mask, disparity_to_rgb, load_bounds, load_cameras,
                         load_frames, n_threads, parallel_map, save_npy, save_png, set_cv_threads, stem,
                         write_json)
@@ -34,63 +32,48 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     """Disparity and confidence for every frame from flow triangulation; returns (disps, confs, stats)."""
     n = len(imgs)
     h, w = imgs[0].shape[:2]
-    k = max(1, int(params.get("neighbors", 2)))
+    offsets = params.get("offsets")
+    if not offsets:
+        offsets = list(range(1, max(1, int(params.get("neighbors", 2))) + 1))
     method = params.get("flow_method", "dis")
     dis = params.get("dis") or {}
     fscale = float(params.get("flow_scale", 1.0))
     sigma_flow = float(params.get("flow_sigma_px", 0.5))
     resid_px = float(params.get("max_epipolar_px", 1.5))
-    ClassicalFlow(method, dis, fscale)
-    local = threading.local()
-    cache, lock, finished = {}, threading.Lock(), set()
-
-    def flow(i, j):
-        key = (i, j)
-        with lock:
-            if key in cache:
-                return cache[key]
-        if not hasattr(local, "algo"):
-            local.algo = ClassicalFlow(method, dis, fscale)
-        f = local.algo(imgs[i], imgs[j])
-        with lock:
-            cache[key] = f
-        return f
+    exclude = bool(params.get("exclude_moving", True))
+    flows = FlowCache(imgs, method, dis, fscale)
 
     def one(i):
+        obs = [observe(i, j, flows, cams) for j in neighbours(i, n, offsets)]
+        obs = [o for o in obs if o is not None]
+        flows.done(i)
+        if not obs:
+            return None, None, 0.0, None
+        score, rstar = motion_score(obs, (h, w), float(params.get("motion_noise_k", 4.0)),
+                                    float(params.get("motion_min_px", 0.3)))
+        if exclude and len(obs) > 1:
+            score = refine_score(imgs[i], score, float(params.get("motion_refine_lambda", 200.0)), 8.0)
+            moving = score > 1.0
+        else:
+            moving = np.zeros((h, w), bool)
         rhos, wts = [], []
-        nbrs = [j for d in range(1, k + 1) for j in (i - d, i + d) if 0 <= j < n]
-        for j in nbrs:
-            R, t = cams.relative(i, j)
-            if np.linalg.norm(t) < 1e-12:
-                continue
-            f, b = flow(i, j), flow(j, i)
-            ok = consistency_mask(f, b)
-            rho, lever, resid, valid = triangulate(f, cams.K[i], cams.K[j], R, t)
-            wt = lever ** 2 * np.exp(-(resid / resid_px) ** 2) * (ok & valid & (rho > 0))
-            if not (cams.registered[i] and cams.registered[j]):
+        for o in obs:
+            wt = o["lever"] ** 2 * np.exp(-(o["resid"] / resid_px) ** 2) * (o["ok"] & (o["rho"] > 0) & ~moving)
+            if not (cams.registered[i] and cams.registered[o["j"]]):
                 wt = wt * 0.25
-            rhos.append(rho)
+            rhos.append(np.where(o["ok"], o["rho"], 0.0))
             wts.append(wt)
-        with lock:  # evict flows both of whose frames are done (keeps memory O(neighbours·threads))
-            finished.add(i)
-            for key in [key for key in cache if key[0] in finished and key[1] in finished]:
-                del cache[key]
-        if not rhos:
-            return None, None, 0.0
         rhos, wts = np.stack(rhos), np.stack(wts)
-        # robust: drop neighbours' values far from the weighted-median-ish consensus
+        # robust: drop neighbours' values far from the weighted median
         if len(rhos) > 2:
-            with np.errstate(all="ignore"), warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                med = np.nanmedian(np.where(wts > 0, rhos, np.nan), axis=0)
-            med = np.where(np.isfinite(med), med, 0)
+            med = np.nan_to_num(weighted_median(rhos, wts))
             wts = wts * (np.abs(rhos - med) <= 0.25 * np.abs(med) + 1e-12)
         sw = wts.sum(0)
         rho = (rhos * wts).sum(0) / np.maximum(sw, 1e-30)
         # relative error of the fused value: sigma_rho / rho, sigma_rho = sigma_flow / sqrt(sum lever²)
         rel = sigma_flow / np.sqrt(np.maximum(sw, 1e-30)) / np.maximum(np.abs(rho), 1e-30)
         conf = np.where(sw > 0, 1.0 / (1.0 + (rel / 0.05) ** 2), 0.0)
-        return rho, conf, float((sw > 0).mean())
+        return rho, conf, float((sw > 0).mean()), moving
 
     set_cv_threads(threads)
     raw = parallel_map(one, range(n), threads)
@@ -103,12 +86,16 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     lo, hi = (np.percentile(allv, [0.5, 99.5]) if allv.size else (1e-3, 1.0))
     lam = float(params.get("fill_lambda", 200.0))
     sig = float(params.get("fill_sigma", 12.0))
-    for i, (rho, conf, cov) in enumerate(raw):
+    lam_m = float(params.get("fill_lambda_moving", 0.0))
+    for i, (rho, conf, cov, moving) in enumerate(raw):
         if rho is None:
             rho, conf = np.full((h, w), np.median(allv) if allv.size else 1.0), np.zeros((h, w))
         rho = np.clip(np.nan_to_num(rho, nan=lo), lo, hi)
         conf = np.nan_to_num(conf).astype(np.float32)
         filled = fill_edge_aware(imgs[i], rho, conf, lam, sig)
+        if lam_m > 0 and moving is not None and moving.any():
+            # moving regions have no triangulated depth: a wider fill from their surroundings
+            filled = np.where(moving, fill_edge_aware(imgs[i], rho, conf, lam_m, sig), filled)
         keep = float(params.get("keep_confident", 1.0))
         a = np.clip(conf * keep, 0, 1)
         d = (a * rho + (1 - a) * filled).astype(np.float32)

@@ -29,6 +29,7 @@ import numpy as np
 
 from .protocol import WorkerError, log, progress
 from .vision_geom import fundamental, project, sampson, triangulate
+from .vision_multiview import FlowCache, motion_score, neighbours, observe, refine_score
 from .vision_io import (cv2, load_bounds, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
                         write_json, n_threads)
 
@@ -229,6 +230,11 @@ def run(request):
         log(f"{STAGE}: segmentation model {seg.describe()}")
     t0 = time.perf_counter()
     set_cv_threads(threads)
+    offsets = [int(k) for k in (p.get("multiview_offsets") or [])]
+    mv = None
+    if cams is not None and offsets and n > 1:
+        mv = FlowCache(imgs, "dis", p.get("dis") or {}, 1.0)
+    pair_evidence = bool(p.get("pair_evidence", True)) or mv is None
 
     def one(i):
         name = f"{i:06d}"
@@ -245,8 +251,14 @@ def run(request):
                                       f"are {w}x{h}", dp)
         score = np.zeros((h, w), np.float32)
         infos = []
+        if mv is not None and cams.registered[i]:
+            obs = [observe(i, j, mv, cams) for j in neighbours(i, n, offsets) if cams.registered[j]]
+            s_mv, _ = motion_score(obs, (h, w), float(p.get("multiview_noise_k", 4.0)),
+                                   float(p.get("multiview_min_px", 0.3)))
+            score = np.maximum(score, s_mv)
+            infos.append({"multiview": [o["j"] for o in obs if o is not None]})
         for j, kind in ((i + 1, "fwd"), (i - 1, "bwd")):
-            if not (0 <= j < n):
+            if not (0 <= j < n) or not pair_evidence:
                 continue
             flow, ok = _read_flow(inputs["flow"], f"{name}_{kind}")
             if flow is None:
@@ -258,6 +270,9 @@ def run(request):
             s, info = evidence(i, j, flow, ok, cams, disp, p, use_poses)
             score = np.maximum(score, s)
             infos.append(info)
+        score = refine_score(imgs[i], score, float(p.get("refine_lambda", 200.0)), float(p.get("refine_sigma", 8.0)))
+        if mv is not None:
+            mv.done(i)
         raw = score > 1.0
         m = clean(raw, p)
         if seg is not None:

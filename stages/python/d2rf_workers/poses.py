@@ -26,6 +26,10 @@ import time
 
 import numpy as np
 
+# OpenCV must be loaded before pycolmap: the other order corrupts the heap on the first
+# cv2.imwrite (double free in the PNG encoder; seen with opencv 5.1.0 + pycolmap 4.2.1).
+import cv2  # noqa: F401  (import order matters, see above)
+
 from .protocol import WorkerError, log, progress
 
 SUPPORTED_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE")
@@ -35,7 +39,7 @@ SUPPORTED_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE")
 DEFAULT_LADDER = [
     {"name": "sequential"},
     {"name": "relaxed", "matching": "exhaustive", "init_min_tri_angle": 4.0,
-     "init_min_num_inliers": 50, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15,
+     "init_min_num_inliers": 30, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15,
      "min_num_matches": 10},
     {"name": "subsampled-init", "matching": "exhaustive", "init_min_tri_angle": 4.0,
      "init_min_num_inliers": 50, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15,
@@ -58,10 +62,10 @@ BASE = {
     "overlap": 15,
     "mapper": "incremental",
     "max_num_features": 8192,
-    "peak_threshold": 0.004,
-    "feature_min_size": 960,
-    "init_min_tri_angle": 16.0,
-    "init_min_num_inliers": 100,
+    "peak_threshold": 0.001,
+    "feature_min_size": 384,
+    "init_min_tri_angle": 8.0,
+    "init_min_num_inliers": 50,
     "abs_pose_min_num_inliers": 30,
     "abs_pose_min_inlier_ratio": 0.25,
     "min_num_matches": 15,
@@ -95,6 +99,11 @@ def run(request):
         from . import poses_nsff
 
         return poses_nsff.run(request)
+    if mode == "make_test_scene":  # for tests and benches: poses_testscene.make(**params["scene"])
+        from . import poses_testscene
+
+        poses_testscene.make(request["out_dir"], **params.get("scene", {}))
+        return {"out_dir": request["out_dir"]}
     import pycolmap
 
     pycolmap.logging.minloglevel = 0 if params.get("verbose") else 1

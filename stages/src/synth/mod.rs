@@ -542,7 +542,7 @@ pub fn generate_from(
 ) -> Result<SynthSummary, SynthError> {
     let opts = &s.options;
     // Find ffmpeg first, so a missing one fails before minutes of rendering.
-    let ffmpeg = if opts.video { Some(output::find_ffmpeg()?) } else { None };
+    let ffmpeg = if opts.video { Some(crate::video::find_ffmpeg().map_err(SynthError::FfmpegNotFound)?) } else { None };
     prepare_out(out)?;
     let (w, h) = (opts.width, opts.height);
     let n = opts.frames;
@@ -576,7 +576,7 @@ pub fn generate_from(
     let video = match ffmpeg {
         Some(ff) => {
             let path = out.join("video.mp4");
-            output::encode_mp4(&ff, &out.join("frames"), opts.fps, &path)?;
+            crate::video::encode_mp4(&ff, &out.join("frames"), opts.fps, &path).map_err(SynthError::Ffmpeg)?;
             Some(path)
         }
         None => None,

@@ -1,7 +1,6 @@
 //! Files of a synthetic scene: PNG, `.npy`, nerfstudio `transforms.json`, and the mp4 via ffmpeg.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 
 use glam::{Mat4, Vec3};
 use ndarray::{Array2, Array3};
@@ -61,68 +60,6 @@ pub fn transforms_json(intr: &Intrinsics, frames: &[(String, Mat4, f32)]) -> ser
             "time": t,
         })).collect::<Vec<_>>(),
     })
-}
-
-/// The ffmpeg binary: `$D2RF_FFMPEG`, else the one the `imageio_ffmpeg` Python package ships (asked
-/// of `$D2RF_PYTHON`, else `python3`).
-pub fn find_ffmpeg() -> Result<PathBuf, SynthError> {
-    if let Some(p) = std::env::var_os("D2RF_FFMPEG") {
-        let p = PathBuf::from(p);
-        return if p.is_file() {
-            Ok(p)
-        } else {
-            Err(SynthError::FfmpegNotFound(format!("D2RF_FFMPEG={} is not a file", p.display())))
-        };
-    }
-    let python = std::env::var_os("D2RF_PYTHON").unwrap_or_else(|| "python3".into());
-    let out = Command::new(&python)
-        .args(["-c", "import imageio_ffmpeg; print(imageio_ffmpeg.get_ffmpeg_exe())"])
-        .output()
-        .map_err(|e| {
-            SynthError::FfmpegNotFound(format!(
-                "could not run {} ({e}); set D2RF_FFMPEG to an ffmpeg binary or D2RF_PYTHON to a Python with imageio-ffmpeg",
-                Path::new(&python).display()
-            ))
-        })?;
-    if !out.status.success() {
-        return Err(SynthError::FfmpegNotFound(format!(
-            "{} has no imageio_ffmpeg ({}); set D2RF_FFMPEG to an ffmpeg binary or install imageio-ffmpeg",
-            Path::new(&python).display(),
-            String::from_utf8_lossy(&out.stderr).trim().lines().last().unwrap_or("")
-        )));
-    }
-    let p = PathBuf::from(String::from_utf8_lossy(&out.stdout).trim());
-    if p.is_file() {
-        Ok(p)
-    } else {
-        Err(SynthError::FfmpegNotFound(format!("imageio_ffmpeg reported {}, which is not a file", p.display())))
-    }
-}
-
-/// Encodes `frames_dir/%06d.png` as H.264 (yuv420p, crf 12) into `out`.
-pub fn encode_mp4(ffmpeg: &Path, frames_dir: &Path, fps: u32, out: &Path) -> Result<(), SynthError> {
-    let pattern = frames_dir.join("%06d.png");
-    let output = Command::new(ffmpeg)
-        .args(["-y", "-hide_banner", "-loglevel", "error", "-framerate"])
-        .arg(fps.max(1).to_string())
-        .arg("-i")
-        .arg(&pattern)
-        .args([
-            "-c:v", "libx264", "-preset", "slow", "-crf", "12", "-pix_fmt", "yuv420p", "-threads", "1",
-            "-map_metadata", "-1", "-fflags", "+bitexact", "-flags:v", "+bitexact", "-movflags", "+faststart",
-        ])
-        .arg(out)
-        .output()
-        .map_err(|e| SynthError::Ffmpeg(format!("could not run {}: {e}", ffmpeg.display())))?;
-    if !output.status.success() {
-        return Err(SynthError::Ffmpeg(format!(
-            "{} failed ({}): {}",
-            ffmpeg.display(),
-            output.status,
-            String::from_utf8_lossy(&output.stderr).trim()
-        )));
-    }
-    Ok(())
 }
 
 pub fn vec3_json(v: Vec3) -> serde_json::Value {

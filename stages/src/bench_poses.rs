@@ -1,0 +1,1 @@
+//! `d2rf bench poses` (placeholder while being written).
