@@ -97,8 +97,22 @@ pub fn synth(a: SynthArgs) -> Result<ExitCode> {
 }
 
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
+    let mut run_scores = None;
     let (renders, gt, masks) = match (&a.workspace, &a.renders) {
         (Some(ws), None) => {
+            let w = Workspace::open(ws, None)?;
+            let artifact = |stage: &str| w.pointer(stage).map(|p| w.artifact_dir(&p));
+            let scores = d2rf_stages::eval::run::evaluate_run(&artifact, &a.gt)?;
+            if w.pointer("train").is_none() {
+                // Nothing to render yet: the priors' scores are all there is.
+                if a.json {
+                    println!("{}", serde_json::to_string_pretty(&json!({"renders": null, "run": scores}))?);
+                } else {
+                    print!("{}note: no trained model yet; renders not scored\n", scores.to_table());
+                }
+                return Ok(ExitCode::SUCCESS);
+            }
+            run_scores = Some(scores);
             let train = current_artifact(ws, "train")?;
             let cams = a.gt.join("test_cameras.json");
             if !cams.exists() {
@@ -116,9 +130,12 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     };
     let report = d2rf_stages::eval::evaluate_renders(&renders, &gt, masks.as_deref())?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        println!("{}", serde_json::to_string_pretty(&json!({"renders": report, "run": run_scores}))?);
     } else {
         print!("{}", report.to_table());
+        if let Some(r) = &run_scores {
+            print!("{}", r.to_table());
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

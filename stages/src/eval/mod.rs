@@ -5,6 +5,7 @@
 //! carry `lpips: null` and say so in their notes.
 
 pub mod metrics;
+pub mod run;
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
