@@ -97,7 +97,7 @@ impl Cameras {
             if m.iter().flatten().any(|v| !v.is_finite()) {
                 return Err(err(path, format!("frame {i} ({}): the matrix has a non-finite entry", f.file_path)));
             }
-            if m[3] != [0.0, 0.0, 0.0, 1.0] {
+            if m[3].iter().zip([0.0, 0.0, 0.0, 1.0]).any(|(a, b)| (a - b).abs() > ROTATION_TOL) {
                 return Err(err(path, format!("frame {i} ({}): the last row is {:?}, not [0, 0, 0, 1]", f.file_path, m[3])));
             }
             let mut worst = 0.0f64;

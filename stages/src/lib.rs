@@ -7,15 +7,20 @@
 use d2rf_pipeline::{Graph, Preset, Progress, PythonEnv, PythonLayout, Stage, WorkerBundle, WorkerError};
 use serde_json::json;
 
+pub mod bench_poses;
+pub mod bench_priors;
 pub mod cameras;
+pub mod depth;
+pub mod eval;
+pub mod flow;
 pub mod frames;
+pub mod masks;
+pub mod poses;
 pub mod render;
+pub mod synth;
 pub mod train;
 pub mod video;
-pub mod depth;
-pub mod flow;
-pub mod masks;
-pub mod bench_priors;
+
 
 /// The Python worker package and its pinned requirements, embedded (see build.rs).
 pub const WORKERS: WorkerBundle = WorkerBundle {
@@ -38,7 +43,13 @@ pub fn open_python(install: bool) -> Result<PythonEnv, WorkerError> {
 pub fn all_stages() -> Vec<Box<dyn Stage>> {
     vec![
         Box::new(frames::Frames),
+        Box::new(poses::Sfm),
         Box::new(flow::Flow),
+        Box::new(depth::Depth),
+        Box::new(masks::Masks),
+        Box::new(poses::Poses),
+        Box::new(train::Train),
+        Box::new(render::Render),
     ]
 }
 
@@ -51,20 +62,16 @@ pub fn graph() -> Graph {
 /// configuration, for a GPU).
 pub fn presets() -> Vec<Preset> {
     vec![
-        Preset { name: "fast", about: "the CPU default: minutes on a laptop-class CPU", overrides: vec![] },
+        Preset { name: "fast", about: "the CPU default: minutes on a laptop-class CPU", overrides: train::preset_overrides("fast") },
         Preset {
             name: "smoke",
             about: "seconds: tests and fault injection",
-            overrides: vec![("frames.max_frames", json!(8)), ("frames.long_side", json!(96))],
+            overrides: [vec![("frames.max_frames", json!(8)), ("frames.long_side", json!(96))], train::preset_overrides("smoke")].concat(),
         },
         Preset {
             name: "paper",
             about: "the published configuration (940×360, 8×256 MLPs, 128 samples): for a GPU",
-            overrides: vec![("frames.long_side", json!(940)), ("frames.max_frames", json!(0))],
+            overrides: [vec![("frames.long_side", json!(940)), ("frames.max_frames", json!(0))], train::preset_overrides("paper")].concat(),
         },
     ]
 }
-pub mod synth;
-pub mod eval;
-pub mod poses;
-pub mod bench_poses;

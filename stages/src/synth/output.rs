@@ -42,8 +42,10 @@ pub fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), SynthError> 
     std::fs::write(path, text).map_err(|source| SynthError::Io { path: path.to_path_buf(), source })
 }
 
+/// A rigid transform's rows; the last is written as exactly 0 0 0 1 (float32 inversion leaves
+/// 0.99999988 there, which readers rightly reject).
 pub fn mat4_rows(m: &Mat4) -> Vec<Vec<f32>> {
-    (0..4).map(|r| m.row(r).to_array().to_vec()).collect()
+    (0..4).map(|r| if r == 3 { vec![0.0, 0.0, 0.0, 1.0] } else { m.row(r).to_array().to_vec() }).collect()
 }
 
 /// A nerfstudio transforms.json (OpenCV camera model without distortion; camera-to-world with
