@@ -255,3 +255,49 @@ fn a_fresh_python_environment_bootstraps_and_round_trips() {
     assert!(o.status.success());
     assert!(t0.elapsed().as_secs() < 30);
 }
+
+/// The whole pipeline on the bundled demo (smoke preset, ground-truth cameras imported so SfM is
+/// skipped), then a no-op rerun, a single-stage rerun with its dependants explained, and eval.
+#[test]
+fn demo_end_to_end_smoke() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ws = tmp.path().join("demo");
+    let ws_s = ws.to_str().unwrap();
+    let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/demo");
+    let poses = demo.join("transforms.json");
+    let video = demo.join("video.mp4");
+    let run = ["pipeline", "run", video.to_str().unwrap(), "-w", ws_s, "--preset", "smoke", "--poses", poses.to_str().unwrap(), "--set", "render.video_frames=2", "--json"];
+    let o = d2rf(&run);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let stages: Vec<(&str, &str)> = v["report"]["stages"].as_array().unwrap().iter().map(|s| (s["stage"].as_str().unwrap(), s["outcome"].as_str().unwrap())).collect();
+    assert_eq!(stages, vec![("frames", "built"), ("sfm", "built"), ("flow", "built"), ("depth", "built"), ("masks", "built"), ("poses", "built"), ("train", "built"), ("render", "built")]);
+    let render = PathBuf::from(v["report"]["stages"][7]["artifact"].as_str().unwrap());
+    for f in ["renders/000000.png", "renders/000023.png", "depth/000000.png", "static/000000.png", "dynamic/000000.png", "summary.json"] {
+        assert!(render.join(f).exists(), "render artifact lacks {f}");
+    }
+    // Unchanged: everything reused.
+    let o = d2rf(&run);
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["report"]["stages"].as_array().unwrap().iter().all(|s| s["outcome"] == "reused"), "{v}");
+    // One stage rerun with another method: only it runs; its dependants say why they are stale.
+    let o = d2rf(&["stage", "run", "flow", "-w", ws_s, "--set", "flow.method=farneback", "--json"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let built: Vec<&str> = v["run"]["stages"].as_array().unwrap().iter().filter(|s| s["outcome"] == "built").map(|s| s["stage"].as_str().unwrap()).collect();
+    assert_eq!(built, vec!["flow"]);
+    let masks = v["status"]["stages"].as_array().unwrap().iter().find(|s| s["stage"] == "masks").unwrap();
+    assert_eq!(masks["freshness"]["state"], "stale");
+    assert_eq!(masks["freshness"]["reason"]["kind"], "input_changed", "{masks}");
+    // Eval: the model renders the scene's test (right) cameras; scores are finite numbers.
+    let o = d2rf(&["eval", "-w", ws_s, "--gt", demo.to_str().unwrap(), "--json"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let psnr = v["renders"]["mean"]["psnr"].as_f64().unwrap();
+    assert!(psnr.is_finite() && psnr > 5.0, "{psnr}");
+    assert_eq!(v["run"]["poses"]["registered"], 24);
+    assert!(v["run"]["poses"]["ate_fraction"].as_f64().unwrap() < 1e-4, "imported cameras are the ground truth");
+}

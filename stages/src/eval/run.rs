@@ -92,6 +92,7 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
             if p.exists() && g.exists() {
                 let (pred, gt) = (read_npy3(&p)?, read_npy3(&g)?);
                 if pred.dim() != gt.dim() {
+                    s.notes.push(format!("flow: {n} is {:?}, its ground truth {:?}; not scored", pred.dim(), gt.dim()));
                     continue;
                 }
                 all.push(flow_epe(pred.view(), gt.view(), None)?);
@@ -113,7 +114,9 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
             let (p, g) = (dir.join(format!("masks/{n}.png")), scene.join(format!("gt/masks_left/{n}.png")));
             if p.exists() && g.exists() {
                 let (pred, gt) = (read_mask(&p)?, read_mask(&g)?);
-                if pred.dim() == gt.dim() && gt.iter().any(|&b| b) {
+                if pred.dim() != gt.dim() {
+                    s.notes.push(format!("masks: {n} is {:?}, its ground truth {:?}; not scored", pred.dim(), gt.dim()));
+                } else if gt.iter().any(|&b| b) {
                     v.push(mask_iou(pred.view(), gt.view())?);
                 }
             }
