@@ -25,6 +25,11 @@ pub enum Command {
     Synth(SynthArgs),
     /// Score renders against ground truth: PSNR/SSIM (whole and moving region), and a run's priors.
     Eval(EvalArgs),
+    /// Import an NSFF/D²RF preprocessed scene folder as a workspace's frames, sfm/poses, depth, flow
+    /// and masks artifacts; then `d2rf stage run train -w WS` trains on it directly.
+    Import(ImportArgs),
+    /// Export a workspace's cameras as transforms.json, poses_bounds.npy and points.ply.
+    Export(ExportArgs),
     /// Benchmarks: time against error, on this machine.
     #[command(subcommand)]
     Bench(BenchCmd),
@@ -47,6 +52,25 @@ pub struct RenderArgs {
     /// cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+}
+
+#[derive(Debug, Args)]
+pub struct ImportArgs {
+    /// The scene folder (images*/, poses_bounds.npy, disp/ or dpt/, flow_i1/, motion_masks/).
+    pub scene: PathBuf,
+    #[arg(long, short = 'w')]
+    pub workspace: PathBuf,
+    /// The preset the workspace's plan starts from (for the later train and render stages).
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+}
+
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    #[arg(long, short = 'w')]
+    pub workspace: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Debug, Args)]

@@ -218,12 +218,17 @@ pub fn ndc_rays(o: &Tensor, d: &Tensor, ndc: &NdcSpace) -> Result<(Tensor, Tenso
     Ok((Tensor::cat(&[o0, o1, o2], 1)?, Tensor::cat(&[d0, d1, d2], 1)?))
 }
 
-/// NDC points (…, 3) → normalised-world points (NSFF's NDC2Euclidean); the denominator is kept
-/// ≤ −1e−6 so points at the far plane (z_ndc = 1) map far away but finite.
+/// Largest NDC depth `ndc_to_world` distinguishes: z_ndc = 0.99 is 200·near away. NSFF's
+/// 1/(z − 1 + 1e−6) maps warped points at or past the far plane (scene flow is ±1 NDC) to ~1e6
+/// or behind the camera, and the Euclidean smoothness loss then reaches 1e10 and swamps training.
+pub const NDC_MAX_DEPTH: f64 = 0.99;
+
+/// NDC points (…, 3) → normalised-world points (NSFF's NDC2Euclidean), with z_ndc clamped to
+/// ≤ `NDC_MAX_DEPTH` so points at and beyond the far plane map far away but finite.
 pub fn ndc_to_world(p: &Tensor, ndc: &NdcSpace) -> Result<Tensor> {
     let last = p.rank() - 1;
     let zn = p.narrow(last, 2, 1)?;
-    let z = zn.affine(1.0, -1.0)?.minimum(-1e-6)?.recip()?.affine(2.0 * ndc.near as f64, 0.0)?;
+    let z = zn.minimum(NDC_MAX_DEPTH)?.affine(1.0, -1.0)?.recip()?.affine(2.0 * ndc.near as f64, 0.0)?;
     let x = p.narrow(last, 0, 1)?.mul(&z)?.affine(-(ndc.width / (2.0 * ndc.fx)) as f64, 0.0)?;
     let y = p.narrow(last, 1, 1)?.mul(&z)?.affine(-(ndc.height / (2.0 * ndc.fy)) as f64, 0.0)?;
     Ok(Tensor::cat(&[x, y, z], last)?)
@@ -260,7 +265,7 @@ pub fn points_along(o: &Tensor, d: &Tensor, z: &Tensor) -> Result<Tensor> {
     Ok(o.unsqueeze(1)?.broadcast_add(&d.unsqueeze(1)?.broadcast_mul(&z3)?)?)
 }
 
-/// Interval lengths (N, S): z[i+1] − z[i], the last one 1e10, times ‖d‖.
+/// Interval lengths (N, S): `z[i+1] − z[i]`, the last one 1e10, times ‖d‖.
 pub fn intervals(z: &Tensor, d: &Tensor) -> Result<Tensor> {
     let (n, s) = z.dims2()?;
     let last = Tensor::full(1e10f32, (n, 1), z.device())?;

@@ -6,7 +6,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::field::MlpConfig;
+use crate::field::{MlpConfig, PlaneConfig, Representation};
 use crate::kernel::KernelConfig;
 
 /// The paper's ablations (Table 2) plus the NSFF-like baseline.
@@ -85,6 +85,7 @@ pub struct TrainConfig {
     pub samples: usize,
     /// Adam learning rate, decayed as lr · 0.1^(step / lr_decay_steps).
     pub lr: f64,
+    /// 0 = `iterations` (the paper: 300k of 300k).
     pub lr_decay_steps: usize,
     /// Global gradient-norm clip (0 = off).
     pub grad_clip: f64,
@@ -92,12 +93,20 @@ pub struct TrainConfig {
     pub raw_noise_std: f64,
     pub seed: u64,
     pub ablation: Ablation,
+    /// Which field representation: the paper's MLPs or factorised planes.
+    pub representation: Representation,
+    /// MLP sizes (representation `mlp`).
     pub static_field: MlpConfig,
     pub dynamic_field: MlpConfig,
+    /// Plane sizes (representation `planes`).
+    pub planes: PlaneConfig,
     pub kernel: KernelConfig,
     /// Render the cross-time terms through the kernel too (the paper's code); off renders them
     /// from the centre rays (cheaper: 4 instead of 6 field evaluations per kernel sample set).
     pub kernel_cross_time: bool,
+    /// After `2·decay_iter`, add the 5-frame chain term: points warped twice (t→t±1→t±2) must
+    /// reproduce frame t (NSFF/D2RF `chain_sf`; the direction alternates every step).
+    pub chain: bool,
     /// Scene flow is zeroed for samples beyond this NDC depth (D2RF: 0.95).
     pub sf_far_cutoff: f32,
     pub weights: LossWeights,
@@ -147,15 +156,18 @@ impl TrainConfig {
             late_rays: 384,
             samples: 128,
             lr: 5e-4,
-            lr_decay_steps: 300_000,
+            lr_decay_steps: 0,
             grad_clip: 0.0,
             raw_noise_std: 1.0,
             seed: 0,
             ablation: Ablation::Full,
+            representation: Representation::Mlp,
+            planes: PlaneConfig::default(),
             static_field: MlpConfig::paper(),
             dynamic_field: MlpConfig::paper(),
             kernel: KernelConfig::default(),
             kernel_cross_time: true,
+            chain: true,
             sf_far_cutoff: 0.95,
             weights: LossWeights::default(),
             checkpoint_every: 5000,
@@ -171,22 +183,23 @@ impl TrainConfig {
     /// The CPU default: small MLPs, 32 samples, a few thousand steps (see the crate docs for the
     /// measured seconds per step).
     pub fn fast() -> Self {
-        let field = MlpConfig { depth: 4, width: 96, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
+        let field = MlpConfig { depth: 4, width: 64, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
         Self {
             preset: "fast".into(),
-            iterations: 4000,
-            decay_iter: 400,
-            rays: 256,
-            hard_rays: 128,
-            kernel_rays: 128,
-            late_rays: 128,
-            samples: 32,
+            iterations: 3000,
+            decay_iter: 300,
+            rays: 192,
+            hard_rays: 64,
+            // 64 pixels × 5 kernel rays keep the kernel stage near the warm-up's cost per step.
+            kernel_rays: 64,
+            late_rays: 64,
+            samples: 24,
             lr: 1e-3,
-            lr_decay_steps: 4000,
             grad_clip: 10.0,
             raw_noise_std: 1.0,
             kernel: KernelConfig { hidden: 32, depth: 2, embed_dim: 16, ..KernelConfig::default() },
             kernel_cross_time: false,
+            chain: false,
             static_field: field.clone(),
             dynamic_field: field,
             checkpoint_every: 250,
@@ -209,9 +222,10 @@ impl TrainConfig {
             late_rays: 16,
             samples: 8,
             lr: 1e-3,
-            lr_decay_steps: 24,
             grad_clip: 10.0,
             kernel: KernelConfig { hidden: 16, depth: 1, embed_dim: 4, ..KernelConfig::default() },
+            chain: true,
+            planes: PlaneConfig { resolution: 16, time_resolution: 4, channels: 4, hidden: 16, dir_freqs: 2 },
             static_field: field.clone(),
             dynamic_field: field,
             checkpoint_every: 8,
@@ -260,7 +274,8 @@ impl TrainConfig {
 
     /// The learning rate at `step` (before any rollback factor).
     pub fn lr_at(&self, step: usize) -> f64 {
-        self.lr * 0.1f64.powf(step as f64 / self.lr_decay_steps.max(1) as f64)
+        let period = if self.lr_decay_steps == 0 { self.iterations } else { self.lr_decay_steps };
+        self.lr * 0.1f64.powf(step as f64 / period.max(1) as f64)
     }
 
     /// Whether the blur kernel is used at `step`.

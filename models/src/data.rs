@@ -47,6 +47,7 @@ pub struct Dataset {
 
 impl Dataset {
     /// A forward-facing (NDC) dataset.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(width: usize, height: usize, fx: f32, fy: f32, cx: f32, cy: f32, near: f32, far: f32, frames: Vec<Frame>) -> Self {
         Self { width, height, fx, fy, cx, cy, near, far, frames, ndc: true }
     }

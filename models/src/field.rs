@@ -160,6 +160,10 @@ impl StaticField {
         Ok(Self::new(Box::new(MlpField::new(pb, cfg, false, 1)?)))
     }
 
+    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig) -> Result<Self> {
+        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, false, 1)?)))
+    }
+
     /// pts, dirs (N, 3); noise (N, 1) added to raw density in training.
     pub fn forward(&self, pts: &Tensor, dirs: &Tensor, noise: Option<&Tensor>) -> Result<StaticSample> {
         let raw = self.field.forward(pts, dirs, None)?;
@@ -185,6 +189,10 @@ impl DynamicField {
         Ok(Self::new(Box::new(MlpField::new(pb, cfg, true, 8)?)))
     }
 
+    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig) -> Result<Self> {
+        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, true, 8)?)))
+    }
+
     /// pts, dirs (N, 3); time (N, 1) in [−1, 1]; noise (N, 1).
     pub fn forward(&self, pts: &Tensor, dirs: &Tensor, time: &Tensor, noise: Option<&Tensor>) -> Result<DynamicSample> {
         let raw = self.field.forward(pts, dirs, Some(time))?;
@@ -198,5 +206,134 @@ impl DynamicField {
             prob_bwd: prob.narrow(1, 0, 1)?,
             prob_fwd: prob.narrow(1, 1, 1)?,
         })
+    }
+}
+
+/// A factorised-plane field (K-planes style): features bilinearly interpolated from axis-aligned
+/// 2-D grids — xy, xz, yz, and for time-varying fields also xt, yt, zt — multiplied together,
+/// then decoded by a small MLP. Far fewer FLOPs per point than the paper's MLP on a CPU.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PlaneConfig {
+    /// Grid resolution along x, y, z (the NDC cube [−1, 1]³).
+    pub resolution: usize,
+    /// Grid resolution along time.
+    pub time_resolution: usize,
+    /// Feature channels per plane.
+    pub channels: usize,
+    /// Width of the decoder MLP.
+    pub hidden: usize,
+    /// Frequencies of the direction encoding.
+    pub dir_freqs: usize,
+}
+
+impl Default for PlaneConfig {
+    fn default() -> Self {
+        Self { resolution: 96, time_resolution: 24, channels: 16, hidden: 64, dir_freqs: 2 }
+    }
+}
+
+/// The field representation of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Representation {
+    /// The paper's MLPs ([`MlpConfig`]).
+    #[default]
+    Mlp,
+    /// Factorised planes ([`PlaneConfig`]).
+    Planes,
+}
+
+pub struct PlaneField {
+    cfg: PlaneConfig,
+    /// (axis a, axis b, grid (Ra·Rb, C)); axes 0..3 = x, y, z, 3 = t.
+    planes: Vec<(usize, usize, Tensor)>,
+    decode: Linear,
+    sigma: Linear,
+    aux: Linear,
+    rgb_hidden: Linear,
+    rgb_out: Linear,
+}
+
+impl PlaneField {
+    pub fn new(pb: ParamBuilder, cfg: &PlaneConfig, with_time: bool, n_aux: usize) -> Result<Self> {
+        let mut pairs = vec![(0, 1), (0, 2), (1, 2)];
+        if with_time {
+            pairs.extend([(0, 3), (1, 3), (2, 3)]);
+        }
+        let mut planes = Vec::new();
+        for (a, b) in pairs {
+            let (ra, rb) = (Self::res(cfg, a), Self::res(cfg, b));
+            // Multiplicative combination: start near 1 (K-planes: space U(0.1, 0.5), time 1).
+            let g = pb.get((ra * rb, cfg.channels), &format!("plane_{a}{b}"), crate::params::Init::UniformIn(0.9, 1.1))?;
+            planes.push((a, b, g));
+        }
+        let c = cfg.channels;
+        let h = cfg.hidden;
+        let dir_dim = encoded_dim(3, cfg.dir_freqs);
+        Ok(Self {
+            cfg: cfg.clone(),
+            planes,
+            decode: Linear::new(pb.pp("decode"), c, h)?,
+            sigma: Linear::new(pb.pp("sigma"), h, 1)?,
+            aux: Linear::new(pb.pp("aux"), h, n_aux)?,
+            rgb_hidden: Linear::new(pb.pp("rgb_hidden"), h + dir_dim, h / 2)?,
+            rgb_out: Linear::new(pb.pp("rgb_out"), h / 2, 3)?,
+        })
+    }
+
+    fn res(cfg: &PlaneConfig, axis: usize) -> usize {
+        if axis == 3 {
+            cfg.time_resolution.max(2)
+        } else {
+            cfg.resolution.max(2)
+        }
+    }
+
+    /// Bilinear lookup of `grid` (Ra·Rb, C) at coordinates ua, ub (N, 1) in [−1, 1].
+    fn lookup(grid: &Tensor, ua: &Tensor, ub: &Tensor, ra: usize, rb: usize) -> Result<Tensor> {
+        let n = ua.dim(0)?;
+        let cell = |u: &Tensor, r: usize| -> Result<(Tensor, Tensor)> {
+            // Grid coordinate in [0, r−1]; the cell index is a constant, the fraction carries the
+            // gradient to the point position (scene flow learns through it).
+            let g = u.affine(0.5 * (r - 1) as f64, 0.5 * (r - 1) as f64)?.clamp(0f32, (r - 1) as f32 - 1e-4)?;
+            let i0 = g.detach().floor()?;
+            let frac = (g - &i0)?;
+            Ok((i0, frac))
+        };
+        let (ia, fa) = cell(ua, ra)?;
+        let (ib, fb) = cell(ub, rb)?;
+        let base = (ia.affine(rb as f64, 0.0)? + ib)?; // (N, 1)
+        let offs = Tensor::from_vec(vec![0f32, 1.0, rb as f32, rb as f32 + 1.0], (1, 4), ua.device())?;
+        let idx = base.broadcast_add(&offs)?.flatten_all()?.to_dtype(candle_core::DType::U32)?; // (N·4)
+        let c = grid.dim(1)?;
+        let corners = grid.index_select(&idx, 0)?.reshape((n, 4, c))?;
+        let one = |f: &Tensor| -> Result<Tensor> { Ok(f.neg()?.affine(1.0, 1.0)?) };
+        // Corner weights in the order (a0,b0), (a0,b1), (a1,b0), (a1,b1).
+        let w = Tensor::cat(&[(one(&fa)? * one(&fb)?)?, (one(&fa)? * &fb)?, (&fa * one(&fb)?)?, (&fa * &fb)?], 1)?; // (N, 4)
+        Ok(corners.broadcast_mul(&w.unsqueeze(2)?)?.sum(1)?)
+    }
+}
+
+impl Field for PlaneField {
+    fn forward(&self, pts: &Tensor, dirs: &Tensor, time: Option<&Tensor>) -> Result<FieldRaw> {
+        let coord = |axis: usize| -> Result<Tensor> {
+            Ok(if axis == 3 { time.expect("a time-varying field needs time").clone() } else { pts.narrow(1, axis, 1)? })
+        };
+        let mut feat: Option<Tensor> = None;
+        for (a, b, grid) in &self.planes {
+            let f = Self::lookup(grid, &coord(*a)?, &coord(*b)?, Self::res(&self.cfg, *a), Self::res(&self.cfg, *b))?;
+            feat = Some(match feat {
+                None => f,
+                Some(p) => (p * f)?,
+            });
+        }
+        let feat = feat.expect("at least one plane");
+        let h = self.decode.forward(&feat)?.relu()?;
+        let sigma = self.sigma.forward(&h)?;
+        let aux = self.aux.forward(&h)?;
+        let d = positional_encoding(dirs, self.cfg.dir_freqs)?;
+        let h2 = self.rgb_hidden.forward(&Tensor::cat(&[h, d], 1)?)?.relu()?;
+        Ok(FieldRaw { rgb: self.rgb_out.forward(&h2)?, sigma, aux })
     }
 }

@@ -1,17 +1,32 @@
 //! D²RF (ECCV 2024) in candle: sharp space-time radiance fields from defocused monocular video.
 //!
 //! The pipeline calls three things:
-//! - [`train`] a [`Dataset`] (plain frames, cameras and priors) with a [`TrainConfig`]
+//! - [`train()`] a [`Dataset`] (plain frames, cameras and priors) with a [`TrainConfig`]
 //!   (`TrainConfig::preset("smoke" | "fast" | "paper")`, fields overridable by name), resuming
 //!   from checkpoints in the run directory; the final model lands in `run_dir/model/`
 //!   (copy it elsewhere with [`export`]);
 //! - [`TrainedModel::load`] that directory;
 //! - [`TrainedModel::render`] any [`Camera`] (user world frame) at any time in [0, 1].
 //!
+//! # Presets (measured on the 2-core dev machine, 24-frame 192×108 synthetic scene,
+//! `cargo test --release -p d2rf-models --test experiment -- --ignored`)
+//!
+//! | preset | fields | samples | rays/step (warm-up → kernel) | s/step | steps |
+//! |---|---|---|---|---|---|
+//! | `smoke` | 2×32 MLPs | 8 | 32+16 → 16×5 | ~0.01 (16×12 px) | 24 |
+//! | `fast` | 4×64 MLPs, PE 8/4/4 | 24 | 192+64 → 64×5 | 0.4–0.6 single-threaded (1.0 with 3 builds beside it) | 3000 |
+//! | `paper` | 8×256 MLPs, PE 10/10/4 | 128 | 1024+512 → 512×5 | (GPU) | 300k |
+//!
+//! On a shared, oversubscribed CPU candle's spinning thread pool costs up to 2× (perf: 40 % in
+//! `BarrierGuard::drop`); `CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=1` (or a low
+//! `CANDLE_BARRIER_POOL_SPIN_LIMIT`) set by the binary before any candle call avoids it.
+//! `representation: planes` (factorised K-planes-style grids) is an alternative `Field`; at 400
+//! steps it was not better than the MLP (16.6 vs 17.4 dB), so `fast` keeps the MLP.
+//!
 //! Modules, in the order a reader meets them: [`camera`] (rays, NDC, scene normalisation),
 //! [`encoding`], [`field`] (the `Field` trait, static and dynamic fields), [`kernel`] (sparse
 //! deformable blur kernel), [`render`] (volume and layered DoF rendering), [`loss`], [`config`],
-//! [`scene`] (the model and its evaluation on rays), [`optim`], [`train`], [`trained`].
+//! [`scene`] (the model and its evaluation on rays), [`optim`], [`mod@train`], [`trained`].
 
 pub mod camera;
 pub mod config;
@@ -32,10 +47,22 @@ pub use camera::{Camera, Mat4, SceneNormalization};
 pub use config::{Ablation, LossWeights, TrainConfig};
 pub use data::{Dataset, Frame};
 pub use error::{Error, Result};
-pub use field::{Field, MlpConfig};
+pub use field::{Field, MlpConfig, PlaneConfig, Representation};
 pub use kernel::KernelConfig;
 pub use train::{export, latest_checkpoint, scene_normalization, train, ModelMeta, TrainProgress, TrainSummary, LOG_FILE, MODEL_DIR};
 pub use trained::{RenderOutput, TrainedModel};
 
 /// Re-exported so callers need not depend on candle to pick a device.
 pub use candle_core::Device;
+
+/// `"cpu"`, `"cuda"` (GPU 0) or `"cuda:N"`; CUDA needs the crate's `cuda` feature.
+pub fn select_device(name: &str) -> Result<Device> {
+    match name {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => Ok(Device::new_cuda(0)?),
+        other => match other.strip_prefix("cuda:").and_then(|n| n.parse::<usize>().ok()) {
+            Some(i) => Ok(Device::new_cuda(i)?),
+            None => Err(Error::InvalidConfig(format!("unknown device `{other}` (cpu, cuda, cuda:N)"))),
+        },
+    }
+}

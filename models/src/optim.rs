@@ -96,6 +96,15 @@ impl Adam {
         Ok(())
     }
 
+    /// Whether every parameter is finite.
+    pub fn params_finite(&self) -> Result<bool> {
+        let parts = self.vars.iter().map(|v| v.as_tensor().sum_all()).collect::<candle_core::Result<Vec<_>>>()?;
+        if parts.is_empty() {
+            return Ok(true);
+        }
+        Ok(Tensor::stack(&parts, 0)?.sum_all()?.to_scalar::<f32>()?.is_finite())
+    }
+
     /// Deep copies of the parameters and moments (the guard's in-memory snapshot).
     pub fn snapshot(&self) -> Result<Snapshot> {
         Ok(Snapshot {

@@ -21,6 +21,8 @@ pub enum Init {
     Zeros,
     /// U(-a, a).
     Uniform(f64),
+    /// U(lo, hi).
+    UniformIn(f64, f64),
     /// N(0, std²).
     Normal(f64),
 }
@@ -62,6 +64,7 @@ impl ParamBuilder {
         let data: Vec<f32> = match init {
             Init::Zeros => vec![0.0; n],
             Init::Uniform(a) => (0..n).map(|_| rng.gen_range(-a..a) as f32).collect(),
+            Init::UniformIn(lo, hi) => (0..n).map(|_| rng.gen_range(lo..hi) as f32).collect(),
             Init::Normal(s) => {
                 let d = Normal::new(0.0, s).expect("valid std");
                 (0..n).map(|_| d.sample(&mut *rng) as f32).collect()

@@ -6,7 +6,7 @@ use candle_nn::VarMap;
 use crate::camera::{camera_rays, intervals, ndc_rays, ndc_to_world, points_along, view_dirs, Intrinsics, SceneNormalization};
 use crate::config::{Ablation, TrainConfig};
 use crate::error::Result;
-use crate::field::{DynamicField, DynamicSample, StaticField};
+use crate::field::{DynamicField, DynamicSample, Representation, StaticField};
 use crate::kernel::{BlurKernel, DiskKernel, SparseKernel};
 use crate::params::ParamBuilder;
 use crate::render::alpha_from_density;
@@ -24,8 +24,13 @@ impl SceneModel {
     pub fn new(cfg: &TrainConfig, frames: usize, width: usize, device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
         let pb = ParamBuilder::new(&varmap, cfg.seed, device);
-        let statics = if cfg.ablation.uses_static() { Some(StaticField::mlp(pb.pp("static"), &cfg.static_field)?) } else { None };
-        let dynamic = DynamicField::mlp(pb.pp("dynamic"), &cfg.dynamic_field)?;
+        let planes = cfg.representation == Representation::Planes;
+        let statics = match (cfg.ablation.uses_static(), planes) {
+            (false, _) => None,
+            (true, false) => Some(StaticField::mlp(pb.pp("static"), &cfg.static_field)?),
+            (true, true) => Some(StaticField::planes(pb.pp("static"), &cfg.planes)?),
+        };
+        let dynamic = if planes { DynamicField::planes(pb.pp("dynamic"), &cfg.planes)? } else { DynamicField::mlp(pb.pp("dynamic"), &cfg.dynamic_field)? };
         let kernel = match cfg.ablation {
             Ablation::NoDefocus => None,
             Ablation::NoKernelOpt => Some(BlurKernel::Disk(DiskKernel::new(pb.pp("kernel"), &cfg.kernel, frames, width)?)),

@@ -134,6 +134,9 @@ struct PreparedFrame {
     t: f32,        // network time in [−1, 1]
     t_prev: f32,
     t_post: f32,
+    /// t ± 2 frames (the chain term).
+    t_pp: f32,
+    t_nn: f32,
     motion_pixels: Vec<u32>,
 }
 
@@ -209,6 +212,8 @@ impl<'a> Trainer<'a> {
                 t: times[i],
                 t_prev: if i > 0 { times[i - 1] } else { times[i] - dt },
                 t_post: if i + 1 < n { times[i + 1] } else { times[i] + dt },
+                t_pp: if i > 1 { times[i - 2] } else { times[i] - 2.0 * dt },
+                t_nn: if i + 2 < n { times[i + 2] } else { times[i] + 2.0 * dt },
                 motion_pixels,
             });
         }
@@ -376,6 +381,22 @@ impl<'a> Trainer<'a> {
             };
             let l = (masked_mse(&rgb_post, &gt, Some(&mp))? + masked_mse(&rgb_prev, &gt, Some(&mv))?)?;
             terms.push(("cross_time", l.clone()));
+            total = (total + l)?;
+        }
+        if cross && cfg.chain && step >= 2 * cfg.decay_iter {
+            // Warp once more from the neighbour (t±1 → t±2), alternating the direction per step.
+            let backward = step & 1 == 0;
+            let (nbr, pts_n, t2) = if backward {
+                (&prev, (&pts + &sf_bwd)?, pf.t_pp)
+            } else {
+                (&post, (&pts + &sf_fwd)?, pf.t_nn)
+            };
+            let sf2 = if backward { &nbr.dy.sf_bwd } else { &nbr.dy.sf_fwd };
+            let pts2 = (&pts_n + self.cut_far_flow(sf2, &pts_n)?)?;
+            let far = self.model.evaluate_warped(&centre, &pts2, t2, noise.as_ref())?;
+            let c = volume_render(&far.alpha, &far.rgb)?;
+            let l = masked_mse(&c.rgb, &gt, Some(&w_dd))?;
+            terms.push(("chain", l.clone()));
             total = (total + l)?;
         }
         let w = &cfg.weights;
@@ -658,12 +679,17 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
     let mut events = 0usize;
     let (mut last_loss, mut last_psnr) = (f32::NAN, f32::NAN);
     let stop = cfg.stop_after.unwrap_or(usize::MAX).min(cfg.iterations);
+    // Per-step timings on stderr (forward, backward, update) for profiling.
+    let profile = std::env::var_os("D2RF_PROFILE_STEPS").is_some();
     while st.step < stop {
         let step = st.step;
         let mut rng = step_rng(cfg.seed, step);
         let batch = trainer.sample_batch(step, &mut rng);
+        let t_fwd = Instant::now();
         let (loss, terms, mse) = trainer.losses(&batch, step, &mut rng)?;
         let loss_v = loss.to_scalar::<f32>()?;
+        let t_fwd = t_fwd.elapsed().as_secs_f64();
+        let t_bwd = Instant::now();
         let mut bad: Option<String> = None;
         let mut grads = None;
         if !loss_v.is_finite() {
@@ -677,6 +703,8 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
                 grads = Some((g, norm));
             }
         }
+        let t_bwd = t_bwd.elapsed().as_secs_f64();
+        let t_opt = Instant::now();
         let lr = cfg.lr_at(step) * st.lr_scale;
         match grads {
             Some((g, norm)) if bad.is_none() => {
@@ -701,11 +729,16 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
                 }
             }
         }
+        if profile {
+            eprintln!("step {step}: forward {t_fwd:.3}s backward {t_bwd:.3}s update {:.3}s", t_opt.elapsed().as_secs_f64());
+        }
         st.step += 1;
-        if st.step % cfg.snapshot_every.max(1) == 0 && last_loss.is_finite() {
+        // Only finite parameters become the rollback target (an update can overflow them even
+        // when the loss and gradient it came from were finite).
+        if every(st.step, cfg.snapshot_every) && last_loss.is_finite() && adam.params_finite()? {
             snapshot = adam.snapshot()?;
         }
-        if st.step % cfg.log_every.max(1) == 0 || st.step == stop {
+        if every(st.step, cfg.log_every) || st.step == stop {
             let mut rec = serde_json::json!({
                 "step": st.step, "loss": last_loss, "psnr": last_psnr, "lr": lr,
                 "stage": stage_name(cfg, step), "elapsed_s": start.elapsed().as_secs_f64(),
@@ -724,7 +757,18 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
                 elapsed_s: start.elapsed().as_secs_f64(),
             });
         }
-        if st.step % cfg.checkpoint_every.max(1) == 0 || st.step == stop {
+        if every(st.step, cfg.checkpoint_every) || st.step == stop {
+            // Never persist non-finite weights: roll back first.
+            if !adam.params_finite()? {
+                events += 1;
+                st.rollbacks += 1;
+                adam.restore(&snapshot)?;
+                st.lr_scale *= cfg.rollback_lr_factor;
+                log.write(serde_json::json!({
+                    "event": "nonfinite", "step": st.step, "what": "parameters before checkpoint",
+                    "action": "rolled back to last good snapshot, lowered lr", "lr_scale": st.lr_scale, "rollbacks": st.rollbacks,
+                }));
+            }
             save_checkpoint(run_dir, &trainer, &adam, &st)?;
         }
     }
@@ -746,6 +790,12 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         nonfinite_events: events,
         model_dir,
     })
+}
+
+/// `step` is a multiple of `n` (n = 0 counts as 1).
+#[allow(unknown_lints, clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87; MSRV is 1.85
+fn every(step: usize, n: usize) -> bool {
+    step % n.max(1) == 0
 }
 
 fn write_model(run_dir: &Path, t: &Trainer, step: usize) -> Result<PathBuf> {

@@ -44,7 +44,7 @@ fn renderers_and_gradients_finite_for_extreme_density_and_intervals() {
                 d.extend_from_slice(&x.dims()[1..]);
                 x.reshape(d).unwrap()
             };
-            let outs = vec![
+            let outs = [
                 volume_render(&a, rgb.as_tensor()).unwrap().rgb,
                 volume_render_blended(&a, rgb.as_tensor(), &a_st, rgb.as_tensor(), blend.as_tensor()).unwrap().rgb,
                 layered_dof(&per(&a), &per(rgb.as_tensor()), &kw).unwrap().rgb,
@@ -54,7 +54,10 @@ fn renderers_and_gradients_finite_for_extreme_density_and_intervals() {
             for (i, o) in outs.iter().enumerate() {
                 assert!(all_finite(o), "renderer {i} σ={sigma} δ={delta}: {:?}", vals(o));
                 let v = vals(o);
-                assert!(v.iter().all(|&x| (-1e-6..=0.5 + 1e-5).contains(&x)), "renderer {i} out of range: {v:?}");
+                // NSFF's plain blended render is not normalised and its weights can sum above 1
+                // (T uses (1−α_dy b)(1−α_st(1−b)), the weights α_dy b + α_st(1−b)): bounded by 2.
+                let hi = if i == 1 { 1.0 } else { 0.5 + 1e-5 };
+                assert!(v.iter().all(|&x| (-1e-6..=hi).contains(&x)), "renderer {i} out of range: {v:?}");
                 let grads = o.sum_all().unwrap().backward().unwrap();
                 for (name, var) in [("sigma", &sig), ("sigma_st", &sig_st), ("rgb", &rgb), ("blend", &blend), ("kw", &logits)] {
                     if let Some(g) = grads.get(var.as_tensor()) {
@@ -327,4 +330,36 @@ fn post_hoc_kernel_render_is_weighted_sum_of_ray_colours() {
             assert!((got[p * 3 + ch] - e).abs() < 1e-6);
         }
     }
+}
+
+/// The plane field's gradient with respect to the point position (what scene flow learns
+/// through, since the cell index is a constant and only the bilinear weights carry it) matches
+/// finite differences.
+#[test]
+fn plane_lookup_is_bilinear_with_position_gradients() {
+    use d2rf_models::field::{Field, PlaneConfig, PlaneField};
+    use d2rf_models::params::ParamBuilder;
+    let vm = candle_nn::VarMap::new();
+    let pb = ParamBuilder::new(&vm, 3, &DEV);
+    let cfg = PlaneConfig { resolution: 5, time_resolution: 3, channels: 2, hidden: 8, dir_freqs: 0 };
+    let field = PlaneField::new(pb, &cfg, false, 1).unwrap();
+    let dirs = Tensor::zeros((1, 3), DType::F32, &DEV).unwrap();
+    let sigma_at = |p: [f32; 3]| -> f32 {
+        let pts = Tensor::from_vec(p.to_vec(), (1, 3), &DEV).unwrap();
+        field.forward(&pts, &dirs, None).unwrap().sigma.to_vec2::<f32>().unwrap()[0][0]
+    };
+    let p = Var::from_tensor(&t(&[-0.8, 0.1, 0.3], &[1, 3])).unwrap();
+    let out = field.forward(p.as_tensor(), &dirs, None).unwrap();
+    let g = out.sigma.sum_all().unwrap().backward().unwrap();
+    let gp = vals(g.get(p.as_tensor()).unwrap());
+    let h = 1e-3f32;
+    for axis in 0..3 {
+        let mut a = [-0.8f32, 0.1, 0.3];
+        let mut b = a;
+        a[axis] += h;
+        b[axis] -= h;
+        let num = (sigma_at(a) - sigma_at(b)) / (2.0 * h);
+        assert!((num - gp[axis]).abs() < 2e-2 * (1.0 + num.abs()), "axis {axis}: numeric {num} analytic {}", gp[axis]);
+    }
+    assert!(gp.iter().any(|v| v.abs() > 0.0));
 }

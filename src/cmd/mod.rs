@@ -29,6 +29,8 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Stage(StageCmd::Run(a)) => stage::run(a),
         Command::Render(a) => tools::render(a),
         Command::Synth(a) => tools::synth(a),
+        Command::Import(a) => tools::import(a),
+        Command::Export(a) => tools::export(a),
         Command::Eval(a) => tools::eval(a),
         Command::Bench(BenchCmd::Engine(a)) => bench::engine(a),
         Command::Bench(BenchCmd::Flow(a)) => bench::priors("flow", a),
@@ -71,7 +73,7 @@ fn overrides(plan: &PlanArgs) -> Result<Vec<(String, serde_json::Value)>> {
 }
 
 /// An input path made absolute, or a clear error if it is not there.
-fn existing(path: &Path, what: &str) -> Result<PathBuf> {
+pub(crate) fn existing(path: &Path, what: &str) -> Result<PathBuf> {
     if !path.exists() {
         return Err(UsageError(format!("{what} {}: no such file or folder", path.display())).into());
     }

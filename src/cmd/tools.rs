@@ -9,7 +9,7 @@ use d2rf_stages::synth::{self, SynthOptions};
 use serde_json::json;
 
 use super::UsageError;
-use crate::cli::{EvalArgs, RenderArgs, SynthArgs};
+use crate::cli::{EvalArgs, ExportArgs, ImportArgs, RenderArgs, SynthArgs};
 
 /// The current artifact of `stage` in a workspace, or a clear error.
 fn current_artifact(workspace: &Path, stage: &str) -> Result<PathBuf> {
@@ -138,4 +138,73 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+pub fn export(a: ExportArgs) -> Result<ExitCode> {
+    let poses = current_artifact(&a.workspace, "poses").or_else(|_| current_artifact(&a.workspace, "sfm"))?;
+    for f in d2rf_stages::poses::export_poses(&poses, &a.out)? {
+        println!("{}", f.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Converts the scene folder, then seals each converted folder as the artifact of the stage it
+/// replaces (keyed by the scene folder's digest) and points the workspace at it.
+pub fn import(a: ImportArgs) -> Result<ExitCode> {
+    use d2rf_pipeline::{cache, KeyInputs, Plan, WorkspaceLock};
+    let scene = super::existing(&a.scene, "scene folder")?;
+    let _lock = WorkspaceLock::acquire(&a.workspace, false, &format!("d2rf import {}", scene.display()))?;
+    let ws = Workspace::open(&a.workspace, None)?;
+    let graph = d2rf_stages::graph();
+    let stages: Vec<_> = graph.stages().collect();
+    let plan = Plan::resolve(&stages, &d2rf_stages::presets(), &a.preset, &[], Default::default())?;
+    let env = d2rf_stages::open_python(true)?;
+    let progress = ProgressSet::new(true);
+    let bar = progress.stage("import");
+    let staging = ws.root.join("tmp").join(format!("import-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&staging);
+    let imported = d2rf_stages::poses::import_nsff(&env, &scene, &staging, &bar)?;
+    bar.finish();
+    let digest = cache::digest_path(&scene)?;
+    let mut parts = vec![("frames", Some(imported.frames.clone())), ("sfm", Some(imported.sfm.clone())), ("depth", imported.depth.clone()), ("flow", imported.flow.clone()), ("masks", imported.masks.clone())];
+    // The second pose pass is the imported cameras too.
+    let poses_copy = staging.join("poses");
+    copy_dir(&imported.sfm, &poses_copy)?;
+    parts.push(("poses", Some(poses_copy)));
+    for (stage, dir) in parts {
+        let Some(dir) = dir else {
+            println!("{stage:<8} not in the scene folder: run `d2rf stage run {stage} -w {}`", a.workspace.display());
+            continue;
+        };
+        let s = graph.get(stage)?;
+        let key_inputs = KeyInputs {
+            stage: stage.to_string(),
+            version: s.version(),
+            params: json!({"imported_from": scene, "scene_digest": digest}),
+            inputs: Default::default(),
+            files: Default::default(),
+            python: None,
+        };
+        let m = ws.store.commit(&dir, key_inputs, cache::now_s(), super::tool_versions(), imported.report.clone())?;
+        ws.set_pointer(&d2rf_pipeline::workspace::Pointer { stage: stage.to_string(), version: s.version(), key: m.key })?;
+        println!("{stage:<8} imported");
+    }
+    let _ = std::fs::remove_dir_all(&staging);
+    ws.write_plan(&plan)?;
+    println!("next: d2rf stage run train -w {ws} && d2rf stage run render -w {ws}", ws = a.workspace.display());
+    Ok(ExitCode::SUCCESS)
+}
+
+fn copy_dir(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to)?;
+    for e in std::fs::read_dir(from)? {
+        let e = e?;
+        let dest = to.join(e.file_name());
+        if e.file_type()?.is_dir() {
+            copy_dir(&e.path(), &dest)?;
+        } else {
+            std::fs::copy(e.path(), dest)?;
+        }
+    }
+    Ok(())
 }

@@ -1,0 +1,87 @@
+//! Scene normalisation and configuration plumbing.
+
+mod common;
+
+use d2rf_models::camera::SceneNormalization;
+use d2rf_models::{scene_normalization, Mat4, TrainConfig};
+
+fn rot_y(a: f32) -> [[f32; 3]; 3] {
+    [[a.cos(), 0.0, a.sin()], [0.0, 1.0, 0.0], [-a.sin(), 0.0, a.cos()]]
+}
+
+/// S·M with S = similarity (rotation r, translation t, scale s) applied to a camera-to-world.
+fn transform(m: &Mat4, r: [[f32; 3]; 3], t: [f32; 3], s: f32) -> Mat4 {
+    let mut o = [[0.0; 4]; 4];
+    for i in 0..3 {
+        for j in 0..4 {
+            let v: f32 = (0..3).map(|k| r[i][k] * m[k][j]).sum();
+            o[i][j] = if j == 3 { s * v + t[i] } else { v };
+        }
+    }
+    o[3][3] = 1.0;
+    o
+}
+
+#[test]
+fn normalisation_is_invariant_to_the_users_world_frame() {
+    let data = common::scene(5, 16, 12);
+    let n1 = scene_normalization(&data);
+    let mut moved = data.clone();
+    let (r, t, s) = (rot_y(0.7), [3.0, -2.0, 10.0], 2.5);
+    for f in &mut moved.frames {
+        f.c2w = transform(&f.c2w, r, t, s);
+        f.near_far = f.near_far.map(|b| [b[0] * s, b[1] * s]);
+    }
+    moved.near *= s;
+    moved.far *= s;
+    let n2 = scene_normalization(&moved);
+    assert!((n1.scale / n2.scale - s as f64).abs() < 1e-4);
+    for (a, b) in data.frames.iter().zip(&moved.frames) {
+        let (pa, pb) = (n1.normalize_c2w(&a.c2w), n2.normalize_c2w(&b.c2w));
+        for i in 0..4 {
+            for j in 0..4 {
+                assert!((pa[i][j] - pb[i][j]).abs() < 1e-4, "{pa:?} vs {pb:?}");
+            }
+        }
+    }
+    // LLFF scale: 1 / (percentile5(near) · 0.9); the average pose maps to the identity.
+    assert!((n1.scale - 1.0 / (1.5 * 0.9)).abs() < 1e-6);
+    let id = SceneNormalization { ..n1.clone() }.normalize_c2w(&{
+        let a = n1.avg_c2w;
+        let mut m = [[0.0f32; 4]; 4];
+        for i in 0..4 {
+            for j in 0..4 {
+                m[i][j] = a[i][j] as f32;
+            }
+        }
+        m
+    });
+    for (i, row) in id.iter().enumerate() {
+        for (j, v) in row.iter().enumerate() {
+            assert!((v - if i == j { 1.0 } else { 0.0 }).abs() < 1e-6);
+        }
+    }
+    // NDC space is the training camera's, near plane 1.
+    assert_eq!(n1.ndc.unwrap().near, 1.0);
+}
+
+#[test]
+fn config_presets_round_trip_and_fields_override_by_name() {
+    for name in ["smoke", "fast", "paper"] {
+        let c = TrainConfig::preset(name).unwrap();
+        c.validate().unwrap();
+        let back: TrainConfig = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back, c);
+    }
+    let paper = TrainConfig::preset("paper").unwrap();
+    assert_eq!((paper.samples, paper.static_field.depth, paper.static_field.width, paper.static_field.pos_freqs, paper.static_field.dir_freqs), (128, 8, 256, 10, 4));
+    assert_eq!((paper.kernel.points, paper.kernel.radius_px), (5, 10.0));
+    // Partial JSON: missing fields take the defaults (the fast preset).
+    let c: TrainConfig = serde_json::from_str(r#"{"iterations": 7, "ablation": "no-kernel-opt", "weights": {"depth": 0.5}}"#).unwrap();
+    assert_eq!(c.iterations, 7);
+    assert_eq!(c.ablation, d2rf_models::Ablation::NoKernelOpt);
+    assert_eq!(c.weights.depth, 0.5);
+    assert_eq!(c.weights.flow, 0.01);
+    assert_eq!(c.samples, TrainConfig::preset("fast").unwrap().samples);
+    assert!(TrainConfig::preset("huge").is_err());
+}

@@ -1,0 +1,256 @@
+//! Training: gradients reach every variable, the loop learns, resumes exactly, survives bad
+//! learning rates; the trained model renders.
+
+mod common;
+
+use std::path::Path;
+
+use candle_core::Device;
+use d2rf_models::train::gradient_norms;
+use d2rf_models::{train, Ablation, Camera, TrainConfig, TrainProgress, TrainedModel};
+
+fn smoke() -> TrainConfig {
+    TrainConfig::preset("smoke").unwrap()
+}
+
+fn quiet() -> impl FnMut(&TrainProgress) {
+    |_p: &TrainProgress| {}
+}
+
+fn check_all_vars_get_gradient(cfg: &TrainConfig, step: usize, skip_prefix: Option<&str>) {
+    let data = common::scene(4, 16, 12);
+    let norms = gradient_norms(&data, cfg, step, &Device::Cpu).unwrap();
+    assert!(!norms.is_empty());
+    let dead: Vec<_> = norms
+        .iter()
+        .filter(|(n, g)| !(*g > 0.0 && g.is_finite()) && skip_prefix.is_none_or(|p| !n.starts_with(p)))
+        .collect();
+    assert!(dead.is_empty(), "{:?} at step {step}: variables without gradient: {dead:?}", cfg.ablation);
+}
+
+#[test]
+fn every_trainable_variable_receives_a_gradient() {
+    let mut cfg = smoke();
+    // Kernel stage (kernel on): every variable of the full model.
+    check_all_vars_get_gradient(&cfg, cfg.decay_iter, None);
+    // Warm-up: everything but the (not yet used) kernel.
+    check_all_vars_get_gradient(&cfg, 0, Some("kernel."));
+    cfg.kernel_cross_time = true;
+    check_all_vars_get_gradient(&cfg, cfg.decay_iter + 1, None);
+    // Late stage with the chain term, both directions.
+    check_all_vars_get_gradient(&cfg, 2 * cfg.decay_iter, None);
+    check_all_vars_get_gradient(&cfg, 2 * cfg.decay_iter + 1, None);
+    let planes = TrainConfig { representation: d2rf_models::Representation::Planes, kernel_cross_time: true, ..smoke() };
+    check_all_vars_get_gradient(&planes, 2 * planes.decay_iter, None);
+    for ab in [Ablation::NoKernelOpt, Ablation::NoLayered, Ablation::NoStatic, Ablation::NoCrossTime, Ablation::NoDefocus] {
+        let cfg = TrainConfig { ablation: ab, ..smoke() };
+        check_all_vars_get_gradient(&cfg, cfg.decay_iter, None);
+    }
+}
+
+fn weights(dir: &Path) -> Vec<(String, Vec<f32>)> {
+    let m = candle_core::safetensors::load(dir.join("model/model.safetensors"), &Device::Cpu).unwrap();
+    let mut v: Vec<_> = m.into_iter().map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+#[test]
+fn resume_after_interrupt_matches_uninterrupted_run() {
+    let data = common::scene(4, 16, 12);
+    let cfg = TrainConfig { iterations: 14, checkpoint_every: 4, ..smoke() };
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let sa = train(&data, &cfg, a.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert!(sa.completed && sa.resumed_from.is_none() && sa.steps_run == 14);
+    // Interrupted after step 10 (last periodic checkpoint at 8, one at the stop), then resumed.
+    let stopped = TrainConfig { stop_after: Some(10), ..cfg.clone() };
+    let s1 = train(&data, &stopped, b.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert!(!s1.completed && s1.step == 10 && s1.model_dir.is_none());
+    let s2 = train(&data, &cfg, b.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert_eq!(s2.resumed_from, Some(10));
+    assert_eq!(s2.steps_run, 4);
+    let (wa, wb) = (weights(a.path()), weights(b.path()));
+    assert_eq!(wa.len(), wb.len());
+    for ((na, va), (nb, vb)) in wa.iter().zip(&wb) {
+        assert_eq!(na, nb);
+        assert_eq!(va, vb, "weights of {na} differ after resume");
+    }
+    let log = std::fs::read_to_string(b.path().join(d2rf_models::LOG_FILE)).unwrap();
+    assert!(log.lines().any(|l| l.contains("\"resume\"")));
+    assert!(log.lines().all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()));
+    // A finished run called again does nothing but report.
+    let s3 = train(&data, &cfg, b.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert!(s3.completed && s3.steps_run == 0);
+    // A checkpoint from another config is refused, not silently mixed.
+    let other = TrainConfig { lr: 3e-3, ..cfg.clone() };
+    assert!(matches!(train(&data, &other, b.path(), &Device::Cpu, &mut quiet()), Err(d2rf_models::Error::IncompatibleCheckpoint { .. })));
+}
+
+#[test]
+fn training_reduces_the_loss_and_the_model_renders() {
+    let data = common::scene(4, 16, 12);
+    let cfg = TrainConfig { iterations: 80, lr: 5e-3, log_every: 1, checkpoint_every: 40, ..smoke() };
+    let dir = tempfile::tempdir().unwrap();
+    let mut psnrs = Vec::new();
+    let summary = train(&data, &cfg, dir.path(), &Device::Cpu, &mut |p: &TrainProgress| psnrs.push(p.psnr)).unwrap();
+    assert_eq!(psnrs.len(), 80);
+    let first: f32 = psnrs[..5].iter().sum::<f32>() / 5.0;
+    let last: f32 = psnrs[psnrs.len() - 5..].iter().sum::<f32>() / 5.0;
+    assert!(last > first + 2.0, "psnr {first} -> {last}");
+    assert_eq!(summary.nonfinite_events, 0);
+
+    let model = TrainedModel::load(dir.path(), &Device::Cpu).unwrap();
+    let (cam, time) = model.training_view(1).unwrap();
+    let a = model.render(&cam, time, 37).unwrap();
+    let b = model.render(&cam, time, 100_000).unwrap();
+    assert_eq!((a.width, a.height, a.rgb.len(), a.depth.len()), (16, 12, 16 * 12 * 3, 16 * 12));
+    // Chunking changes only the matmul blocking (last-ulp differences).
+    let diff = a.rgb.iter().zip(&b.rgb).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(diff < 1e-5, "chunking changed the image by {diff}");
+    for v in [&a.rgb, &a.depth, &a.rgb_static, &a.rgb_dynamic, &a.dynamic_weight] {
+        assert!(v.iter().all(|x| x.is_finite()));
+    }
+    // Depth is in the user's units, in front of the camera, inside the (loose) scene bounds.
+    let mean_depth = a.depth.iter().sum::<f32>() / a.depth.len() as f32;
+    assert!(mean_depth > 0.5 && mean_depth < 60.0, "mean depth {mean_depth}");
+    // The fit image is closer to the training frame than a constant grey.
+    let gt = &data.frames[1].rgb;
+    let mse: f32 = a.rgb.iter().zip(gt).map(|(x, y)| (x - y) * (x - y)).sum::<f32>() / gt.len() as f32;
+    let grey: f32 = gt.iter().map(|y| (0.5 - y) * (0.5 - y)).sum::<f32>() / gt.len() as f32;
+    assert!(mse < grey, "render mse {mse} vs grey {grey}");
+    // Another resolution and a novel camera.
+    let novel = Camera { width: 8, height: 6, fx: cam.fx / 2.0, fy: cam.fy / 2.0, cx: 4.0, cy: 3.0, c2w: data.frames[2].c2w };
+    let n = model.render(&novel, 0.37, 5).unwrap();
+    assert_eq!(n.rgb.len(), 8 * 6 * 3);
+    assert!(n.rgb.iter().all(|x| x.is_finite()));
+    // Export copies the two files.
+    let out = tempfile::tempdir().unwrap();
+    d2rf_models::export(dir.path(), out.path()).unwrap();
+    assert!(TrainedModel::load(out.path(), &Device::Cpu).is_ok());
+}
+
+#[test]
+fn lr_times_100_stays_finite_or_is_recovered_by_the_guard() {
+    let data = common::scene(4, 16, 12);
+    let cfg = TrainConfig { lr: smoke().lr * 100.0, ..smoke() };
+    let dir = tempfile::tempdir().unwrap();
+    let s = train(&data, &cfg, dir.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert!(s.completed);
+    let log = std::fs::read_to_string(dir.path().join(d2rf_models::LOG_FILE)).unwrap();
+    let events = log.lines().filter(|l| l.contains("\"nonfinite\"")).count();
+    assert_eq!(events, s.nonfinite_events);
+    let model = TrainedModel::load(dir.path(), &Device::Cpu).unwrap();
+    let (cam, t) = model.training_view(0).unwrap();
+    let r = model.render(&cam, t, 4096).unwrap();
+    assert!(r.rgb.iter().chain(&r.depth).all(|x| x.is_finite()));
+}
+
+#[test]
+fn guard_rolls_back_and_logs_on_divergence() {
+    // lr 1e30 blows the weights up on the first update; each later step is non-finite and rolled
+    // back with a halved lr until the guard gives up.
+    let data = common::scene(3, 12, 8);
+    let cfg = TrainConfig { lr: 1e30, grad_clip: 0.0, max_rollbacks: 3, ..smoke() };
+    let dir = tempfile::tempdir().unwrap();
+    let res = train(&data, &cfg, dir.path(), &Device::Cpu, &mut quiet());
+    let log = std::fs::read_to_string(dir.path().join(d2rf_models::LOG_FILE)).unwrap();
+    let events = log.lines().filter(|l| l.contains("\"nonfinite\"")).count();
+    assert!(events >= 1, "no guard event logged:\n{log}");
+    match res {
+        Err(d2rf_models::Error::Diverged(_)) => assert!(events > cfg.max_rollbacks, "{events} events"),
+        Ok(s) => assert_eq!(s.nonfinite_events, events),
+        Err(e) => panic!("unexpected error {e}"),
+    }
+}
+
+#[test]
+fn plane_representation_trains_and_renders() {
+    let data = common::scene(4, 16, 12);
+    let cfg = TrainConfig { representation: d2rf_models::Representation::Planes, iterations: 60, lr: 1e-2, log_every: 1, ..smoke() };
+    let dir = tempfile::tempdir().unwrap();
+    let mut psnrs = Vec::new();
+    let s = train(&data, &cfg, dir.path(), &Device::Cpu, &mut |p: &TrainProgress| psnrs.push(p.psnr)).unwrap();
+    assert!(s.completed && s.nonfinite_events == 0);
+    let first: f32 = psnrs[..5].iter().sum::<f32>() / 5.0;
+    let last: f32 = psnrs[psnrs.len() - 5..].iter().sum::<f32>() / 5.0;
+    assert!(last > first + 1.0, "psnr {first} -> {last}");
+    let m = TrainedModel::load(dir.path(), &Device::Cpu).unwrap();
+    let (cam, t) = m.training_view(0).unwrap();
+    let r = m.render(&cam, t, 64).unwrap();
+    assert!(r.rgb.iter().chain(&r.depth).all(|x| x.is_finite()));
+}
+
+#[test]
+fn trains_without_priors_and_without_ndc() {
+    let mut data = common::scene(3, 12, 8);
+    for f in &mut data.frames {
+        f.disparity = None;
+        f.flow_fwd = None;
+        f.flow_bwd = None;
+        f.motion_mask = None;
+    }
+    let cfg = TrainConfig { iterations: 20, ..smoke() };
+    for ndc in [true, false] {
+        data.ndc = ndc;
+        let dir = tempfile::tempdir().unwrap();
+        let s = train(&data, &cfg, dir.path(), &Device::Cpu, &mut quiet()).unwrap();
+        assert!(s.completed && s.final_loss.is_finite(), "ndc {ndc}");
+        let log = std::fs::read_to_string(dir.path().join(d2rf_models::LOG_FILE)).unwrap();
+        for line in log.lines() {
+            let v: serde_json::Value = serde_json::from_str(line).unwrap();
+            if v.get("loss").is_some() {
+                assert!(v.get("depth").is_none() && v.get("flow").is_none(), "no prior, no prior loss: {line}");
+                assert!(v.get("full").is_some());
+            }
+        }
+        let m = TrainedModel::load(dir.path(), &Device::Cpu).unwrap();
+        let (cam, t) = m.training_view(2).unwrap();
+        let r = m.render(&cam, t, 50).unwrap();
+        assert!(r.rgb.iter().chain(&r.depth).all(|x| x.is_finite()), "ndc {ndc}");
+    }
+}
+
+/// Renders at user cameras come out in the user's world frame: the same scene expressed in a
+/// rotated, shifted and 3× scaled world trains to the same images, and depths scale by 3.
+#[test]
+fn renders_are_in_the_users_world_frame() {
+    let data = common::scene(3, 12, 8);
+    let mut moved = data.clone();
+    let (a, s) = (0.4f32, 3.0f32);
+    let r = [[a.cos(), 0.0, a.sin()], [0.0, 1.0, 0.0], [-a.sin(), 0.0, a.cos()]];
+    let tr = [1.0, 2.0, -5.0];
+    let map = |m: &d2rf_models::Mat4| {
+        let mut o = [[0.0f32; 4]; 4];
+        for i in 0..3 {
+            for j in 0..4 {
+                let v: f32 = (0..3).map(|k| r[i][k] * m[k][j]).sum();
+                o[i][j] = if j == 3 { s * v + tr[i] } else { v };
+            }
+        }
+        o[3][3] = 1.0;
+        o
+    };
+    for f in &mut moved.frames {
+        f.c2w = map(&f.c2w);
+        f.near_far = f.near_far.map(|b| [b[0] * s, b[1] * s]);
+    }
+    moved.near *= s;
+    moved.far *= s;
+    let cfg = TrainConfig { iterations: 6, ..smoke() };
+    let (d1, d2) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    train(&data, &cfg, d1.path(), &Device::Cpu, &mut quiet()).unwrap();
+    train(&moved, &cfg, d2.path(), &Device::Cpu, &mut quiet()).unwrap();
+    let (m1, m2) = (TrainedModel::load(d1.path(), &Device::Cpu).unwrap(), TrainedModel::load(d2.path(), &Device::Cpu).unwrap());
+    // A novel camera, expressed in each world.
+    let mut c2w = data.frames[1].c2w;
+    c2w[0][3] += 0.03;
+    let cam = Camera { width: 12, height: 8, fx: data.fx, fy: data.fy, cx: 6.0, cy: 4.0, c2w };
+    let cam2 = Camera { c2w: map(&c2w), ..cam.clone() };
+    let (o1, o2) = (m1.render(&cam, 0.3, 1000).unwrap(), m2.render(&cam2, 0.3, 1000).unwrap());
+    let drgb = o1.rgb.iter().zip(&o2.rgb).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(drgb < 2e-3, "rgb differs by {drgb}");
+    for (x, y) in o1.depth.iter().zip(&o2.depth) {
+        assert!((y / x - s).abs() < 1e-2 * s, "depth {x} vs {y}");
+    }
+}
