@@ -4,7 +4,10 @@
 //! table. Data: Middlebury *Motorcycle* (scikit-image, offline; rectified, so GT flow is u = −d, v = 0),
 //! synthetic scenes with ground truth (`opts.scenes` in the `d2rf synth` layout; when empty, small
 //! scenes are generated at `opts.sizes`), and for masks optionally a real clip (`opts.video`, e.g.
-//! `vtest.avi`) whose masks are saved as a PNG montage to look at.
+//! `vtest.avi`) whose masks are saved as a PNG montage to look at. A `d2rf synth` folder is read as
+//! is: frames/*.png, cameras from transforms.json, ground truth from gt/ (depth = z-depth,
+//! flow_fwd i→i+1, masks_left). Each run writes `bench_<what>.json` and `bench_<what>.md` into `out_dir`.
+//! Results and the commands that produced them: examples/bench/priors-results.md.
 
 use std::path::{Path, PathBuf};
 
@@ -22,13 +25,27 @@ pub struct PriorsBenchOptions {
     pub frames: u32,
     /// A real clip with a moving subject (masks bench only).
     pub video: Option<PathBuf>,
-    /// Flow configurations to compare (empty = all: dis-medium, dis (default), deepflow, farneback).
+    /// Flow configurations to compare (empty = all of the worker's FLOW_CONFIGS: dis-medium (± fill),
+    /// dis tuned (± fill; the flow stage's default is tuned + fill), deepflow, farneback).
     pub flow_methods: Vec<String>,
+    /// Also measure on Middlebury Motorcycle (flow, depth).
+    pub motorcycle: bool,
+    /// Stage params for the masks bench's runs and the depth bench: {"flow": {…}, "depth": {…},
+    /// "masks": {…}} (each merged over the worker's defaults).
+    pub stage_params: Value,
 }
 
 impl Default for PriorsBenchOptions {
     fn default() -> Self {
-        PriorsBenchOptions { scenes: vec![], sizes: vec![(192, 108), (480, 270)], frames: 8, video: None, flow_methods: vec![] }
+        PriorsBenchOptions {
+            scenes: vec![],
+            sizes: vec![(192, 108), (480, 270)],
+            frames: 8,
+            video: None,
+            flow_methods: vec![],
+            motorcycle: true,
+            stage_params: json!({}),
+        }
     }
 }
 
@@ -41,15 +58,24 @@ pub struct PriorsBench {
 
 fn run(what: &str, env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &PriorsBenchOptions) -> Result<PriorsBench, StageError> {
     std::fs::create_dir_all(out_dir).map_err(|e| StageError::io(format!("creating {}", out_dir.display()), e))?;
+    let mut params = json!({
+        "what": what,
+        "scenes": opts.scenes,
+        "sizes": opts.sizes.iter().map(|(w, h)| [*w, *h]).collect::<Vec<_>>(),
+        "frames": opts.frames,
+        "video": opts.video,
+        "methods": opts.flow_methods,
+        "motorcycle": opts.motorcycle,
+    });
+    if let (Some(obj), Some(extra)) = (params.as_object_mut(), opts.stage_params.as_object()) {
+        for k in ["flow", "depth", "masks"] {
+            if let Some(v) = extra.get(k) {
+                obj.insert(k.to_string(), v.clone());
+            }
+        }
+    }
     let request = json!({
-        "params": {
-            "what": what,
-            "scenes": opts.scenes,
-            "sizes": opts.sizes.iter().map(|(w, h)| [*w, *h]).collect::<Vec<_>>(),
-            "frames": opts.frames,
-            "video": opts.video,
-            "methods": opts.flow_methods,
-        },
+        "params": params,
         "inputs": {},
         "files": {},
         "out_dir": out_dir,

@@ -158,6 +158,13 @@ pub struct FlowParams {
     pub providers: Vec<String>,
     /// Write colour-wheel previews.
     pub previews: bool,
+    /// Replace the flow of pixels that fail the forward-backward check (occluded, out of view) by an
+    /// edge-aware fill of the consistent flow around them (fast global smoother guided by the frame).
+    /// The saved consistency masks still mark them. `fill_lambda` is for a 192-px-wide frame and
+    /// scales with (width/192)².
+    pub fill_inconsistent: bool,
+    pub fill_lambda: f64,
+    pub fill_sigma: f64,
 }
 
 impl Default for FlowParams {
@@ -171,6 +178,9 @@ impl Default for FlowParams {
             onnx: OnnxParams::default(),
             providers: default_providers(),
             previews: true,
+            fill_inconsistent: true,
+            fill_lambda: 5.0,
+            fill_sigma: 8.0,
         }
     }
 }
@@ -190,6 +200,9 @@ impl FlowParams {
         }
         if self.providers.is_empty() {
             return Err(StageError::Params("flow: providers must name at least one onnxruntime execution provider".into()));
+        }
+        if !(self.fill_lambda.is_finite() && self.fill_lambda > 0.0 && self.fill_sigma.is_finite() && self.fill_sigma > 0.0) {
+            return Err(StageError::Params("flow: fill_lambda and fill_sigma must be > 0".into()));
         }
         self.dis.validate("flow")?;
         self.onnx.validate("flow")
@@ -213,7 +226,7 @@ impl Stage for Flow {
         "flow"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames"]

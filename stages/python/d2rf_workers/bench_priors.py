@@ -8,6 +8,8 @@ Request params:
   frames   frames per generated scene (default 8)
   methods  flow configs to compare (default: see FLOW_CONFIGS)
   video    a real clip with a moving subject for the masks bench (e.g. vtest.avi); optional
+  motorcycle   also measure on Middlebury Motorcycle (default true)
+  flow, depth, masks   stage params for the runs (merged over the workers' defaults)
 Real data: Middlebury Motorcycle from scikit-image (rectified: GT flow u = −d, v = 0; inf = missing).
 Returns {"rows": [...], "table": "markdown"}; writes out_dir/bench_<what>.json (+ PNGs for masks).
 """
@@ -20,13 +22,18 @@ from .protocol import WorkerError, log, progress
 from .vision_io import (Cameras, cv2, load_cameras, load_frames, write_json, save_png, consistency_mask,
                         flow_to_rgb)
 
+MEDIUM = {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride": 3, "grad_iters": 25,
+          "var_iters": 5}
+# name: (method, dis settings, scale, fill inconsistent pixels)
 FLOW_CONFIGS = {
-    "dis-medium": ("dis", {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride": 3,
-                           "grad_iters": 25, "var_iters": 5}, 1.0),
-    "dis (default)": ("dis", {}, 1.0),
-    "deepflow": ("deepflow", None, 1.0),
-    "farneback": ("farneback", None, 1.0),
+    "dis-medium": ("dis", MEDIUM, 1.0, False),
+    "dis-medium + fill": ("dis", MEDIUM, 1.0, True),
+    "dis tuned (no fill)": ("dis", {}, 1.0, False),
+    "dis (default: tuned + fill)": ("dis", {}, 1.0, True),
+    "deepflow": ("deepflow", None, 1.0, False),
+    "farneback": ("farneback", None, 1.0, False),
 }
+FILL = (5.0, 8.0)  # the flow stage's default fill_lambda, fill_sigma
 
 
 def _timeit(fn, reps=2):
@@ -38,15 +45,21 @@ def _timeit(fn, reps=2):
 
 
 def _flow_fn(name):
-    from .vision_flow import ClassicalFlow
+    """fn(a, b) -> flow a→b. With fill, the backward flow is computed too (the check needs it), as the
+    flow stage does for every pair anyway: its time is then that of forward + backward + fill, i.e.
+    what the stage spends per pair for both directions."""
+    from .vision_flow import ClassicalFlow, fill_inconsistent
     if name not in FLOW_CONFIGS:
         raise WorkerError(f"bench: unknown flow config {name!r} (known: {sorted(FLOW_CONFIGS)})")
-    method, dis, scale = FLOW_CONFIGS[name]
-    if method == "dis":
-        base = {"preset": "medium"}
-        base.update(dis)
-        dis = base
-    return ClassicalFlow(method, dis, scale)
+    method, dis, scale, fill = FLOW_CONFIGS[name]
+    algo = ClassicalFlow(method, dis, scale)
+    if not fill:
+        return algo
+
+    def fn(a, b):
+        f, bw = algo(a, b), algo(b, a)
+        return fill_inconsistent(a, f, consistency_mask(f, bw), *FILL)
+    return fn
 
 
 def motorcycle():
@@ -86,14 +99,16 @@ def _gt_mask(d, i):
 def bench_flow(p, out):
     rows = []
     configs = p.get("methods") or list(FLOW_CONFIGS)
-    l, r, d = motorcycle()
-    valid = np.isfinite(d)
     for name in configs:
+        _flow_fn(name)  # unknown names fail before any work
+    l, r, d = motorcycle() if p.get("motorcycle", True) else (None, None, None)
+    for name in (configs if l is not None else []):
+        valid = np.isfinite(d)
         algo = _flow_fn(name)
         f, dt = _timeit(lambda: algo(l, r))
         e = np.sqrt((f[..., 0] + np.where(valid, d, 0)) ** 2 + f[..., 1] ** 2)[valid]
         rows.append({"data": "motorcycle 741x500", "method": name, "epe_px": float(e.mean()),
-                     "epe_moving_px": None, "seconds_per_pair": dt})
+                     "epe_moving_px": None, "seconds_per_pair": dt, "dirs": 2 if FLOW_CONFIGS[name][3] else 1})
         log(f"bench flow: motorcycle {name}: EPE {e.mean():.3f} px, {dt:.3f} s")
         progress(len(rows), len(configs) * 3, "bench flow")
     for sd in scene_dirs(p, out):
@@ -118,8 +133,13 @@ def bench_flow(p, out):
             rows.append({"data": f"{os.path.basename(sd)} {w}x{h}", "method": name,
                          "epe_px": float(np.mean(errs)),
                          "epe_moving_px": float(np.mean(errs_m)) if errs_m else None,
-                         "seconds_per_pair": float(np.median(times))})
+                         "seconds_per_pair": float(np.median(times)),
+                         "dirs": 2 if FLOW_CONFIGS[name][3] else 1})
             log(f"bench flow: {sd} {name}: EPE {rows[-1]['epe_px']:.3f} px")
+    # time relative to DIS medium measured in the same run on the same data (the machine may be shared)
+    base = {r["data"]: r["seconds_per_pair"] for r in rows if r["method"] == "dis-medium"}
+    for r in rows:
+        r["time_vs_dis_medium"] = r["seconds_per_pair"] / base[r["data"]] if base.get(r["data"]) else None
     return rows
 
 
@@ -160,6 +180,8 @@ def bench_depth(p, out):
                      "abs_rel": float(np.mean(ar)), "abs_rel_static": float(np.mean(arc)) if arc else None,
                      "disp_err_px": None, "coverage": st["coverage"], "seconds_per_frame": dt})
         log(f"bench depth: {sd}: AbsRel {rows[-1]['abs_rel']:.4f}")
+    if not p.get("motorcycle", True):
+        return rows
     # Motorcycle: a two-frame "video", the right camera translated by one baseline along x
     l, r, d = motorcycle()
     hh, ww = d.shape
@@ -317,4 +339,6 @@ def run(request):
     rows = fn(p, out)
     res = {"what": what, "rows": rows, "table": table(rows)}
     write_json(os.path.join(out, f"bench_{what}.json"), res)
+    with open(os.path.join(out, f"bench_{what}.md"), "w") as f:
+        f.write(res["table"] + "\n")
     return res

@@ -4,22 +4,27 @@ Two paths:
 - ``onnx``: a user's monocular depth model (MiDaS / DPT / Depth-Anything exports; see vision_onnx for
   the I/O contract and pre-processing). Confidence = 1.
 - ``classical`` (no model): multi-view triangulation from dense flow and the SfM poses. For each frame and
-  each neighbour at the offsets ±1…±``neighbors`` it computes flow both ways, keeps forward-backward
-  consistent pixels, triangulates inverse depth ρ along the epipolar line (least squares on the flow
-  correspondence), weights by leverage² (parallax per unit ρ) and by the epipolar residual (motion or bad
-  flow), fuses the neighbours (weighted mean after a robust median gate), and fills holes / smooths
-  edge-aware from the image (fast global smoother, confidence-weighted). Units are 1/z in the SfM's
-  scale; the field's depth losses are scale-shift invariant anyway.
+  each neighbour at the offsets ±``offsets`` (default 1, 2, 4, 8) it computes flow both ways, keeps
+  forward-backward consistent pixels, triangulates inverse depth ρ along the epipolar line (least squares
+  on the flow correspondence), weights by leverage² (parallax per unit ρ) and by the epipolar residual,
+  fuses the neighbours (weighted mean after a gate around the weighted median). Pixels that the
+  multi-view check (vision_multiview.motion_score) finds moving are left out and filled from their
+  surroundings (``fill_lambda_moving``). For sideways baselines with a median parallax ≥
+  ``stereo_min_disparity_px``, SGBM on the pair rectified with the relative pose (vision_geom.stereo_rho)
+  replaces the triangulation where it has a value. Holes are filled / smoothed edge-aware from the image
+  (fast global smoother, confidence-weighted; lambdas are for a 192-px-wide frame, scaled by
+  (width/192)²). Units are 1/z in the SfM's scale; the field's depth losses are scale-shift invariant.
 Output: depth/000000.npy (float32 H×W disparity), confidence/000000.npy (float32 0..1),
 preview/000000.png (turbo colour map), summary.json.
 """
 import os
 import time
+import warnings
 
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_geom import fill_edge_aware
+from .vision_geom import fill_edge_aware, sideways, stereo_rho
 from .vision_multiview import FlowCache, motion_score, neighbours, observe, refine_score, weighted_median
 from .vision_io import (check_finite, consistency_mask, disparity_to_rgb, load_bounds, load_cameras,
                         load_frames, n_threads, parallel_map, save_npy, save_png, set_cv_threads, stem,
@@ -32,7 +37,7 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     """Disparity and confidence for every frame from flow triangulation; returns (disps, confs, stats)."""
     n = len(imgs)
     h, w = imgs[0].shape[:2]
-    offsets = params.get("offsets")
+    offsets = params.get("offsets", [1, 2, 4, 8])
     if not offsets:
         offsets = list(range(1, max(1, int(params.get("neighbors", 2))) + 1))
     method = params.get("flow_method", "dis")
@@ -41,18 +46,24 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     sigma_flow = float(params.get("flow_sigma_px", 0.5))
     resid_px = float(params.get("max_epipolar_px", 1.5))
     exclude = bool(params.get("exclude_moving", True))
+    lam_scale = (w / 192.0) ** 2  # smoothing lambdas are given for a 192-px-wide frame
     flows = FlowCache(imgs, method, dis, fscale)
+    stereo = bool(params.get("stereo", True))
+    min_side = float(params.get("stereo_min_sideways", 0.9))
+    min_disp = float(params.get("stereo_min_disparity_px", 24.0))
+    stereo_conf = float(params.get("stereo_confidence", 1.0))
+    tri_weight = float(params.get("stereo_hole_weight", 1.0))  # triangulation's weight in SGBM holes
 
     def one(i):
         obs = [observe(i, j, flows, cams) for j in neighbours(i, n, offsets)]
         obs = [o for o in obs if o is not None]
-        flows.done(i)
         if not obs:
+            flows.done(i)
             return None, None, 0.0, None
         score, rstar = motion_score(obs, (h, w), float(params.get("motion_noise_k", 4.0)),
                                     float(params.get("motion_min_px", 0.3)))
         if exclude and len(obs) > 1:
-            score = refine_score(imgs[i], score, float(params.get("motion_refine_lambda", 200.0)), 8.0)
+            score = refine_score(imgs[i], score, float(params.get("motion_refine_lambda", 200.0)) * lam_scale, 8.0)
             moving = score > 1.0
         else:
             moving = np.zeros((h, w), bool)
@@ -73,7 +84,42 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
         # relative error of the fused value: sigma_rho / rho, sigma_rho = sigma_flow / sqrt(sum lever²)
         rel = sigma_flow / np.sqrt(np.maximum(sw, 1e-30)) / np.maximum(np.abs(rho), 1e-30)
         conf = np.where(sw > 0, 1.0 / (1.0 + (rel / 0.05) ** 2), 0.0)
+        if stereo:
+            rs = stereo_views(i, obs, moving)
+            if rs is not None:
+                use = np.isfinite(rs) & (rs > 0) & ~moving
+                rho = np.where(use, rs, rho)
+                conf = np.where(use, np.maximum(conf, stereo_conf), conf * tri_weight)
+                sw = np.where(use, 1.0, sw)
+        flows.done(i)
         return rho, conf, float((sw > 0).mean()), moving
+
+    def stereo_views(i, obs, moving):
+        """Median SGBM inverse depth over the sideways neighbours with enough parallax (None if none)."""
+        srs = []
+        for o in obs:
+            j = o["j"]
+            R, t = cams.relative(i, j)
+            sel = o["ok"] & ~moving
+            if sideways(R, t) < min_side or not sel.any():
+                continue
+            par = float(np.median(np.abs(o["rho"][sel]) * o["lever"][sel]))
+            if par < min_disp:
+                continue
+            f = flows(i, j)
+            maxd = float(np.percentile(np.abs(f[..., 0][sel]), 99.5))
+            try:
+                s = stereo_rho(imgs[i], imgs[j], cams.K[i], cams.K[j], R, t, maxd)
+            except Exception as e:  # degenerate rectification (cv2.error): skip this pair
+                log(f"{STAGE}: stereo on frames {i}, {j} skipped ({str(e).splitlines()[0][:120]})")
+                s = None
+            if s is not None:
+                srs.append(s)
+        if not srs:
+            return None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmedian(np.stack(srs), axis=0)
 
     set_cv_threads(threads)
     raw = parallel_map(one, range(n), threads)
@@ -84,9 +130,9 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
                           "cannot be triangulated; give a monocular model with --depth-model FILE.onnx")
     allv = np.concatenate([g[np.isfinite(g) & (g > 0)].ravel()[::97] for g in good])
     lo, hi = (np.percentile(allv, [0.5, 99.5]) if allv.size else (1e-3, 1.0))
-    lam = float(params.get("fill_lambda", 200.0))
+    lam = float(params.get("fill_lambda", 20.0)) * lam_scale
     sig = float(params.get("fill_sigma", 12.0))
-    lam_m = float(params.get("fill_lambda_moving", 0.0))
+    lam_m = float(params.get("fill_lambda_moving", 1000.0)) * lam_scale
     for i, (rho, conf, cov, moving) in enumerate(raw):
         if rho is None:
             rho, conf = np.full((h, w), np.median(allv) if allv.size else 1.0), np.zeros((h, w))

@@ -11,6 +11,8 @@ Request params (defaults in stages/src/flow.rs):
   providers   onnxruntime execution providers, in order of preference
   threads  worker threads (0 = all cores)
   previews write colour-wheel PNGs
+  fill_inconsistent, fill_lambda, fill_sigma   replace the flow of pixels failing the check by an
+           edge-aware fill of the consistent flow (vision_flow.fill_inconsistent); masks unchanged
 Output (out_dir):
   flow/000000_fwd.npy  (frame 0→1), flow/000001_bwd.npy (frame 1→0): H×W×2 float32 pixels
   flow/000000_fwd_mask.png, flow/000001_bwd_mask.png: 255 = forward-backward consistent
@@ -23,7 +25,7 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_flow import ClassicalFlow
+from .vision_flow import ClassicalFlow, fill_inconsistent
 from .vision_io import (check_finite, consistency_mask, flow_to_rgb, load_frames, save_npy, save_png,
                         set_cv_threads, parallel_map, stem, write_json, n_threads)
 
@@ -75,6 +77,8 @@ def run(request):
     alpha = float(p.get("consistency_alpha", 0.5))
     beta = float(p.get("consistency_beta", 0.5))
     previews = bool(p.get("previews", True))
+    fill = bool(p.get("fill_inconsistent", True))
+    fill_lam, fill_sig = float(p.get("fill_lambda", 5.0)), float(p.get("fill_sigma", 8.0))
     log(f"{STAGE}: {n - 1} pairs at {w}x{h} with {desc['method']} on {pool} thread(s)")
     t0 = time.perf_counter()
 
@@ -86,6 +90,9 @@ def run(request):
         check_finite(b, STAGE, f"backward flow of {what}")
         mf = consistency_mask(f, b, alpha, beta)
         mb = consistency_mask(b, f, alpha, beta)
+        if fill:
+            f = fill_inconsistent(imgs[i], f, mf, fill_lam, fill_sig)
+            b = fill_inconsistent(imgs[i + 1], b, mb, fill_lam, fill_sig)
         fi, bi = f"{i:06d}", f"{i + 1:06d}"
         save_npy(os.path.join(out, "flow", f"{fi}_fwd.npy"), f.astype(np.float32))
         save_npy(os.path.join(out, "flow", f"{bi}_bwd.npy"), b.astype(np.float32))
@@ -109,6 +116,7 @@ def run(request):
         "consistent_fraction_bwd": round(float(np.mean([s[1] for s in stats])), 4),
         "mean_magnitude_px": round(float(np.mean([s[2] for s in stats])), 4),
         "consistency": {"alpha": alpha, "beta": beta},
+        "fill_inconsistent": {"on": fill, "lambda": fill_lam, "sigma": fill_sig} if fill else False,
         "files": {"fwd": "flow/{i:06d}_fwd.npy (frame i→i+1)", "bwd": "flow/{i:06d}_bwd.npy (frame i→i−1)",
                   "mask": "flow/{name}_mask.png (255 = consistent)"},
     })

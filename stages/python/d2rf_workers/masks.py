@@ -13,6 +13,12 @@ For frame i and each neighbour j = i±1 with a flow (flow artifact) and a pose (
    the SfM's near bound (ρ > 2/near) cannot be static; its excess (px of flow) counts like a Sampson distance.
    score = max(sampson / epipolar_px, residual / (rigid_px + rigid_rel · parallax)), on pixels whose flow
    passed the forward-backward check; the scores of both neighbours are max-combined (as NSFF does).
+   Multi-view evidence (``multiview_offsets``, default ±1, 2, 4, 8; flows computed here with DIS):
+   the flow to every such neighbour is triangulated against the poses; a static point gives one
+   inverse depth from all of them (vision_multiview.motion_score: disagreement with the weighted
+   median, min over past/future sides, fused depth behind the camera). It sees motion along the
+   epipolar lines that the two-frame checks cannot; max-combined with them (``pair_evidence``).
+   The score map is smoothed edge-aware with the frame as guide (``refine_lambda``, FGS).
 3. score > 1, then morphological cleaning: opening (disk ``open_radius``), components smaller than
    ``min_area`` (fraction of the image) dropped, holes filled, closing, dilation (disk ``dilate_radius``).
 4. Optional: an ONNX segmentation model (``--seg-model``) OR-ed in: classes ``seg.classes`` of its
@@ -230,7 +236,7 @@ def run(request):
         log(f"{STAGE}: segmentation model {seg.describe()}")
     t0 = time.perf_counter()
     set_cv_threads(threads)
-    offsets = [int(k) for k in (p.get("multiview_offsets") or [])]
+    offsets = [int(k) for k in (p.get("multiview_offsets", [1, 2, 4, 8]) or [])]
     mv = None
     if cams is not None and offsets and n > 1:
         mv = FlowCache(imgs, "dis", p.get("dis") or {}, 1.0)

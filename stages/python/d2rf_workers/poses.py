@@ -36,25 +36,26 @@ SUPPORTED_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE")
 
 # The rungs tried in order while registration stays below params["min_registered"]. Each rung is a
 # set of overrides of the base settings below; params["ladder"] replaces this list.
+RELAXED = {"matching": "exhaustive", "init_min_tri_angle": 4.0, "init_min_num_inliers": 30,
+           "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15, "min_num_matches": 10,
+           "refine_focal": True}
 DEFAULT_LADDER = [
     {"name": "sequential"},
-    {"name": "relaxed", "matching": "exhaustive", "init_min_tri_angle": 4.0,
-     "init_min_num_inliers": 30, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15,
-     "min_num_matches": 10},
-    {"name": "subsampled-init", "matching": "exhaustive", "init_min_tri_angle": 4.0,
-     "init_min_num_inliers": 50, "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15,
-     "min_num_matches": 10, "subsample_init": 3},
-    {"name": "relaxed-seed2", "matching": "exhaustive", "init_min_tri_angle": 2.0,
-     "init_min_num_inliers": 30, "abs_pose_min_num_inliers": 10, "abs_pose_min_inlier_ratio": 0.1,
-     "min_num_matches": 8, "seed_offset": 1},
-    {"name": "global", "matching": "exhaustive", "mapper": "global", "min_num_matches": 10},
+    dict(RELAXED, name="relaxed"),
+    dict(RELAXED, name="focal-1.2", focal_factor=1.2),    # COLMAP's default prior (narrow lens)
+    dict(RELAXED, name="focal-0.6", focal_factor=0.6),    # wide lens
+    dict(RELAXED, name="subsampled-init", subsample_init=3),
+    dict(RELAXED, name="relaxed-seed2", init_min_tri_angle=2.0, init_min_num_inliers=20,
+         abs_pose_min_num_inliers=10, abs_pose_min_inlier_ratio=0.1, seed_offset=1),
+    {"name": "global", "matching": "exhaustive", "mapper": "global", "min_num_matches": 10,
+     "refine_focal": True},
 ]
 
 RUNG_KEYS = {
     "name", "matching", "overlap", "mapper", "max_num_features", "peak_threshold", "feature_min_size",
     "init_min_tri_angle", "init_min_num_inliers", "abs_pose_min_num_inliers",
     "abs_pose_min_inlier_ratio", "min_num_matches", "subsample_init", "seed_offset",
-    "filter_min_tri_angle", "min_model_size",
+    "filter_min_tri_angle", "min_model_size", "focal_factor", "refine_focal",
 }
 
 BASE = {
@@ -63,7 +64,7 @@ BASE = {
     "mapper": "incremental",
     "max_num_features": 8192,
     "peak_threshold": 0.001,
-    "feature_min_size": 384,
+    "feature_min_size": 320,
     "init_min_tri_angle": 8.0,
     "init_min_num_inliers": 50,
     "abs_pose_min_num_inliers": 30,
@@ -73,6 +74,14 @@ BASE = {
     "seed_offset": 0,
     "filter_min_tri_angle": 1.5,
     "min_model_size": 0,  # 0 = automatic (min(10, a third of the frames))
+    # Initial focal = factor x longer image side (0.9 = 58 deg horizontal field of view, a typical
+    # phone/video lens; COLMAP's own default 1.2 is a narrow lens). Refined by bundle adjustment.
+    "focal_factor": 0.9,
+    # Refine the focal in bundle adjustment? A sideways pan leaves the focal weakly determined
+    # (focal/depth ambiguity): on the synthetic pans refinement moved it by -19..+52 % and doubled the
+    # ATE, while the fixed 0.9 prior was 3.9 % off. So the first rung keeps the prior; the later rungs
+    # (which run when registration is poor, e.g. because the prior is wrong) refine it.
+    "refine_focal": False,
 }
 
 
@@ -236,15 +245,27 @@ def _camera_setup(pycolmap, params, scale, w, h):
         if model not in SUPPORTED_MODELS:
             raise WorkerError(f"poses: camera_model {model!r} is not supported ({', '.join(SUPPORTED_MODELS)})")
         reader.camera_model = model
-        ff = params.get("focal_factor")
-        if ff is not None:
-            f = float(ff) * max(w, h) * scale
-            c = f"{f},{f}," if model == "PINHOLE" else f"{f},"
-            c += f"{w * scale / 2},{h * scale / 2}"
-            if model == "SIMPLE_RADIAL":
-                c += ",0"
-            reader.camera_params = c
     return reader, fixed
+
+
+def _set_focal_prior(pycolmap, db_path, f):
+    """Sets the initial focal of the (one) camera in a database copy: each rung may try another."""
+    db = pycolmap.Database.open(db_path)
+    try:
+        for cam in db.read_all_cameras():
+            p = np.array(cam.params, float)
+            name = cam.model_name if hasattr(cam, "model_name") else str(cam.model).split(".")[-1]
+            if name == "PINHOLE":
+                p[0] = p[1] = f
+            else:
+                p[0] = f
+                if name == "SIMPLE_RADIAL":
+                    p[3] = 0.0
+            cam.params = p
+            cam.has_prior_focal_length = True
+            db.update_camera(cam)
+    finally:
+        db.close()
 
 
 def _extract(pycolmap, db_path, img_dir, names, reader, s, num_threads):
@@ -286,8 +307,9 @@ def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
     o.extract_colors = True
     if max_runtime:
         o.max_runtime_seconds = float(max_runtime)
-    if fixed:
+    if fixed or not s.get("refine_focal", True):
         o.ba_refine_focal_length = False
+    if fixed:
         o.ba_refine_extra_params = False
         o.ba_refine_principal_point = False
     m = o.mapper
@@ -297,8 +319,9 @@ def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
     m.abs_pose_min_num_inliers = int(s["abs_pose_min_num_inliers"])
     m.abs_pose_min_inlier_ratio = float(s["abs_pose_min_inlier_ratio"])
     m.filter_min_tri_angle = float(s["filter_min_tri_angle"])
-    if fixed:
+    if fixed or not s.get("refine_focal", True):
         m.abs_pose_refine_focal_length = False
+    if fixed:
         m.abs_pose_refine_extra_params = False
     o.mapper = m
     t = o.triangulation
@@ -376,33 +399,60 @@ def _evaluate(rec, names):
 
 
 def _diagnose(pycolmap, db_path, scale):
-    """Why nothing registers: how far features move between matched frames and how often a pair is
-    explained by a pure rotation (homography)."""
+    """Parallax of the matched frames, independent of any reconstruction: for the verified pairs
+    farthest apart in time, fit a pure camera rotation (the infinite homography K R K^-1, with the
+    database camera's focal prior) to the inlier matches. A rotating or static camera is explained
+    by it to the noise level (residual < ~0.5 px); a translating one is not (parallax). Also the
+    median feature motion between those frames (px at the frames' resolution)."""
     try:
         db = pycolmap.Database.open(db_path)
-        pair_ids, geoms = db.read_two_view_geometries()
-        kps, motions, panoramic, verified = {}, [], 0, 0
-        pan = {pycolmap.TwoViewGeometryConfiguration.PANORAMIC,
-               pycolmap.TwoViewGeometryConfiguration.PLANAR_OR_PANORAMIC}
-        for pid, g in zip(pair_ids, geoms):
-            m = g.inlier_matches
-            if m is None or len(m) == 0:
-                continue
-            verified += 1
-            if g.config in pan:
-                panoramic += 1
-            i1, i2 = pycolmap.pair_id_to_image_pair(pid)
-            for i in (i1, i2):
-                if i not in kps:
-                    kps[i] = db.read_keypoints(i)[:, :2]
-            d = np.linalg.norm(kps[i1][m[:, 0]] - kps[i2][m[:, 1]], axis=1)
-            motions.append(float(np.median(d)) / scale)
-        db.close()
-        return {"verified_pairs": verified, "panoramic_pairs": panoramic,
-                "median_motion_px": float(np.median(motions)) if motions else None}
+        try:
+            cam = db.read_all_cameras()[0]
+            f, cx, cy = float(cam.params[0]), float(cam.params[1]), float(cam.params[2])
+            pair_ids, geoms = db.read_two_view_geometries()
+            kps, rows = {}, []
+            for pid, g in zip(pair_ids, geoms):
+                m = g.inlier_matches
+                if m is None or len(m) < 15:
+                    continue
+                i1, i2 = pycolmap.pair_id_to_image_pair(pid)
+                for i in (i1, i2):
+                    if i not in kps:
+                        kps[i] = db.read_keypoints(i)[:, :2].astype(np.float64)
+                p1, p2 = kps[i1][m[:, 0]], kps[i2][m[:, 1]]
+                rows.append((abs(i2 - i1), _rotation_residual(p1, p2, f, cx, cy) / scale,
+                             float(np.median(np.linalg.norm(p2 - p1, axis=1))) / scale))
+        finally:
+            db.close()
+        if not rows:
+            return {"verified_pairs": 0}
+        r = np.array(rows)
+        far = r[r[:, 0] >= r[:, 0].max() / 2]
+        return {"verified_pairs": len(rows), "rotation_residual_px": float(np.median(far[:, 1])),
+                "median_motion_px": float(np.median(far[:, 2]))}
     except Exception as e:  # diagnostics must never hide the real failure
         log(f"poses: diagnostics failed: {type(e).__name__}: {e}")
         return {}
+
+
+def _rotation_residual(p1, p2, f, cx, cy):
+    """Median reprojection residual (px) of the best pure rotation mapping p1 to p2 (Kabsch on
+    bearing vectors, refit twice on the better three quarters)."""
+    def bearings(p):
+        b = np.c_[(p[:, 0] - cx) / f, (p[:, 1] - cy) / f, np.ones(len(p))]
+        return b / np.linalg.norm(b, axis=1, keepdims=True)
+
+    b1, b2 = bearings(p1), bearings(p2)
+    res = None
+    for _ in range(3):
+        sel = np.arange(len(b1)) if res is None else np.argsort(res)[:max(10, len(b1) * 3 // 4)]
+        U, _, Vt = np.linalg.svd(b1[sel].T @ b2[sel])
+        D = np.diag([1.0, 1.0, np.linalg.det(Vt.T @ U.T)])
+        R = Vt.T @ D @ U.T
+        q = b1 @ R.T
+        q = q[:, :2] / np.maximum(q[:, 2:], 1e-9)
+        res = np.linalg.norm(np.c_[q[:, 0] * f + cx, q[:, 1] * f + cy] - p2, axis=1)
+    return float(np.median(res))
 
 
 def _run_sfm(request, pycolmap):
@@ -432,7 +482,8 @@ def _run_sfm(request, pycolmap):
         prepared = {}  # feature_min_size -> (scale, img_dir, mask_dir)
         extracted = {}  # (scale, features, peak) -> db path
         matched = {}  # (extraction key, matching, overlap, min matches) -> db path
-        attempts, best = [], None
+        attempts, best, parallax = [], None, None
+        min_parallax = float(params.get("min_parallax_px", 0.5))
         for ai, rung in enumerate(ladder):
             s = _rung_settings(rung, params)
             ta = time.monotonic()
@@ -453,14 +504,27 @@ def _run_sfm(request, pycolmap):
                 db = os.path.join(work, f"features-{len(extracted)}.db")
                 _extract(pycolmap, db, img_dir, names, reader, s, num_threads)
                 extracted[ekey] = db
-            mkey = ekey + (s["matching"], int(s["overlap"]), int(s["min_num_matches"]))
+            # The focal prior enters matching: with a prior, two-view geometry is verified with an
+            # essential matrix (calibrated), which is what makes blurred low-res clips register.
+            mkey = ekey + (s["matching"], int(s["overlap"]), int(s["min_num_matches"]),
+                           None if fixed else float(s["focal_factor"]))
             if mkey not in matched:
                 db = os.path.join(work, f"matches-{len(matched)}.db")
                 shutil.copyfile(extracted[ekey], db)
+                if not fixed:
+                    _set_focal_prior(pycolmap, db, float(s["focal_factor"]) * max(w0, h0) * scale)
                 progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): matching")
                 _match(pycolmap, db, s, num_threads, n)
                 matched[mkey] = db
             db = matched[mkey]
+            if parallax is None:
+                parallax = _diagnose(pycolmap, db, scale)
+                log(f"poses: parallax check: {parallax}")
+                res = parallax.get("rotation_residual_px")
+                if res is not None and res < min_parallax:
+                    attempts.append({"name": s["name"], "registered": 0, "of": n, "ok": False,
+                                     "failure": "no parallax", "time_s": round(time.monotonic() - ta, 3)})
+                    break
             progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): mapping")
             run_seed = seed + int(s["seed_offset"])
             pycolmap.set_random_seed(run_seed)
@@ -493,8 +557,8 @@ def _run_sfm(request, pycolmap):
                 break
         progress(len(ladder), len(ladder), "poses done", force=True)
         if best is None or not best[0][0]:
-            diag = _diagnose(pycolmap, (best[4] if best else db), best[2] if best else 1)
-            raise WorkerError(_failure_message(n, attempts, diag, min_reg, min_ratio))
+            raise WorkerError(_failure_message(n, attempts, parallax or {}, min_reg, min_ratio,
+                                               min_parallax))
         _, rec, scale, ai, _ = best
         result = _result_from_reconstruction(rec, frames, scale, out_dir, params)
         result["summary"].update({
@@ -506,6 +570,7 @@ def _run_sfm(request, pycolmap):
             "seed": seed,
             "time_s": round(time.monotonic() - t0, 3),
             "baseline_ratio": attempts[ai]["baseline_ratio"],
+            "parallax": parallax,
         })
         return result
     finally:
@@ -516,31 +581,31 @@ def _fmt(v):
     return "n/a" if v is None else f"{v:.3g}"
 
 
-def _failure_message(n, attempts, diag, min_reg, min_ratio):
+def _failure_message(n, attempts, diag, min_reg, min_ratio, min_parallax):
     best = max(attempts, key=lambda a: a["registered"]) if attempts else None
     got = best["registered"] if best else 0
     tried = ", ".join(f"{a['name']}: {a['registered']}/{n}" for a in attempts)
     lines = [f"camera poses failed: at best {got} of {n} frames registered "
              f"(need {math.ceil(min_reg * n)}; attempts: {tried})."]
     motion = diag.get("median_motion_px")
-    ratio = best["baseline_ratio"] if best else None
+    resid = diag.get("rotation_residual_px")
+    ratio = best.get("baseline_ratio") if best else None
     if motion is not None and motion < 0.5:
         lines.append(f"The camera does not seem to move: features move a median {motion:.2f} px "
-                     "between matched frames.")
-    elif (ratio is not None and ratio < min_ratio and got >= min_reg * n) or (
-            diag.get("verified_pairs") and diag["panoramic_pairs"] > 0.5 * diag["verified_pairs"]):
-        lines.append("The camera seems to rotate in place with almost no sideways motion (no parallax): "
-                     + (f"{diag['panoramic_pairs']} of {diag['verified_pairs']} matched frame pairs are "
-                        "explained by a pure rotation" if diag.get("verified_pairs") else "")
-                     + (f"; camera baseline / scene depth = {ratio:.2g} (need {min_ratio:g})"
-                        if ratio is not None else "")
-                     + ". Depth cannot be recovered from such a clip.")
+                     "between the frames farthest apart. Depth cannot be recovered from a static camera.")
+    elif resid is not None and resid < min_parallax:
+        lines.append("The camera seems to rotate in place without moving sideways (no parallax): a pure "
+                     f"rotation explains the feature motion to {resid:.2f} px (parallax needs > "
+                     f"{min_parallax:g} px). Depth cannot be recovered from such a clip.")
+    elif ratio is not None and ratio < min_ratio:
+        lines.append(f"The camera moves too little for the scene's depth (baseline / depth = {ratio:.2g}, "
+                     f"need {min_ratio:g}): almost no parallax.")
     elif diag.get("verified_pairs") == 0:
         lines.append("No pair of frames could be matched: the frames may be too blurred, too dark or "
                      "too different.")
     lines.append("What you can do: give known cameras with --poses FILE (transforms.json or "
                  "poses_bounds.npy); use a clip where the camera moves sideways (more parallax); "
-                 "use a shorter clip; or lower poses.min_registered to accept fewer frames.")
+                 "use a shorter clip; or lower sfm.min_registered to accept fewer frames.")
     return " ".join(lines)
 
 

@@ -97,3 +97,20 @@ class ClassicalFlow:
             f = self.algo.calc(_gray(a), _gray(b), None)
         f = np.asarray(f, np.float32)
         return resize_flow(f, w, h)
+
+
+def fill_inconsistent(guide_rgb, flow, ok, lam=5.0, sigma=8.0):
+    """Flow of the pixels where ``ok`` is False (failed the forward-backward check: occluded or out of
+    view) replaced by an edge-aware, confidence-weighted fill of the consistent flow (fast global
+    smoother guided by the frame). ``lam`` is for a 192-px-wide frame and scales with (width/192)²."""
+    from .vision_geom import fill_edge_aware
+    ok = np.asarray(ok, bool)
+    if ok.all() or not ok.any():
+        return flow
+    h, w = ok.shape
+    lam_px = float(lam) * (w / 192.0) ** 2
+    wt = ok.astype(np.float32)
+    out = flow.copy()
+    for c in range(2):
+        out[..., c] = np.where(ok, flow[..., c], fill_edge_aware(guide_rgb, flow[..., c], wt, lam_px, sigma))
+    return out

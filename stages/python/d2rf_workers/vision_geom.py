@@ -94,3 +94,52 @@ def fill_edge_aware(guide_rgb, value, weight, lam=200.0, sigma=12.0):
         den = c.GaussianBlur(wt, k, 5)
     out = num / np.maximum(den, 1e-6)
     return np.where(den > 1e-6, out, np.median(v[wt > 0]) if (wt > 0).any() else 0.0).astype(np.float32)
+
+
+def sideways(R, t, K_i=None):
+    """How sideways the baseline is in camera i (|t_x| / |t|, 0..1) — where rectified stereo applies."""
+    t = np.asarray(t, float)
+    c = -R.T @ t  # centre of camera j in camera i's frame
+    nrm = np.linalg.norm(c)
+    return float(abs(c[0]) / nrm) if nrm > 0 else 0.0
+
+
+def stereo_rho(img_i, img_j, K_i, K_j, R, t, max_disp_px, block=5):
+    """Inverse depth of frame i (camera-i units of t, NaN where unknown) from OpenCV SGBM on the pair
+    rectified with the relative pose (cv2.stereoRectify; X_j = R X_i + t). For sideways baselines."""
+    from .vision_io import cv2
+    c = cv2()
+    h, w = img_i.shape[:2]
+    z5 = np.zeros(5)
+    R1, R2, P1, P2, Q, _, _ = c.stereoRectify(K_i.astype(np.float64), z5, K_j.astype(np.float64), z5, (w, h),
+                                              R.astype(np.float64), np.asarray(t, np.float64).reshape(3, 1),
+                                              flags=c.CALIB_ZERO_DISPARITY, alpha=-1)
+    if abs(P2[1, 3]) > 1e-6 * max(1.0, abs(P2[0, 3])) or abs(P2[0, 3]) < 1e-12:
+        return None  # vertical rectification: not a sideways pair
+    mi = c.initUndistortRectifyMap(K_i, z5, R1, P1, (w, h), c.CV_32FC1)
+    mj = c.initUndistortRectifyMap(K_j, z5, R2, P2, (w, h), c.CV_32FC1)
+    gi = c.cvtColor(img_i, c.COLOR_RGB2GRAY)
+    gj = c.cvtColor(img_j, c.COLOR_RGB2GRAY)
+    ri = c.remap(gi, mi[0], mi[1], c.INTER_LINEAR)
+    rj = c.remap(gj, mj[0], mj[1], c.INTER_LINEAR)
+    flip = P2[0, 3] > 0  # camera i is the right one: mirror so that it becomes the left
+    if flip:
+        ri, rj = ri[:, ::-1].copy(), rj[:, ::-1].copy()
+    nd = int(16 * np.ceil(max(16.0, 1.25 * float(max_disp_px) + 8) / 16))
+    nd = min(nd, 16 * max(1, (w // 2) // 16))
+    sg = c.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=block, P1=8 * block * block,
+                             P2=32 * block * block, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                             mode=c.STEREO_SGBM_MODE_SGBM_3WAY)
+    d = sg.compute(ri, rj).astype(np.float32) / 16.0
+    if flip:
+        d = d[:, ::-1].copy()
+    d[d <= 0] = np.nan
+    # back to frame i: the rectified pixel of x is H x̃, H = P1[:, :3] R1 K_i⁻¹; ρ_i = (R1 K_i⁻¹ x̃)_z · d / (f B)
+    H = P1[:, :3] @ R1 @ np.linalg.inv(K_i)
+    dd = c.warpPerspective(d, H, (w, h), flags=c.INTER_NEAREST | c.WARP_INVERSE_MAP, borderMode=c.BORDER_CONSTANT,
+                           borderValue=float("nan"))
+    fB = abs(P2[0, 3])
+    xs, ys = pixel_grid(h, w)
+    M = R1 @ np.linalg.inv(K_i)
+    rz = M[2, 0] * xs + M[2, 1] * ys + M[2, 2]
+    return (rz * dd / fB).astype(np.float64)
