@@ -11,20 +11,6 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-/// The Python files of the depth/flow/masks workers and their helpers (for the lead's worker bundle).
-pub const VISION_WORKER_FILES: &[(&str, &str)] = &[
-    ("d2rf_workers/flow.py", include_str!("../python/d2rf_workers/flow.py")),
-    ("d2rf_workers/depth.py", include_str!("../python/d2rf_workers/depth.py")),
-    ("d2rf_workers/masks.py", include_str!("../python/d2rf_workers/masks.py")),
-    ("d2rf_workers/bench_priors.py", include_str!("../python/d2rf_workers/bench_priors.py")),
-    ("d2rf_workers/vision_io.py", include_str!("../python/d2rf_workers/vision_io.py")),
-    ("d2rf_workers/vision_onnx.py", include_str!("../python/d2rf_workers/vision_onnx.py")),
-    ("d2rf_workers/vision_flow.py", include_str!("../python/d2rf_workers/vision_flow.py")),
-    ("d2rf_workers/vision_geom.py", include_str!("../python/d2rf_workers/vision_geom.py")),
-    ("d2rf_workers/vision_multiview.py", include_str!("../python/d2rf_workers/vision_multiview.py")),
-    ("d2rf_workers/vision_synth.py", include_str!("../python/d2rf_workers/vision_synth.py")),
-];
-
 /// OpenCV DIS optical flow settings (OpenCV's names). Defaults are tuned (see the README's bench).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]

@@ -1,52 +1,26 @@
 //! Integration tests of the depth, flow and masks stages through the real worker protocol.
 //!
-//! The interpreter comes from `D2RF_PYTHON` (CI sets it; falls back to /work/devvenv/bin/python,
-//! else the tests are skipped with a note). Tiny ONNX models are built with the `onnx` package and run
+//! The interpreter is the worker environment's (`D2RF_PYTHON`, or the managed one). Tiny ONNX models are built with the `onnx` package and run
 //! through the real loading, checking, pre-processing, inference and post-processing code.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use d2rf_pipeline::{Progress, PythonEnv, PythonLayout, Stage, StageContext, StageError, WorkerBundle};
+use d2rf_pipeline::{Progress, PythonEnv, Stage, StageContext, StageError};
 use d2rf_stages::{depth::Depth, flow::Flow, masks::Masks};
 use serde_json::{json, Value};
-
-fn python() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("D2RF_PYTHON").filter(|v| !v.is_empty()) {
-        return Some(PathBuf::from(p));
-    }
-    let dev = PathBuf::from("/work/devvenv/bin/python");
-    if dev.exists() {
-        return Some(dev);
-    }
-    eprintln!("skipping: set D2RF_PYTHON to an interpreter with the pinned worker packages");
-    None
-}
-
-fn bundle() -> WorkerBundle {
-    let mut files: Vec<(&'static str, &'static str)> = vec![
-        ("d2rf_workers/__init__.py", include_str!("../python/d2rf_workers/__init__.py")),
-        ("d2rf_workers/__main__.py", include_str!("../python/d2rf_workers/__main__.py")),
-        ("d2rf_workers/protocol.py", include_str!("../python/d2rf_workers/protocol.py")),
-    ];
-    files.extend_from_slice(d2rf_stages::flow::VISION_WORKER_FILES);
-    WorkerBundle { requirements: include_str!("../python/requirements.txt"), files: Box::leak(files.into_boxed_slice()) }
-}
 
 struct Env {
     env: PythonEnv,
     py: PathBuf,
-    _home: tempfile::TempDir,
 }
 
+/// The worker environment ($D2RF_PYTHON, or the managed one, created on first need).
 fn env() -> Option<Env> {
-    let py = python()?;
-    let home = tempfile::tempdir().unwrap();
-    let b = bundle();
-    let layout = PythonLayout::resolve(&b, home.path(), Some(py.clone()));
-    let env = PythonEnv::open(&b, layout, false, &Progress::hidden()).expect("python env");
-    Some(Env { env, py, _home: home })
+    let env = d2rf_stages::open_python(true).expect("the worker environment");
+    let py = env.layout().python().to_path_buf();
+    Some(Env { env, py })
 }
 
 /// Runs `stage` with `params` (merged over its defaults), `inputs` and `files`; returns its out_dir.

@@ -37,28 +37,6 @@ fn generate_bench_scenes() {
     }
 }
 
-fn python() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("D2RF_PYTHON").filter(|v| !v.is_empty()) {
-        return Some(PathBuf::from(p));
-    }
-    let dev = PathBuf::from("/work/devvenv/bin/python");
-    if dev.exists() {
-        return Some(dev);
-    }
-    eprintln!("skipping: set D2RF_PYTHON to an interpreter with the pinned worker packages");
-    None
-}
-
-fn bundle() -> d2rf_pipeline::WorkerBundle {
-    let mut files: Vec<(&'static str, &'static str)> = vec![
-        ("d2rf_workers/__init__.py", include_str!("../python/d2rf_workers/__init__.py")),
-        ("d2rf_workers/__main__.py", include_str!("../python/d2rf_workers/__main__.py")),
-        ("d2rf_workers/protocol.py", include_str!("../python/d2rf_workers/protocol.py")),
-    ];
-    files.extend_from_slice(d2rf_stages::flow::VISION_WORKER_FILES);
-    d2rf_pipeline::WorkerBundle { requirements: include_str!("../python/requirements.txt"), files: Box::leak(files.into_boxed_slice()) }
-}
-
 fn rows(b: &d2rf_stages::bench_priors::PriorsBench) -> Vec<serde_json::Value> {
     b.json["rows"].as_array().cloned().unwrap_or_default()
 }
@@ -68,13 +46,10 @@ fn rows(b: &d2rf_stages::bench_priors::PriorsBench) -> Vec<serde_json::Value> {
 /// examples/bench/priors-results.md, "tiny test scene") with margin.
 #[test]
 fn priors_error_on_a_tiny_synth_scene() {
-    use d2rf_pipeline::{Progress, PythonEnv, PythonLayout};
+    use d2rf_pipeline::Progress;
     use d2rf_stages::bench_priors::{bench_depth, bench_flow, bench_masks, PriorsBenchOptions};
-    let Some(py) = python() else { return };
-    let home = tempfile::tempdir().unwrap();
-    let b = bundle();
-    let layout = PythonLayout::resolve(&b, home.path(), Some(py));
-    let env = PythonEnv::open(&b, layout, false, &Progress::hidden()).expect("python env");
+    // The worker environment ($D2RF_PYTHON, or the managed one, created on first need).
+    let env = d2rf_stages::open_python(true).expect("the worker environment");
 
     let tmp = tempfile::tempdir().unwrap();
     // D2RF_PRIORS_KEEP=DIR keeps the scene and the bench outputs there (to look at).
