@@ -17,6 +17,7 @@
 //! Both conversions are sign flips and column swaps, so round trips are bit-exact:
 //! transforms.json → [`Cameras`] → transforms.json and poses_bounds.npy → [`Cameras`] →
 //! poses_bounds.npy.
+#![allow(clippy::needless_range_loop)] // small fixed-size matrix code reads best with indices
 
 use std::path::{Path, PathBuf};
 

@@ -70,6 +70,10 @@ pub struct LadderRung {
     pub filter_min_tri_angle: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub min_model_size: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub focal_factor: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub refine_focal: Option<bool>,
 }
 
 /// Params of the `sfm` stage (and of the masked pass of `poses`, which reuses them).
@@ -80,8 +84,11 @@ pub struct SfmParams {
     pub camera_model: String,
     /// Known intrinsics `[fx, fy, cx, cy]` at the frames' resolution: a fixed PINHOLE camera.
     pub intrinsics: Option<[f64; 4]>,
-    /// Initial focal as a factor of the longer image side (None: COLMAP's 1.2).
-    pub focal_factor: Option<f64>,
+    /// Initial focal as a factor of the longer image side (0.9 ≈ 58° horizontal field of view).
+    pub focal_factor: f64,
+    /// Refine the focal in bundle adjustment in the first rung (false: keep `focal_factor`'s focal
+    /// there; the later, relaxed rungs refine it). Sideways pans leave the focal weakly determined.
+    pub refine_focal: bool,
     pub seed: u64,
     /// Sequential matching window (frames).
     pub overlap: u32,
@@ -114,12 +121,13 @@ impl Default for SfmParams {
         SfmParams {
             camera_model: "SIMPLE_RADIAL".into(),
             intrinsics: None,
-            focal_factor: None,
+            focal_factor: 0.9,
+            refine_focal: false,
             seed: 0,
             overlap: 15,
             max_num_features: 8192,
             peak_threshold: 0.001,
-            feature_min_size: 384,
+            feature_min_size: 320,
             min_registered: 0.9,
             min_baseline_ratio: 0.01,
             mask_dilate: 2,
@@ -139,6 +147,9 @@ impl SfmParams {
         }
         if !(self.min_registered > 0.0 && self.min_registered <= 1.0) {
             return bad(format!("min_registered {} must be in (0, 1]", self.min_registered));
+        }
+        if !(self.focal_factor.is_finite() && self.focal_factor > 0.05 && self.focal_factor < 20.0) {
+            return bad(format!("focal_factor {} must be in (0.05, 20)", self.focal_factor));
         }
         if let Some(i) = self.intrinsics {
             if i.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
@@ -544,7 +555,9 @@ pub fn import_nsff(env: &PythonEnv, scene_dir: &Path, out_root: &Path, progress:
     let report = env.run_worker("poses", &req, progress, None)?;
     let frames_dir = out_root.join("frames");
     let frames = FramesMeta::read(&frames_dir)?;
-    let (cams, how, rescaled_from) = match_cameras_to_frames(&pb, &frames)?;
+    // The worker wrote the rows of the imported frames (D²RF interleaves left/right views).
+    let selected = report.get("poses_bounds").and_then(Value::as_str).map(PathBuf::from).unwrap_or_else(|| pb.clone());
+    let (cams, how, rescaled_from) = match_cameras_to_frames(&selected, &frames)?;
     let sfm = out_root.join("sfm");
     std::fs::create_dir_all(&sfm).map_err(|e| StageError::io(format!("creating {}", sfm.display()), e))?;
     let summary = json!({"source": "import", "file": pb, "matched_by": how, "rescaled_from": rescaled_from,

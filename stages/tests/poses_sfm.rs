@@ -1,0 +1,273 @@
+//! The sfm and poses stages through the real worker protocol and pycolmap 4.2.1.
+//!
+//! The interpreter comes from `D2RF_PYTHON` (CI sets it; falls back to /work/devvenv/bin/python,
+//! else the tests are skipped with a note). Scenes are made by the worker's own quick test-scene
+//! maker (textured planes, exact cameras, Gaussian blur) at 160×90 with few frames.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use d2rf_pipeline::{Progress, PythonEnv, PythonLayout, Stage, StageContext, StageError};
+use d2rf_stages::bench_poses::pose_errors;
+use d2rf_stages::cameras::Cameras;
+use d2rf_stages::poses::{import_nsff, Poses, Sfm};
+use serde_json::{json, Value};
+
+fn python() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("D2RF_PYTHON").filter(|v| !v.is_empty()) {
+        return Some(PathBuf::from(p));
+    }
+    let dev = PathBuf::from("/work/devvenv/bin/python");
+    if dev.exists() {
+        return Some(dev);
+    }
+    eprintln!("skipping: set D2RF_PYTHON to an interpreter with the pinned worker packages");
+    None
+}
+
+struct Env {
+    env: PythonEnv,
+    _home: tempfile::TempDir,
+}
+
+fn env() -> Option<&'static Env> {
+    static ENV: OnceLock<Option<Env>> = OnceLock::new();
+    ENV.get_or_init(|| {
+        let py = python()?;
+        let home = tempfile::tempdir().unwrap();
+        let layout = PythonLayout::resolve(&d2rf_stages::WORKERS, home.path(), Some(py));
+        let env = PythonEnv::open(&d2rf_stages::WORKERS, layout, false, &Progress::hidden()).expect("python env");
+        Some(Env { env, _home: home })
+    })
+    .as_ref()
+}
+
+fn run_stage(e: &Env, stage: &dyn Stage, params: Value, inputs: &[(&str, &Path)], files: &[(&str, &Path)], out: &Path) -> Result<(), StageError> {
+    let mut p = stage.default_params();
+    if let (Some(obj), Some(over)) = (p.as_object_mut(), params.as_object()) {
+        for (k, v) in over {
+            obj.insert(k.clone(), v.clone());
+        }
+    }
+    std::fs::create_dir_all(out).unwrap();
+    let scratch = out.with_extension("scratch");
+    std::fs::create_dir_all(&scratch).unwrap();
+    let inputs: BTreeMap<String, PathBuf> = inputs.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
+    let files: BTreeMap<String, PathBuf> = files.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
+    let progress = Progress::hidden();
+    let ctx = StageContext {
+        stage: stage.name(),
+        out_dir: out,
+        scratch_dir: &scratch,
+        params: &p,
+        inputs: &inputs,
+        files: &files,
+        progress: &progress,
+        python: Some(&e.env),
+        log_file: None,
+    };
+    stage.run(&ctx)
+}
+
+/// A test scene (frames/, frames.json, GT transforms.json; masks/ when moving).
+fn scene(e: &Env, dir: &Path, scene: Value) {
+    let req = json!({"params": {"mode": "make_test_scene", "scene": scene}, "inputs": {}, "files": {}, "out_dir": dir});
+    e.env.run_worker("poses", &req, &Progress::hidden(), None).expect("make scene");
+}
+
+fn summary(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+/// The first rung is made to fail (an impossible initial triangulation angle); the second succeeds.
+/// Both share the same features and matches, so the ladder costs one extra mapping run.
+fn forced_ladder() -> Value {
+    json!([
+        {"name": "impossible", "init_min_tri_angle": 89.0},
+        {"name": "relaxed", "matching": "exhaustive", "init_min_tri_angle": 4.0, "init_min_num_inliers": 30,
+         "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15, "min_num_matches": 10}
+    ])
+}
+
+#[test]
+fn sfm_aligns_to_ground_truth_after_a_retry() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 12, "width": 160, "height": 90}));
+    let out = dir.path().join("sfm");
+    run_stage(e, &Sfm, json!({"ladder": forced_ladder()}), &[("frames", &sc)], &[], &out).expect("sfm");
+    let s = summary(&out);
+    let attempts = s["attempts"].as_array().unwrap();
+    assert_eq!(attempts.len(), 2, "{s}");
+    assert_eq!(attempts[0]["ok"], json!(false), "the first rung must fail: {s}");
+    assert_eq!(attempts[1]["ok"], json!(true), "{s}");
+    assert_eq!(s["chosen_attempt"], json!("relaxed"));
+    let est = Cameras::read_transforms(&out.join("transforms.json")).unwrap();
+    let gt = Cameras::read_transforms(&sc.join("transforms.json")).unwrap();
+    assert!(est.frames.len() >= 11, "registered {} of 12", est.frames.len());
+    let err = pose_errors(&est, &gt).unwrap();
+    eprintln!("pose errors: {err:?}");
+    assert!(err.ate_rel < 0.03, "ATE/path {:.4} too large ({err:?})", err.ate_rel);
+    assert!(err.rot_deg < 2.5, "rotation error {:.3}° ({err:?})", err.rot_deg);
+    // The LLFF file agrees with transforms.json, and bounds are positive and ordered.
+    let pb = Cameras::read_poses_bounds(&out.join("poses_bounds.npy")).unwrap();
+    assert_eq!(pb.frames.len(), est.frames.len());
+    assert_eq!(pb.frames[0].c2w, est.frames[0].c2w);
+    assert!(pb.bounds.unwrap().iter().all(|b| b[0] > 0.0 && b[1] > b[0]));
+    assert!(std::fs::metadata(out.join("points.ply")).unwrap().len() > 200);
+    assert_eq!(s["dropped"].as_array().unwrap().len(), 12 - est.frames.len());
+}
+
+#[test]
+fn import_skips_sfm_and_mismatch_is_rejected() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 8, "width": 128, "height": 72}));
+    let gt_path = sc.join("transforms.json");
+    let gt = Cameras::read_transforms(&gt_path).unwrap();
+    let out = dir.path().join("sfm");
+    run_stage(e, &Sfm, json!({}), &[("frames", &sc)], &[("poses", &gt_path)], &out).expect("import");
+    let got = Cameras::read_transforms(&out.join("transforms.json")).unwrap();
+    assert_eq!(got.frames.len(), 8);
+    for (a, b) in got.frames.iter().zip(&gt.frames) {
+        assert_eq!(a.c2w, b.c2w, "imported cameras are stored as given");
+    }
+    let s = summary(&out);
+    assert_eq!(s["source"], json!("import"));
+    assert_eq!(s["matched_by"], json!("name"));
+    assert!(got.bounds.is_some(), "bounds triangulated from the given cameras: {s}");
+    // Scene depths are 4..14 units: the triangulated bounds must be of that order.
+    let b = got.bounds.unwrap();
+    assert!(b.iter().all(|b| b[0] > 1.0 && b[1] < 30.0), "{b:?}");
+
+    // A file with fewer cameras than frames: a clear error naming both counts.
+    let mut short = gt.clone();
+    short.frames.truncate(5);
+    let p = dir.path().join("short.json");
+    short.write_transforms(&p).unwrap();
+    let err = run_stage(e, &Sfm, json!({}), &[("frames", &sc)], &[("poses", &p)], &dir.path().join("bad")).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, StageError::Input { .. }), "{msg}");
+    assert!(msg.contains("5 cameras") && msg.contains("8 frames"), "{msg}");
+}
+
+#[test]
+fn rotation_only_clip_fails_with_advice() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 8, "width": 128, "height": 72, "kind": "rotation"}));
+    let ladder = json!([{"name": "relaxed", "init_min_tri_angle": 1.0, "init_min_num_inliers": 20}]);
+    let err = run_stage(e, &Sfm, json!({"ladder": ladder}), &[("frames", &sc)], &[], &dir.path().join("sfm")).unwrap_err();
+    let msg = err.to_string();
+    eprintln!("{msg}");
+    assert!(matches!(err, StageError::Worker(_)), "{msg}");
+    assert!(msg.contains("--poses"), "{msg}");
+    assert!(msg.contains("rotate") || msg.contains("parallax"), "{msg}");
+}
+
+#[test]
+fn poses_stage_reuses_or_masks() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 10, "width": 160, "height": 90, "moving": true}));
+    // An imported first pass is always reused.
+    let sfm = dir.path().join("sfm");
+    run_stage(e, &Sfm, json!({"triangulate_imported": false}), &[("frames", &sc)], &[("poses", &sc.join("transforms.json"))], &sfm).unwrap();
+    let masks = dir.path().join("masks");
+    std::fs::create_dir_all(&masks).unwrap();
+    std::fs::write(masks.join("summary.json"), r#"{"moving_fraction": 0.3}"#).unwrap();
+    let out = dir.path().join("poses");
+    run_stage(e, &Poses, json!({}), &[("frames", &sc), ("sfm", &sfm), ("masks", &masks)], &[], &out).unwrap();
+    assert_eq!(summary(&out)["pass"], json!("reused_sfm"));
+    assert_eq!(std::fs::read(out.join("transforms.json")).unwrap(), std::fs::read(sfm.join("transforms.json")).unwrap());
+
+    // A computed first pass with a large moving fraction: the masked pass runs (masks from the scene).
+    let sfm2 = dir.path().join("sfm2");
+    run_stage(e, &Sfm, json!({}), &[("frames", &sc)], &[], &sfm2).unwrap();
+    let masks2 = dir.path().join("masks2");
+    std::fs::create_dir_all(&masks2).unwrap();
+    copy_dir(&sc.join("masks"), &masks2.join("masks"));
+    std::fs::copy(sc.join("masks_summary.json"), masks2.join("summary.json")).unwrap();
+    let out2 = dir.path().join("poses2");
+    run_stage(e, &Poses, json!({}), &[("frames", &sc), ("sfm", &sfm2), ("masks", &masks2)], &[], &out2).unwrap();
+    let s = summary(&out2);
+    assert_eq!(s["pass"], json!("masked"), "{s}");
+    assert_eq!(s["masked"], json!(true), "{s}");
+    // Below the threshold: reused.
+    std::fs::write(masks2.join("summary.json"), r#"{"moving_fraction": 0.001}"#).unwrap();
+    let out3 = dir.path().join("poses3");
+    run_stage(e, &Poses, json!({}), &[("frames", &sc), ("sfm", &sfm2), ("masks", &masks2)], &[], &out3).unwrap();
+    assert_eq!(summary(&out3)["pass"], json!("reused_sfm"));
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+}
+
+#[test]
+fn nsff_scene_folder_imports() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 6, "width": 128, "height": 72, "moving": true}));
+    // Build an NSFF folder from it: full-res hwf (2x), images_128x72/, disp/, flow_i1/, motion_masks/.
+    let gt = Cameras::read_transforms(&sc.join("transforms.json")).unwrap();
+    let mut big = gt.clone();
+    big.width *= 2;
+    big.height *= 2;
+    big.fx *= 2.0;
+    big.fy *= 2.0;
+    big.cx *= 2.0;
+    big.cy *= 2.0;
+    big.bounds = Some(vec![[2.0, 20.0]; 6]);
+    let nsff = dir.path().join("nsff");
+    for d in ["images_128x72", "disp", "flow_i1", "motion_masks"] {
+        std::fs::create_dir_all(nsff.join(d)).unwrap();
+    }
+    big.write_poses_bounds(&nsff.join("poses_bounds.npy")).unwrap();
+    let code = r#"
+import sys, os, shutil, numpy as np
+sc, ns = sys.argv[1], sys.argv[2]
+for i in range(6):
+    shutil.copy(f"{sc}/frames/{i:06d}.png", f"{ns}/images_128x72/{i:05d}.png")
+    shutil.copy(f"{sc}/masks/{i:06d}.png", f"{ns}/motion_masks/{i:05d}.png")
+    np.save(f"{ns}/disp/{i:05d}.npy", np.full((36, 64), 0.5 + i, np.float32))
+    f = np.zeros((72, 128, 2), np.float32); f[..., 0] = i
+    if i < 5: np.savez(f"{ns}/flow_i1/{i:05d}_fwd.npz", flow=f, mask=np.ones((72, 128), bool))
+    if i > 0: np.savez(f"{ns}/flow_i1/{i:05d}_bwd.npz", flow=-f, mask=np.ones((72, 128), bool))
+"#;
+    let st = std::process::Command::new(python().unwrap()).arg("-c").arg(code).arg(&sc).arg(&nsff).status().unwrap();
+    assert!(st.success());
+    let out = dir.path().join("imported");
+    let r = import_nsff(&e.env, &nsff, &out, &Progress::hidden()).expect("import_nsff");
+    let cams = Cameras::read_transforms(&r.sfm.join("transforms.json")).unwrap();
+    assert_eq!((cams.width, cams.height), (128, 72));
+    assert_eq!(cams.fx, gt.fx, "focal rescaled from the full-resolution hwf");
+    for (a, b) in cams.frames.iter().zip(&gt.frames) {
+        assert_eq!(a.c2w, b.c2w);
+    }
+    let depth = r.depth.expect("depth imported");
+    let d: ndarray::Array2<f32> = ndarray_npy::read_npy(depth.join("depth/000003.npy")).unwrap();
+    assert_eq!(d.dim(), (72, 128));
+    assert_eq!(d[[10, 10]], 3.5);
+    let flow = r.flow.expect("flow imported");
+    assert!(flow.join("flow/000004_fwd.npy").exists() && flow.join("flow/000005_bwd.npy").exists());
+    let masks = r.masks.expect("masks imported");
+    assert!(masks.join("masks/000000.png").exists() && masks.join("colmap_masks/000000.png.png").exists());
+    let ms = summary(&masks);
+    assert!(ms["moving_fraction"].as_f64().unwrap() > 0.01);
+    // Export of the imported poses reproduces the LLFF rows (bounds from the file).
+    let ex = dir.path().join("export");
+    d2rf_stages::poses::export_poses(&r.sfm, &ex).unwrap();
+    let a = Cameras::read_poses_bounds(&ex.join("poses_bounds.npy")).unwrap();
+    assert_eq!(a.bounds, big.bounds);
+}
