@@ -133,12 +133,25 @@ pub struct EvalArgs {
 pub enum BenchCmd {
     /// The engine: no-op rerun and status of a complete workspace, frames on a 640×360 10 s clip.
     Engine(BenchEngineArgs),
+    /// Camera poses: registered fraction, ATE after Sim(3) alignment, focal error and time on synth scenes.
+    Poses(BenchPosesArgs),
     /// Optical flow: EPE and seconds per pair on Middlebury Motorcycle and synth scenes.
     Flow(BenchPriorsArgs),
     /// Classical depth: AbsRel (scale-shift aligned) and seconds per frame.
     Depth(BenchPriorsArgs),
     /// Motion masks: IoU against synth ground truth, seconds per frame, a real clip's masks.
     Masks(BenchPriorsArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchPosesArgs {
+    /// Synth scene folders (frames/ and ground-truth transforms.json), e.g. made by `d2rf synth`.
+    #[arg(long = "scene", value_name = "DIR", required = true)]
+    pub scenes: Vec<PathBuf>,
+    #[arg(long, default_value = "runs/bench-poses")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

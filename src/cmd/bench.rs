@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 
-use crate::cli::{BenchEngineArgs, BenchPriorsArgs};
+use crate::cli::{BenchEngineArgs, BenchPosesArgs, BenchPriorsArgs};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -95,6 +95,23 @@ pub fn priors(what: &str, a: BenchPriorsArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&r.json)?);
     } else {
         println!("{}", r.table);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `d2rf bench poses`: SfM on synth scenes against their ground-truth cameras (default sfm params).
+pub fn poses(a: BenchPosesArgs) -> Result<ExitCode> {
+    let env = d2rf_stages::open_python(true)?;
+    let progress = d2rf_pipeline::ProgressSet::new(!a.json);
+    let bar = progress.stage("poses");
+    let graph = d2rf_stages::graph();
+    let params = graph.get("sfm")?.default_params();
+    let (json, table) = d2rf_stages::bench_poses::bench_poses(&a.scenes, &env, &params, &a.out, &bar)?;
+    bar.finish();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&json)?);
+    } else {
+        println!("{table}");
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -33,6 +33,7 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Export(a) => tools::export(a),
         Command::Eval(a) => tools::eval(a),
         Command::Bench(BenchCmd::Engine(a)) => bench::engine(a),
+        Command::Bench(BenchCmd::Poses(a)) => bench::poses(a),
         Command::Bench(BenchCmd::Flow(a)) => bench::priors("flow", a),
         Command::Bench(BenchCmd::Depth(a)) => bench::priors("depth", a),
         Command::Bench(BenchCmd::Masks(a)) => bench::priors("masks", a),

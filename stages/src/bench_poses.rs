@@ -13,136 +13,10 @@ use std::path::{Path, PathBuf};
 use d2rf_pipeline::{Progress, PythonEnv, Stage, StageContext, StageError};
 use serde_json::{json, Value};
 
+use glam::DVec3;
+
 use crate::cameras::Cameras;
 use crate::poses::Sfm;
-
-/// A similarity transform `y = s·R·x + t`.
-#[derive(Debug, Clone, Copy)]
-pub struct Sim3 {
-    pub s: f64,
-    pub r: [[f64; 3]; 3],
-    pub t: [f64; 3],
-}
-
-impl Sim3 {
-    pub fn apply(&self, x: &[f64; 3]) -> [f64; 3] {
-        let mut y = [0.0; 3];
-        for i in 0..3 {
-            y[i] = self.s * (0..3).map(|j| self.r[i][j] * x[j]).sum::<f64>() + self.t[i];
-        }
-        y
-    }
-}
-
-/// Umeyama's least-squares similarity aligning `src` to `dst` (Horn's quaternion form: the rotation is
-/// the top eigenvector of a symmetric 4×4 matrix, found by Jacobi iterations). None for < 3 points or
-/// a degenerate (all-equal) `src`.
-pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]]) -> Option<Sim3> {
-    let n = src.len();
-    if n < 3 || dst.len() != n {
-        return None;
-    }
-    let mean = |p: &[[f64; 3]]| {
-        let mut m = [0.0; 3];
-        for q in p {
-            for k in 0..3 {
-                m[k] += q[k] / n as f64;
-            }
-        }
-        m
-    };
-    let (ms, md) = (mean(src), mean(dst));
-    let mut sxy = [[0.0; 3]; 3]; // Σ (src_c)_a (dst_c)_b
-    let mut var_s = 0.0;
-    let mut var_d = 0.0;
-    for (a, b) in src.iter().zip(dst) {
-        let x = [a[0] - ms[0], a[1] - ms[1], a[2] - ms[2]];
-        let y = [b[0] - md[0], b[1] - md[1], b[2] - md[2]];
-        for i in 0..3 {
-            for j in 0..3 {
-                sxy[i][j] += x[i] * y[j];
-            }
-        }
-        var_s += x.iter().map(|v| v * v).sum::<f64>();
-        var_d += y.iter().map(|v| v * v).sum::<f64>();
-    }
-    if var_s <= 1e-300 {
-        return None;
-    }
-    let s = &sxy;
-    let (sxx, sxy_, sxz, syx, syy, syz, szx, szy, szz) = (s[0][0], s[0][1], s[0][2], s[1][0], s[1][1], s[1][2], s[2][0], s[2][1], s[2][2]);
-    let mut nm = [
-        [sxx + syy + szz, syz - szy, szx - sxz, sxy_ - syx],
-        [syz - szy, sxx - syy - szz, sxy_ + syx, szx + sxz],
-        [szx - sxz, sxy_ + syx, -sxx + syy - szz, syz + szy],
-        [sxy_ - syx, szx + sxz, syz + szy, -sxx - syy + szz],
-    ];
-    let (vals, vecs) = jacobi4(&mut nm);
-    let k = (0..4).max_by(|&a, &b| vals[a].total_cmp(&vals[b])).unwrap();
-    let q = [vecs[0][k], vecs[1][k], vecs[2][k], vecs[3][k]];
-    let (w, x, y, z) = (q[0], q[1], q[2], q[3]);
-    let r = [
-        [w * w + x * x - y * y - z * z, 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
-        [2.0 * (x * y + w * z), w * w - x * x + y * y - z * z, 2.0 * (y * z - w * x)],
-        [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), w * w - x * x - y * y + z * z],
-    ];
-    // Scale: Σ y·(R x) / Σ |x|².
-    let mut num = 0.0;
-    for (a, b) in src.iter().zip(dst) {
-        let xc = [a[0] - ms[0], a[1] - ms[1], a[2] - ms[2]];
-        let yc = [b[0] - md[0], b[1] - md[1], b[2] - md[2]];
-        for i in 0..3 {
-            num += yc[i] * (0..3).map(|j| r[i][j] * xc[j]).sum::<f64>();
-        }
-    }
-    let _ = var_d;
-    let scale = num / var_s;
-    let rm = [0, 1, 2].map(|i| (0..3).map(|j| r[i][j] * ms[j]).sum::<f64>());
-    let t = [md[0] - scale * rm[0], md[1] - scale * rm[1], md[2] - scale * rm[2]];
-    Some(Sim3 { s: scale, r, t })
-}
-
-/// Eigen-decomposition of a symmetric 4×4 matrix (cyclic Jacobi). Returns (values, vectors as columns).
-fn jacobi4(a: &mut [[f64; 4]; 4]) -> ([f64; 4], [[f64; 4]; 4]) {
-    let mut v = [[0.0; 4]; 4];
-    for (i, row) in v.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    for _sweep in 0..100 {
-        let off: f64 = (0..4).flat_map(|i| (0..4).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| a[i][j] * a[i][j]).sum();
-        if off < 1e-30 {
-            break;
-        }
-        for p in 0..4 {
-            for q in p + 1..4 {
-                if a[p][q].abs() < 1e-300 {
-                    continue;
-                }
-                let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-                let t = if theta == 0.0 { 1.0 } else { t };
-                let c = 1.0 / (t * t + 1.0).sqrt();
-                let s = t * c;
-                for k in 0..4 {
-                    let (akp, akq) = (a[k][p], a[k][q]);
-                    a[k][p] = c * akp - s * akq;
-                    a[k][q] = s * akp + c * akq;
-                }
-                for k in 0..4 {
-                    let (apk, aqk) = (a[p][k], a[q][k]);
-                    a[p][k] = c * apk - s * aqk;
-                    a[q][k] = s * apk + c * aqk;
-                }
-                for row in v.iter_mut() {
-                    let (vkp, vkq) = (row[p], row[q]);
-                    row[p] = c * vkp - s * vkq;
-                    row[q] = s * vkp + c * vkq;
-                }
-            }
-        }
-    }
-    ([a[0][0], a[1][1], a[2][2], a[3][3]], v)
-}
 
 /// Pose accuracy of `est` against `gt`, over the frames both have (matched by file name).
 #[derive(Debug, Clone, serde::Serialize)]
@@ -165,14 +39,10 @@ pub fn pose_errors(est: &Cameras, gt: &Cameras) -> Option<PoseErrors> {
     let gt_by: BTreeMap<String, &crate::cameras::CameraFrame> = gt.frames.iter().map(|f| (name(&f.file_path), f)).collect();
     let pairs: Vec<_> = est.frames.iter().filter_map(|f| gt_by.get(&name(&f.file_path)).map(|g| (f, *g))).collect();
     let centre = |m: &[[f64; 4]; 4]| [m[0][3], m[1][3], m[2][3]];
-    let src: Vec<[f64; 3]> = pairs.iter().map(|(e, _)| centre(&e.c2w)).collect();
-    let dst: Vec<[f64; 3]> = pairs.iter().map(|(_, g)| centre(&g.c2w)).collect();
-    let sim = umeyama(&src, &dst)?;
-    let mut se = 0.0;
-    for (s, d) in src.iter().zip(&dst) {
-        let a = sim.apply(s);
-        se += (0..3).map(|k| (a[k] - d[k]).powi(2)).sum::<f64>();
-    }
+    let src: Vec<DVec3> = pairs.iter().map(|(e, _)| DVec3::from_array(centre(&e.c2w))).collect();
+    let dst: Vec<DVec3> = pairs.iter().map(|(_, g)| DVec3::from_array(centre(&g.c2w))).collect();
+    let sim = crate::eval::umeyama_sim3(&src, &dst).ok()?;
+    let se: f64 = src.iter().zip(&dst).map(|(s, d)| (sim.apply(*s) - *d).length_squared()).sum();
     // Rotation error without alignment (camera centres of a lateral path leave the roll about the
     // path ambiguous): the angle of (R_gt0ᵀ R_gti)ᵀ (R_est0ᵀ R_esti), mean over frames.
     let rel = |a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]| -> [[f64; 3]; 3] { [0, 1, 2].map(|i| [0, 1, 2].map(|j| (0..3).map(|k| a[k][i] * b[k][j]).sum::<f64>())) };
@@ -187,7 +57,7 @@ pub fn pose_errors(est: &Cameras, gt: &Cameras) -> Option<PoseErrors> {
     let ate = (se / n).sqrt();
     let path = gt.path_length();
     let fx_gt = gt.fx * est.width as f64 / gt.width as f64;
-    Some(PoseErrors { matched: pairs.len(), ate, ate_rel: ate / path.max(1e-12), rot_deg: rot / n, focal_rel: est.fx / fx_gt - 1.0, scale: sim.s })
+    Some(PoseErrors { matched: pairs.len(), ate, ate_rel: ate / path.max(1e-12), rot_deg: rot / n, focal_rel: est.fx / fx_gt - 1.0, scale: sim.scale })
 }
 
 /// Runs the sfm stage on each scene and scores it. `params` overrides the stage's defaults (a JSON

@@ -4,7 +4,6 @@
 
 use std::path::Path;
 
-use d2rf_stages::bench_poses::{pose_errors, umeyama};
 use d2rf_stages::cameras::{CameraFrame, Cameras};
 use d2rf_stages::poses::{export_poses, match_cameras_to_frames, FramesMeta};
 use ndarray::Array2;
@@ -226,28 +225,3 @@ fn export_writes_both_formats() {
     }
 }
 
-#[test]
-fn umeyama_recovers_a_similarity() {
-    let c = cameras(10, 4, None, false);
-    let r = rot([0.9, 0.2, -0.3, 0.1]);
-    let (s, t) = (2.5, [1.0, -2.0, 0.5]);
-    let mut g = c.clone();
-    for f in &mut g.frames {
-        let p = [f.c2w[0][3], f.c2w[1][3], f.c2w[2][3]];
-        for i in 0..3 {
-            f.c2w[i][3] = s * (0..3).map(|j| r[i][j] * p[j]).sum::<f64>() + t[i];
-        }
-        let rc: Vec<[f64; 3]> = (0..3).map(|i| [0, 1, 2].map(|j| (0..3).map(|k| r[i][k] * f.c2w[k][j]).sum::<f64>())).collect();
-        for i in 0..3 {
-            for j in 0..3 {
-                f.c2w[i][j] = rc[i][j];
-            }
-        }
-    }
-    let src: Vec<[f64; 3]> = c.centres();
-    let dst: Vec<[f64; 3]> = g.centres();
-    let sim = umeyama(&src, &dst).unwrap();
-    assert!((sim.s - s).abs() < 1e-9, "scale {}", sim.s);
-    let e = pose_errors(&c, &g).unwrap();
-    assert!(e.ate < 1e-9 && e.rot_deg < 1e-5, "{e:?}");
-}
