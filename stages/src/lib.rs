@@ -21,7 +21,6 @@ pub mod synth;
 pub mod train;
 pub mod video;
 
-
 /// The Python worker package and its pinned requirements, embedded (see build.rs).
 pub const WORKERS: WorkerBundle = WorkerBundle {
     requirements: include_str!("../python/requirements.txt"),

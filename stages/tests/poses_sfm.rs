@@ -1,73 +1,30 @@
 //! The sfm and poses stages through the real worker protocol and pycolmap 4.2.1.
 //!
-//! The interpreter comes from `D2RF_PYTHON` (CI sets it; falls back to /work/devvenv/bin/python,
-//! else the tests are skipped with a note). Scenes are made by the worker's own quick test-scene
+//! The interpreter is the worker environment's (`D2RF_PYTHON`, or the managed one). Scenes are made by the worker's own quick test-scene
 //! maker (textured planes, exact cameras, Gaussian blur) at 160×90 with few frames.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::OnceLock;
 
-use d2rf_pipeline::{Progress, PythonEnv, PythonLayout, Stage, StageContext, StageError};
+use d2rf_pipeline::{Progress, PythonEnv, Stage, StageError};
 use d2rf_stages::bench_poses::pose_errors;
 use d2rf_stages::cameras::Cameras;
 use d2rf_stages::poses::{import_nsff, Poses, Sfm};
 use serde_json::{json, Value};
 
-fn python() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("D2RF_PYTHON").filter(|v| !v.is_empty()) {
-        return Some(PathBuf::from(p));
-    }
-    let dev = PathBuf::from("/work/devvenv/bin/python");
-    if dev.exists() {
-        return Some(dev);
-    }
-    eprintln!("skipping: set D2RF_PYTHON to an interpreter with the pinned worker packages");
-    None
-}
+mod common;
 
 struct Env {
-    env: PythonEnv,
-    _home: tempfile::TempDir,
+    env: &'static PythonEnv,
 }
 
 fn env() -> Option<&'static Env> {
-    static ENV: OnceLock<Option<Env>> = OnceLock::new();
-    ENV.get_or_init(|| {
-        let py = python()?;
-        let home = tempfile::tempdir().unwrap();
-        let layout = PythonLayout::resolve(&d2rf_stages::WORKERS, home.path(), Some(py));
-        let env = PythonEnv::open(&d2rf_stages::WORKERS, layout, false, &Progress::hidden()).expect("python env");
-        Some(Env { env, _home: home })
-    })
-    .as_ref()
+    static ENV: OnceLock<Env> = OnceLock::new();
+    Some(ENV.get_or_init(|| Env { env: common::worker_env() }))
 }
 
 fn run_stage(e: &Env, stage: &dyn Stage, params: Value, inputs: &[(&str, &Path)], files: &[(&str, &Path)], out: &Path) -> Result<(), StageError> {
-    let mut p = stage.default_params();
-    if let (Some(obj), Some(over)) = (p.as_object_mut(), params.as_object()) {
-        for (k, v) in over {
-            obj.insert(k.clone(), v.clone());
-        }
-    }
-    std::fs::create_dir_all(out).unwrap();
-    let scratch = out.with_extension("scratch");
-    std::fs::create_dir_all(&scratch).unwrap();
-    let inputs: BTreeMap<String, PathBuf> = inputs.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
-    let files: BTreeMap<String, PathBuf> = files.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
-    let progress = Progress::hidden();
-    let ctx = StageContext {
-        stage: stage.name(),
-        out_dir: out,
-        scratch_dir: &scratch,
-        params: &p,
-        inputs: &inputs,
-        files: &files,
-        progress: &progress,
-        python: Some(&e.env),
-        log_file: None,
-    };
-    stage.run(&ctx)
+    common::run_stage(e.env, stage, params, inputs, files, out)
 }
 
 /// A test scene (frames/, frames.json, GT transforms.json; masks/ when moving).
@@ -245,7 +202,7 @@ for i in range(6):
     if i < 5: np.savez(f"{ns}/flow_i1/{i:05d}_fwd.npz", flow=f, mask=np.ones((72, 128), bool))
     if i > 0: np.savez(f"{ns}/flow_i1/{i:05d}_bwd.npz", flow=-f, mask=np.ones((72, 128), bool))
 "#;
-    let st = std::process::Command::new(python().unwrap()).arg("-c").arg(code).arg(&sc).arg(&nsff).status().unwrap();
+    let st = std::process::Command::new(common::worker_env().layout().python()).arg("-c").arg(code).arg(&sc).arg(&nsff).status().unwrap();
     assert!(st.success());
     let out = dir.path().join("imported");
     let r = import_nsff(&e.env, &nsff, &out, &Progress::hidden()).expect("import_nsff");

@@ -3,13 +3,14 @@
 //! The interpreter is the worker environment's (`D2RF_PYTHON`, or the managed one). Tiny ONNX models are built with the `onnx` package and run
 //! through the real loading, checking, pre-processing, inference and post-processing code.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use d2rf_pipeline::{Progress, PythonEnv, Stage, StageContext, StageError};
+use d2rf_pipeline::{Progress, PythonEnv, Stage, StageError};
 use d2rf_stages::{depth::Depth, flow::Flow, masks::Masks};
 use serde_json::{json, Value};
+
+mod common;
 
 struct Env {
     env: PythonEnv,
@@ -18,44 +19,13 @@ struct Env {
 
 /// The worker environment ($D2RF_PYTHON, or the managed one, created on first need).
 fn env() -> Option<Env> {
-    let env = d2rf_stages::open_python(true).expect("the worker environment");
+    let env = common::worker_env().clone();
     let py = env.layout().python().to_path_buf();
     Some(Env { env, py })
 }
 
-/// Runs `stage` with `params` (merged over its defaults), `inputs` and `files`; returns its out_dir.
-fn run_stage(
-    e: &Env,
-    stage: &dyn Stage,
-    params: Value,
-    inputs: &[(&str, &Path)],
-    files: &[(&str, &Path)],
-    out: &Path,
-) -> Result<(), StageError> {
-    let mut p = stage.default_params();
-    if let (Some(obj), Some(over)) = (p.as_object_mut(), params.as_object()) {
-        for (k, v) in over {
-            obj.insert(k.clone(), v.clone());
-        }
-    }
-    std::fs::create_dir_all(out).unwrap();
-    let scratch = out.with_extension("scratch");
-    std::fs::create_dir_all(&scratch).unwrap();
-    let inputs: BTreeMap<String, PathBuf> = inputs.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
-    let files: BTreeMap<String, PathBuf> = files.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
-    let progress = Progress::hidden();
-    let ctx = StageContext {
-        stage: stage.name(),
-        out_dir: out,
-        scratch_dir: &scratch,
-        params: &p,
-        inputs: &inputs,
-        files: &files,
-        progress: &progress,
-        python: Some(&e.env),
-        log_file: None,
-    };
-    stage.run(&ctx)
+fn run_stage(e: &Env, stage: &dyn Stage, params: Value, inputs: &[(&str, &Path)], files: &[(&str, &Path)], out: &Path) -> Result<(), StageError> {
+    common::run_stage(&e.env, stage, params, inputs, files, out)
 }
 
 /// A synthetic scene (frames + poses + GT) written by the bench worker's scene maker.
