@@ -62,8 +62,6 @@ fn redact(s: &str, tmp: &Path) -> String {
         let tail = &word[core.len()..];
         if core.len() == 64 && core.chars().all(|c| c.is_ascii_hexdigit()) {
             out.push_str("[KEY]");
-        } else if core.ends_with('s') && core.starts_with("built") {
-            out.push_str(core);
         } else if core.ends_with('s') && core[..core.len() - 1].parse::<f64>().is_ok() {
             out.push_str("[T]s");
         } else {

@@ -17,7 +17,7 @@ use crate::stage::Stage;
 pub struct Preset {
     pub name: &'static str,
     pub about: &'static str,
-    pub overrides: Vec<(&'static str, Value)>,
+    pub overrides: Vec<(String, Value)>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -36,11 +36,13 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
     let _lock = WorkspaceLock::acquire(&a.workspace, a.wait, &format!("d2rf stage run {}", a.stage))?;
     let ws = Workspace::open(&a.workspace, None).context("opening the workspace")?;
     let mut plan = ws.read_plan().ok_or_else(|| UsageError(format!("{}: the workspace has no plan.json", a.workspace.display())))?;
-    for s in &a.set {
-        let (k, v) = d2rf_pipeline::plan::parse_override(s)?;
-        let stages: Vec<_> = graph.stages().collect();
+    if !a.set.is_empty() {
+        // The plan's own overrides, then these: resolved once, recorded in the workspace.
         let mut overrides: Vec<(String, serde_json::Value)> = plan.overrides.iter().filter_map(|o| d2rf_pipeline::plan::parse_override(o).ok()).collect();
-        overrides.push((k, v));
+        for s in &a.set {
+            overrides.push(d2rf_pipeline::plan::parse_override(s)?);
+        }
+        let stages: Vec<_> = graph.stages().collect();
         plan = d2rf_pipeline::Plan::resolve(&stages, &d2rf_stages::presets(), &plan.preset, &overrides, plan.files.clone())?;
     }
     ws.write_plan(&plan)?;

@@ -57,6 +57,10 @@ pub fn graph() -> Graph {
     Graph::new(all_stages()).expect("the built-in stage graph is valid")
 }
 
+fn frames_overrides(max_frames: u32, long_side: u32) -> Vec<(String, serde_json::Value)> {
+    vec![("frames.max_frames".into(), json!(max_frames)), ("frames.long_side".into(), json!(long_side))]
+}
+
 /// Named param sets: `smoke` (seconds; tests), `fast` (the CPU default), `paper` (the published
 /// configuration, for a GPU).
 pub fn presets() -> Vec<Preset> {
@@ -65,12 +69,12 @@ pub fn presets() -> Vec<Preset> {
         Preset {
             name: "smoke",
             about: "seconds: tests and fault injection",
-            overrides: [vec![("frames.max_frames", json!(8)), ("frames.long_side", json!(96))], train::preset_overrides("smoke")].concat(),
+            overrides: [frames_overrides(8, 96), train::preset_overrides("smoke")].concat(),
         },
         Preset {
             name: "paper",
             about: "the published configuration (940×360, 8×256 MLPs, 128 samples): for a GPU",
-            overrides: [vec![("frames.long_side", json!(940)), ("frames.max_frames", json!(0))], train::preset_overrides("paper")].concat(),
+            overrides: [frames_overrides(0, 940), train::preset_overrides("paper")].concat(),
         },
     ]
 }

@@ -27,17 +27,12 @@ pub fn default_params(preset: &str) -> Value {
     v
 }
 
-/// The `--set` overrides a pipeline preset makes to the train stage: every field of that model preset.
-pub fn preset_overrides(preset: &'static str) -> Vec<(&'static str, Value)> {
-    let v = default_params(preset);
-    let keys: Vec<&'static str> = v
-        .as_object()
-        .expect("an object")
-        .keys()
-        .filter(|k| *k != "device")
-        .map(|k| &*Box::leak(format!("train.{k}").into_boxed_str()))
-        .collect();
-    keys.into_iter().map(|k| (k, v[&k["train.".len()..]].clone())).collect()
+/// The overrides a pipeline preset makes to the train stage: every field of that model preset.
+pub fn preset_overrides(preset: &str) -> Vec<(String, Value)> {
+    match default_params(preset) {
+        Value::Object(m) => m.into_iter().filter(|(k, _)| k != "device").map(|(k, v)| (format!("train.{k}"), v)).collect(),
+        _ => unreachable!("a config serialises to an object"),
+    }
 }
 
 impl Stage for Train {
@@ -91,14 +86,7 @@ impl Stage for Train {
 
 /// `cpu`, or `cuda` / `cuda:N` in a build with the `cuda` feature.
 pub fn device(name: &str) -> Result<Device, StageError> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        n if n.starts_with("cuda") => {
-            let ordinal = n.strip_prefix("cuda:").and_then(|o| o.parse().ok()).unwrap_or(0);
-            Device::new_cuda(ordinal).map_err(|e| StageError::Params(format!("device {n}: {e} (build with --features cuda)")))
-        }
-        other => Err(StageError::Params(format!("unknown device '{other}' (cpu, cuda, cuda:N)"))),
-    }
+    d2rf_models::select_device(name).map_err(|e| StageError::Params(format!("device {name}: {e} (cuda needs a build with --features cuda)")))
 }
 
 fn read_rgb(path: &Path) -> Result<(usize, usize, Vec<f32>), StageError> {
