@@ -141,6 +141,32 @@ pub enum BenchCmd {
     Depth(BenchPriorsArgs),
     /// Motion masks: IoU against synth ground truth, seconds per frame, a real clip's masks.
     Masks(BenchPriorsArgs),
+    /// The model: full D²RF, each ablation and the sharp-video oracle on the main synth scene
+    /// (the pipeline's own priors, ground-truth camera import), scored on the sharp right views.
+    Model(BenchModelArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchModelArgs {
+    /// Where the scenes, workspaces and results go.
+    #[arg(long, default_value = "runs/bench-model")]
+    pub dir: PathBuf,
+    /// Variants to train: full, no-layered, no-kernel-opt, no-static, no-cross-time, no-defocus, oracle.
+    #[arg(long, value_delimiter = ',', default_value = "full,no-defocus,oracle,no-layered,no-kernel-opt,no-static,no-cross-time")]
+    pub variants: Vec<String>,
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+    /// Extra plan overrides for every variant (STAGE.KEY=VALUE).
+    #[arg(long = "set", value_name = "STAGE.KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Variants trained side by side (each single-threaded).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// The synth scene's seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

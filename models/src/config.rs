@@ -6,7 +6,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::field::{MlpConfig, PlaneConfig, Representation};
+use crate::field::{DensityActivation, MlpConfig, PlaneConfig, Representation};
 use crate::kernel::KernelConfig;
 
 /// The paper's ablations (Table 2) plus the NSFF-like baseline.
@@ -91,6 +91,8 @@ pub struct TrainConfig {
     pub grad_clip: f64,
     /// Std of the Gaussian noise on raw density in training (NSFF: 1.0).
     pub raw_noise_std: f64,
+    /// Raw density → σ (the paper: ReLU).
+    pub density: DensityActivation,
     pub seed: u64,
     pub ablation: Ablation,
     /// Which field representation: the paper's MLPs or factorised planes.
@@ -159,6 +161,7 @@ impl TrainConfig {
             lr_decay_steps: 0,
             grad_clip: 0.0,
             raw_noise_std: 1.0,
+            density: DensityActivation::Relu,
             seed: 0,
             ablation: Ablation::Full,
             representation: Representation::Mlp,

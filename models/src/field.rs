@@ -138,30 +138,49 @@ pub struct DynamicSample {
     pub prob_fwd: Tensor, // (N, 1)
 }
 
-/// Density activation: ReLU(raw + noise), as NSFF (no softplus).
-fn density(raw: &Tensor, noise: Option<&Tensor>) -> Result<Tensor> {
-    Ok(match noise {
-        Some(n) => (raw + n)?.relu()?,
-        None => raw.relu()?,
-    })
+/// How raw density becomes σ ≥ 0 (after the training noise is added to the raw value).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum DensityActivation {
+    /// ReLU, as NSFF and D2RF. Without `raw_noise_std` a region can die (σ = 0 with no gradient).
+    #[default]
+    Relu,
+    /// Softplus: σ > 0 everywhere, so no region dies and the 1e10 last interval makes every ray
+    /// opaque (no black holes where nothing was learned).
+    Softplus,
+}
+
+impl DensityActivation {
+    fn apply(self, raw: &Tensor, noise: Option<&Tensor>) -> Result<Tensor> {
+        let x = match noise {
+            Some(n) => (raw + n)?,
+            None => raw.clone(),
+        };
+        Ok(match self {
+            DensityActivation::Relu => x.relu()?,
+            // log(1 + e^x) = max(x, 0) + log(1 + e^−|x|), stable for any x.
+            DensityActivation::Softplus => (x.relu()? + x.abs()?.neg()?.exp()?.affine(1.0, 1.0)?.log()?)?,
+        })
+    }
 }
 
 /// The time-invariant field G_st (eq. 12).
 pub struct StaticField {
     field: Box<dyn Field>,
+    activation: DensityActivation,
 }
 
 impl StaticField {
-    pub fn new(field: Box<dyn Field>) -> Self {
-        Self { field }
+    pub fn new(field: Box<dyn Field>, activation: DensityActivation) -> Self {
+        Self { field, activation }
     }
 
-    pub fn mlp(pb: ParamBuilder, cfg: &MlpConfig) -> Result<Self> {
-        Ok(Self::new(Box::new(MlpField::new(pb, cfg, false, 1)?)))
+    pub fn mlp(pb: ParamBuilder, cfg: &MlpConfig, activation: DensityActivation) -> Result<Self> {
+        Ok(Self::new(Box::new(MlpField::new(pb, cfg, false, 1)?), activation))
     }
 
-    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig) -> Result<Self> {
-        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, false, 1)?)))
+    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig, activation: DensityActivation) -> Result<Self> {
+        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, false, 1)?), activation))
     }
 
     /// pts, dirs (N, 3); noise (N, 1) added to raw density in training.
@@ -169,7 +188,7 @@ impl StaticField {
         let raw = self.field.forward(pts, dirs, None)?;
         Ok(StaticSample {
             rgb: candle_nn::ops::sigmoid(&raw.rgb)?,
-            sigma: density(&raw.sigma, noise)?,
+            sigma: self.activation.apply(&raw.sigma, noise)?,
             blend: candle_nn::ops::sigmoid(&raw.aux)?,
         })
     }
@@ -178,19 +197,20 @@ impl StaticField {
 /// The time-varying field G_dy (eq. 11).
 pub struct DynamicField {
     field: Box<dyn Field>,
+    activation: DensityActivation,
 }
 
 impl DynamicField {
-    pub fn new(field: Box<dyn Field>) -> Self {
-        Self { field }
+    pub fn new(field: Box<dyn Field>, activation: DensityActivation) -> Self {
+        Self { field, activation }
     }
 
-    pub fn mlp(pb: ParamBuilder, cfg: &MlpConfig) -> Result<Self> {
-        Ok(Self::new(Box::new(MlpField::new(pb, cfg, true, 8)?)))
+    pub fn mlp(pb: ParamBuilder, cfg: &MlpConfig, activation: DensityActivation) -> Result<Self> {
+        Ok(Self::new(Box::new(MlpField::new(pb, cfg, true, 8)?), activation))
     }
 
-    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig) -> Result<Self> {
-        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, true, 8)?)))
+    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig, activation: DensityActivation) -> Result<Self> {
+        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, true, 8)?), activation))
     }
 
     /// pts, dirs (N, 3); time (N, 1) in [−1, 1]; noise (N, 1).
@@ -200,7 +220,7 @@ impl DynamicField {
         let prob = candle_nn::ops::sigmoid(&raw.aux.narrow(1, 6, 2)?)?;
         Ok(DynamicSample {
             rgb: candle_nn::ops::sigmoid(&raw.rgb)?,
-            sigma: density(&raw.sigma, noise)?,
+            sigma: self.activation.apply(&raw.sigma, noise)?,
             sf_bwd: sf.narrow(1, 0, 3)?,
             sf_fwd: sf.narrow(1, 3, 3)?,
             prob_bwd: prob.narrow(1, 0, 1)?,
@@ -289,40 +309,17 @@ impl PlaneField {
             cfg.resolution.max(2)
         }
     }
-
-    /// Bilinear lookup of `grid` (Ra·Rb, C) at coordinates ua, ub (N, 1) in [−1, 1].
-    fn lookup(grid: &Tensor, ua: &Tensor, ub: &Tensor, ra: usize, rb: usize) -> Result<Tensor> {
-        let n = ua.dim(0)?;
-        let cell = |u: &Tensor, r: usize| -> Result<(Tensor, Tensor)> {
-            // Grid coordinate in [0, r−1]; the cell index is a constant, the fraction carries the
-            // gradient to the point position (scene flow learns through it).
-            let g = u.affine(0.5 * (r - 1) as f64, 0.5 * (r - 1) as f64)?.clamp(0f32, (r - 1) as f32 - 1e-4)?;
-            let i0 = g.detach().floor()?;
-            let frac = (g - &i0)?;
-            Ok((i0, frac))
-        };
-        let (ia, fa) = cell(ua, ra)?;
-        let (ib, fb) = cell(ub, rb)?;
-        let base = (ia.affine(rb as f64, 0.0)? + ib)?; // (N, 1)
-        let offs = Tensor::from_vec(vec![0f32, 1.0, rb as f32, rb as f32 + 1.0], (1, 4), ua.device())?;
-        let idx = base.broadcast_add(&offs)?.flatten_all()?.to_dtype(candle_core::DType::U32)?; // (N·4)
-        let c = grid.dim(1)?;
-        let corners = grid.index_select(&idx, 0)?.reshape((n, 4, c))?;
-        let one = |f: &Tensor| -> Result<Tensor> { Ok(f.neg()?.affine(1.0, 1.0)?) };
-        // Corner weights in the order (a0,b0), (a0,b1), (a1,b0), (a1,b1).
-        let w = Tensor::cat(&[(one(&fa)? * one(&fb)?)?, (one(&fa)? * &fb)?, (&fa * one(&fb)?)?, (&fa * &fb)?], 1)?; // (N, 4)
-        Ok(corners.broadcast_mul(&w.unsqueeze(2)?)?.sum(1)?)
-    }
 }
 
 impl Field for PlaneField {
     fn forward(&self, pts: &Tensor, dirs: &Tensor, time: Option<&Tensor>) -> Result<FieldRaw> {
-        let coord = |axis: usize| -> Result<Tensor> {
-            Ok(if axis == 3 { time.expect("a time-varying field needs time").clone() } else { pts.narrow(1, axis, 1)? })
+        let coords = match time {
+            Some(t) => Tensor::cat(&[pts, t], 1)?, // (N, 4): x, y, z, t
+            None => pts.clone(),
         };
         let mut feat: Option<Tensor> = None;
         for (a, b, grid) in &self.planes {
-            let f = Self::lookup(grid, &coord(*a)?, &coord(*b)?, Self::res(&self.cfg, *a), Self::res(&self.cfg, *b))?;
+            let f = crate::grid::lookup(grid, &coords, (*a, Self::res(&self.cfg, *a)), (*b, Self::res(&self.cfg, *b)))?;
             feat = Some(match feat {
                 None => f,
                 Some(p) => (p * f)?,

@@ -27,10 +27,10 @@ impl SceneModel {
         let planes = cfg.representation == Representation::Planes;
         let statics = match (cfg.ablation.uses_static(), planes) {
             (false, _) => None,
-            (true, false) => Some(StaticField::mlp(pb.pp("static"), &cfg.static_field)?),
-            (true, true) => Some(StaticField::planes(pb.pp("static"), &cfg.planes)?),
+            (true, false) => Some(StaticField::mlp(pb.pp("static"), &cfg.static_field, cfg.density)?),
+            (true, true) => Some(StaticField::planes(pb.pp("static"), &cfg.planes, cfg.density)?),
         };
-        let dynamic = if planes { DynamicField::planes(pb.pp("dynamic"), &cfg.planes)? } else { DynamicField::mlp(pb.pp("dynamic"), &cfg.dynamic_field)? };
+        let dynamic = if planes { DynamicField::planes(pb.pp("dynamic"), &cfg.planes, cfg.density)? } else { DynamicField::mlp(pb.pp("dynamic"), &cfg.dynamic_field, cfg.density)? };
         let kernel = match cfg.ablation {
             Ablation::NoDefocus => None,
             Ablation::NoKernelOpt => Some(BlurKernel::Disk(DiskKernel::new(pb.pp("kernel"), &cfg.kernel, frames, width)?)),

@@ -115,3 +115,129 @@ pub fn poses(a: BenchPosesArgs) -> Result<ExitCode> {
     }
     Ok(ExitCode::SUCCESS)
 }
+
+/// Runs this binary with `args` (single-threaded candle, so variants can run side by side) and
+/// returns its stdout; fails with its stderr when it fails.
+fn d2rf_output(args: &[String]) -> Result<String> {
+    let exe = std::env::current_exe().context("locating the d2rf binary")?;
+    let o = Command::new(exe).args(args).env("CANDLE_NUM_THREADS", "1").env("RAYON_NUM_THREADS", "1").output().context("running d2rf")?;
+    if !o.status.success() {
+        bail!("d2rf {} failed: {}", args.join(" "), String::from_utf8_lossy(&o.stderr));
+    }
+    Ok(String::from_utf8_lossy(&o.stdout).into_owned())
+}
+
+fn read_json(path: &Path) -> Result<serde_json::Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+/// One trained and scored variant of `d2rf bench model`.
+fn model_variant(a: &crate::cli::BenchModelArgs, variant: &str, scene: &Path, sharp: &Path) -> Result<serde_json::Value> {
+    let ws = a.dir.join(format!("ws-{variant}"));
+    let src = if variant == "oracle" { sharp } else { scene };
+    let path = |p: &Path| p.to_str().map(str::to_string).context("a UTF-8 path");
+    let mut args: Vec<String> = vec!["pipeline".into(), "run".into(), path(&src.join("video.mp4"))?, "-w".into(), path(&ws)?];
+    args.extend(["--poses".into(), path(&src.join("transforms.json"))?, "--preset".into(), a.preset.clone()]);
+    args.extend(["--set".into(), "render.video_frames=0".into()]);
+    if !matches!(variant, "full" | "oracle") {
+        args.extend(["--ablation".into(), variant.to_string()]);
+    }
+    for s in &a.set {
+        args.extend(["--set".into(), s.clone()]);
+    }
+    d2rf_output(&args)?;
+    // The oracle is scored against the same sharp right views as every other variant.
+    let eval = d2rf_output(&["eval".into(), "-w".into(), path(&ws)?, "--gt".into(), path(scene)?, "--json".into()])?;
+    let eval: serde_json::Value = serde_json::from_str(&eval).context("parsing d2rf eval --json")?;
+    let artifact = |stage: &str| -> Result<std::path::PathBuf> {
+        let p = read_json(&ws.join("current").join(format!("{stage}.json")))?;
+        Ok(ws.join("cache").join(format!("{stage}-v{}", p["version"])).join(p["key"].as_str().context("a key")?))
+    };
+    let train = read_json(&artifact("train")?.join("summary.json"))?;
+    let render = read_json(&artifact("render")?.join("summary.json"))?;
+    let m = &eval["renders"]["mean"];
+    Ok(json!({
+        "variant": variant,
+        "psnr": m["psnr"], "ssim": m["ssim"], "psnr_dynamic": m["psnr_dynamic"], "ssim_dynamic": m["ssim_dynamic"],
+        "train_s": train["seconds"], "s_per_step": train["seconds_per_step"], "steps": train["step"],
+        "peak_rss_mib": train["peak_rss_mib"], "render_s_per_frame": render["seconds_per_frame"],
+        "workspace": ws,
+    }))
+}
+
+/// `d2rf bench model`: every variant on the main synth scene, then the goals' differences.
+pub fn model(a: crate::cli::BenchModelArgs) -> Result<ExitCode> {
+    const KNOWN: [&str; 7] = ["full", "no-layered", "no-kernel-opt", "no-static", "no-cross-time", "no-defocus", "oracle"];
+    if let Some(v) = a.variants.iter().find(|v| !KNOWN.contains(&v.as_str())) {
+        return Err(super::UsageError(format!("unknown variant `{v}` (one of {})", KNOWN.join(", "))).into());
+    }
+    std::fs::create_dir_all(&a.dir)?;
+    let (scene, sharp) = (a.dir.join("scene"), a.dir.join("scene-sharp"));
+    let seed = a.seed.to_string();
+    for (dir, extra) in [(&scene, None), (&sharp, Some("--sharp"))] {
+        if !dir.join("scene.json").exists() {
+            let mut args = vec!["synth".to_string(), dir.to_str().context("a UTF-8 path")?.to_string(), "--seed".into(), seed.clone()];
+            args.extend(extra.map(str::to_string));
+            d2rf_output(&args)?;
+        }
+    }
+    let t0 = Instant::now();
+    let queue = std::sync::Mutex::new(a.variants.iter().enumerate().collect::<Vec<_>>());
+    let results = std::sync::Mutex::new(vec![None; a.variants.len()]);
+    std::thread::scope(|s| {
+        for _ in 0..a.jobs.max(1) {
+            s.spawn(|| loop {
+                let Some((i, v)) = queue.lock().expect("queue").pop() else { break };
+                let r = model_variant(&a, v, &scene, &sharp);
+                if !a.json {
+                    match &r {
+                        Ok(r) => eprintln!("{v}: {:.2} dB after {:.0} s", r["psnr"].as_f64().unwrap_or(f64::NAN), r["train_s"].as_f64().unwrap_or(f64::NAN)),
+                        Err(e) => eprintln!("{v}: failed: {e:#}"),
+                    }
+                }
+                results.lock().expect("results")[i] = Some(r.map_err(|e| format!("{e:#}")));
+            });
+        }
+    });
+    let results: Vec<serde_json::Value> = results
+        .into_inner()
+        .expect("results")
+        .into_iter()
+        .zip(&a.variants)
+        .map(|(r, v)| match r {
+            Some(Ok(j)) => j,
+            Some(Err(e)) => json!({"variant": v, "error": e}),
+            None => json!({"variant": v, "error": "not run"}),
+        })
+        .collect();
+    let psnr = |name: &str| results.iter().find(|r| r["variant"] == name).and_then(|r| r["psnr"].as_f64());
+    let gap = |x: &str, y: &str| Some(psnr(x)? - psnr(y)?);
+    let report = json!({
+        "preset": a.preset, "set": a.set, "wall_s": t0.elapsed().as_secs_f64(), "variants": results,
+        "full_minus_no_defocus_db": gap("full", "no-defocus"), "oracle_minus_full_db": gap("oracle", "full"),
+        "goals": {"full_minus_no_defocus_db": ">= 1.5", "oracle_minus_full_db": "<= 1.0", "train_s": "<= 2700"},
+    });
+    std::fs::write(a.dir.join("results.json"), serde_json::to_vec_pretty(&report)?)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    let f = |v: &serde_json::Value, d: usize| v.as_f64().map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
+    println!("{:<14} {:>7} {:>6} {:>9} {:>9} {:>8} {:>7} {:>9} {:>9}", "variant", "PSNR", "SSIM", "PSNR(dyn)", "SSIM(dyn)", "train s", "s/step", "render s", "peak MiB");
+    for r in &results {
+        if let Some(e) = r["error"].as_str() {
+            println!("{:<14} failed: {e}", r["variant"].as_str().unwrap_or("?"));
+            continue;
+        }
+        println!(
+            "{:<14} {:>7} {:>6} {:>9} {:>9} {:>8} {:>7} {:>9} {:>9}",
+            r["variant"].as_str().unwrap_or("?"),
+            f(&r["psnr"], 2), f(&r["ssim"], 3), f(&r["psnr_dynamic"], 2), f(&r["ssim_dynamic"], 3),
+            f(&r["train_s"], 0), f(&r["s_per_step"], 3), f(&r["render_s_per_frame"], 2), f(&r["peak_rss_mib"], 0)
+        );
+    }
+    println!("full − no-defocus: {} dB (goal ≥ +1.5); oracle − full: {} dB (goal ≤ 1.0)", f(&report["full_minus_no_defocus_db"], 2), f(&report["oracle_minus_full_db"], 2));
+    println!("results: {}", a.dir.join("results.json").display());
+    Ok(ExitCode::SUCCESS)
+}

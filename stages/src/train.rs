@@ -76,12 +76,20 @@ impl Stage for Train {
         let mut s = serde_json::to_value(&summary).expect("summaries serialise");
         s["frames"] = Value::from(dataset.frames.len());
         s["device"] = Value::String(device_name);
+        s["peak_rss_mib"] = peak_rss_mib().map_or(Value::Null, Value::from);
         if let Some(m) = s.as_object_mut() {
             m.remove("model_dir");
         }
         std::fs::write(ctx.out_dir.join("summary.json"), serde_json::to_vec_pretty(&s).expect("JSON")).map_err(|e| StageError::io("writing summary.json", e))?;
         Ok(())
     }
+}
+
+/// The process's peak resident memory (Linux `VmHWM`), in MiB.
+fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: f64 = status.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kib / 1024.0)
 }
 
 /// `cpu`, or `cuda` / `cuda:N` in a build with the `cuda` feature.
