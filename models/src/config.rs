@@ -73,6 +73,9 @@ pub struct TrainConfig {
     /// stops and the photometric masks start at `decay_iter`; depth and flow weights are divided
     /// by 10 every `decay_iter` steps.
     pub decay_iter: usize,
+    /// The step the blur kernel switches on (None: `decay_iter`, as the paper). Earlier gives
+    /// the kernel and the sharp field more steps to co-evolve in a short run.
+    pub kernel_start: Option<usize>,
     /// Random rays per step before `decay_iter`.
     pub rays: usize,
     /// Extra rays hard-mined from the motion mask before `decay_iter`.
@@ -152,6 +155,7 @@ impl TrainConfig {
             preset: "paper".into(),
             iterations: 300_000,
             decay_iter: 32_000,
+            kernel_start: None,
             rays: 1024,
             hard_rays: 512,
             kernel_rays: 512,
@@ -183,28 +187,33 @@ impl TrainConfig {
         }
     }
 
-    /// The CPU default: small MLPs, 32 samples, a few thousand steps (see the crate docs for the
-    /// measured seconds per step).
+    /// The CPU default: factorised planes at one grid point per pixel (several times faster to fit
+    /// than the paper's MLPs on a CPU: measured in the crate docs), 24 samples, 2000 steps; the
+    /// depth prior is kept strong (0.1) for the first 1000 steps, so geometry forms before the
+    /// kernel starts.
     pub fn fast() -> Self {
         let field = MlpConfig { depth: 4, width: 64, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
         Self {
             preset: "fast".into(),
-            iterations: 3000,
-            decay_iter: 300,
+            iterations: 2000,
+            decay_iter: 1000,
             rays: 192,
             hard_rays: 64,
             // 64 pixels × 5 kernel rays keep the kernel stage near the warm-up's cost per step.
             kernel_rays: 64,
             late_rays: 64,
             samples: 24,
-            lr: 1e-3,
+            lr: 1e-2,
             grad_clip: 10.0,
             raw_noise_std: 1.0,
+            representation: Representation::Planes,
+            planes: PlaneConfig::default(),
             kernel: KernelConfig { hidden: 32, depth: 2, embed_dim: 16, ..KernelConfig::default() },
             kernel_cross_time: false,
             chain: false,
             static_field: field.clone(),
             dynamic_field: field,
+            weights: LossWeights { depth: 0.1, ..LossWeights::default() },
             checkpoint_every: 250,
             log_every: 25,
             snapshot_every: 50,
@@ -226,9 +235,13 @@ impl TrainConfig {
             samples: 8,
             lr: 1e-3,
             grad_clip: 10.0,
+            // The paper's representation, small: the tests that use `smoke` cover the MLP path
+            // (they switch to planes where they test those).
+            representation: Representation::Mlp,
+            weights: LossWeights::default(),
             kernel: KernelConfig { hidden: 16, depth: 1, embed_dim: 4, ..KernelConfig::default() },
             chain: true,
-            planes: PlaneConfig { resolution: 16, time_resolution: 4, channels: 4, hidden: 16, dir_freqs: 2 },
+            planes: PlaneConfig { cells_per_pixel: 1.0, depth_resolution: 8, time_resolution: 4, channels: 4, hidden: 16, dir_freqs: 2 },
             static_field: field.clone(),
             dynamic_field: field,
             checkpoint_every: 8,
@@ -281,8 +294,13 @@ impl TrainConfig {
         self.lr * 0.1f64.powf(step as f64 / period.max(1) as f64)
     }
 
+    /// The step the blur kernel switches on.
+    pub fn kernel_start(&self) -> usize {
+        self.kernel_start.unwrap_or(self.decay_iter)
+    }
+
     /// Whether the blur kernel is used at `step`.
     pub fn kernel_active(&self, step: usize) -> bool {
-        self.ablation.uses_kernel() && step >= self.decay_iter
+        self.ablation.uses_kernel() && step >= self.kernel_start()
     }
 }

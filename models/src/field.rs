@@ -179,8 +179,8 @@ impl StaticField {
         Ok(Self::new(Box::new(MlpField::new(pb, cfg, false, 1)?), activation))
     }
 
-    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig, activation: DensityActivation) -> Result<Self> {
-        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, false, 1)?), activation))
+    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig, res: [usize; 4], activation: DensityActivation) -> Result<Self> {
+        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, res, false, 1)?), activation))
     }
 
     /// pts, dirs (N, 3); noise (N, 1) added to raw density in training.
@@ -209,8 +209,8 @@ impl DynamicField {
         Ok(Self::new(Box::new(MlpField::new(pb, cfg, true, 8)?), activation))
     }
 
-    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig, activation: DensityActivation) -> Result<Self> {
-        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, true, 8)?), activation))
+    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig, res: [usize; 4], activation: DensityActivation) -> Result<Self> {
+        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, res, true, 8)?), activation))
     }
 
     /// pts, dirs (N, 3); time (N, 1) in [−1, 1]; noise (N, 1).
@@ -235,9 +235,12 @@ impl DynamicField {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct PlaneConfig {
-    /// Grid resolution along x, y, z (the NDC cube [−1, 1]³).
-    pub resolution: usize,
-    /// Grid resolution along time.
+    /// Grid points along NDC x and y per pixel of the training images (NDC x, y span the image:
+    /// 1.0 resolves single pixels, which a sharp field needs; 0.5 cannot be sharper than ~2 px).
+    pub cells_per_pixel: f32,
+    /// Grid points along NDC depth.
+    pub depth_resolution: usize,
+    /// Grid points along time (0: one per frame).
     pub time_resolution: usize,
     /// Feature channels per plane.
     pub channels: usize,
@@ -249,7 +252,16 @@ pub struct PlaneConfig {
 
 impl Default for PlaneConfig {
     fn default() -> Self {
-        Self { resolution: 96, time_resolution: 24, channels: 16, hidden: 64, dir_freqs: 2 }
+        Self { cells_per_pixel: 1.0, depth_resolution: 64, time_resolution: 0, channels: 16, hidden: 64, dir_freqs: 2 }
+    }
+}
+
+impl PlaneConfig {
+    /// Grid points along x, y, z and t for `width`×`height` images and `frames` frames.
+    pub fn resolution(&self, width: usize, height: usize, frames: usize) -> [usize; 4] {
+        let along = |px: usize| ((px as f32 * self.cells_per_pixel).round() as usize).max(2);
+        let t = if self.time_resolution == 0 { frames } else { self.time_resolution };
+        [along(width), along(height), self.depth_resolution.max(2), t.max(2)]
     }
 }
 
@@ -266,6 +278,8 @@ pub enum Representation {
 
 pub struct PlaneField {
     cfg: PlaneConfig,
+    /// Grid points along x, y, z, t.
+    res: [usize; 4],
     /// (axis a, axis b, grid (Ra·Rb, C)); axes 0..3 = x, y, z, 3 = t.
     planes: Vec<(usize, usize, Tensor)>,
     decode: Linear,
@@ -276,14 +290,15 @@ pub struct PlaneField {
 }
 
 impl PlaneField {
-    pub fn new(pb: ParamBuilder, cfg: &PlaneConfig, with_time: bool, n_aux: usize) -> Result<Self> {
+    /// `res`: grid points along x, y, z, t ([`PlaneConfig::resolution`]).
+    pub fn new(pb: ParamBuilder, cfg: &PlaneConfig, res: [usize; 4], with_time: bool, n_aux: usize) -> Result<Self> {
         let mut pairs = vec![(0, 1), (0, 2), (1, 2)];
         if with_time {
             pairs.extend([(0, 3), (1, 3), (2, 3)]);
         }
         let mut planes = Vec::new();
         for (a, b) in pairs {
-            let (ra, rb) = (Self::res(cfg, a), Self::res(cfg, b));
+            let (ra, rb) = (res[a], res[b]);
             // Multiplicative combination: start near 1 (K-planes: space U(0.1, 0.5), time 1).
             let g = pb.get((ra * rb, cfg.channels), &format!("plane_{a}{b}"), crate::params::Init::UniformIn(0.9, 1.1))?;
             planes.push((a, b, g));
@@ -293,6 +308,7 @@ impl PlaneField {
         let dir_dim = encoded_dim(3, cfg.dir_freqs);
         Ok(Self {
             cfg: cfg.clone(),
+            res,
             planes,
             decode: Linear::new(pb.pp("decode"), c, h)?,
             sigma: Linear::new(pb.pp("sigma"), h, 1)?,
@@ -300,14 +316,6 @@ impl PlaneField {
             rgb_hidden: Linear::new(pb.pp("rgb_hidden"), h + dir_dim, h / 2)?,
             rgb_out: Linear::new(pb.pp("rgb_out"), h / 2, 3)?,
         })
-    }
-
-    fn res(cfg: &PlaneConfig, axis: usize) -> usize {
-        if axis == 3 {
-            cfg.time_resolution.max(2)
-        } else {
-            cfg.resolution.max(2)
-        }
     }
 }
 
@@ -319,7 +327,7 @@ impl Field for PlaneField {
         };
         let mut feat: Option<Tensor> = None;
         for (a, b, grid) in &self.planes {
-            let f = crate::grid::lookup(grid, &coords, (*a, Self::res(&self.cfg, *a)), (*b, Self::res(&self.cfg, *b)))?;
+            let f = crate::grid::lookup(grid, &coords, (*a, self.res[*a]), (*b, self.res[*b]))?;
             feat = Some(match feat {
                 None => f,
                 Some(p) => (p * f)?,

@@ -8,23 +8,24 @@
 //! - [`TrainedModel::load`] that directory;
 //! - [`TrainedModel::render`] any [`Camera`] (user world frame) at any time in [0, 1].
 //!
-//! # Presets (measured on the 2-core dev machine, 24-frame 192×108 synthetic scene,
-//! `cargo test --release -p d2rf-models --test experiment -- --ignored`)
+//! # Presets (measured on the 2-core dev machine, the demo scene: 24 frames, 192×108)
 //!
 //! | preset | fields | samples | rays/step (warm-up → kernel) | s/step | steps |
 //! |---|---|---|---|---|---|
 //! | `smoke` | 2×32 MLPs | 8 | 32+16 → 16×5 | ~0.01 (16×12 px) | 24 |
-//! | `fast` | 4×64 MLPs, PE 8/4/4 | 24 | 192+64 → 64×5 | 0.4–0.6 single-threaded (1.0 with 3 builds beside it) | 3000 |
+//! | `fast` | planes, 1 grid point per pixel, 16 channels | 24 | 192+64 → 64×5 | 0.11–0.15 single-threaded | 2000 |
 //! | `paper` | 8×256 MLPs, PE 10/10/4 | 128 | 1024+512 → 512×5 | (GPU) | 300k |
 //!
+//! `fast` was the 4×64 MLP until the plane field got a fused CPU lookup ([`grid`]): on the demo
+//! with the pipeline's priors the MLP reached 20.1 dB on the novel right views after 3000 steps in
+//! 1607 s; planes reach ~23.4 dB after 2000 steps in ~250 s (`d2rf bench model`, README).
 //! On a shared, oversubscribed CPU candle's spinning thread pool costs up to 2× (perf: 40 % in
-//! `BarrierGuard::drop`); `CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=1` (or a low
-//! `CANDLE_BARRIER_POOL_SPIN_LIMIT`) set by the binary before any candle call avoids it.
-//! `representation: planes` (factorised K-planes-style grids) is an alternative `Field`; at 400
-//! steps it was not better than the MLP (16.6 vs 17.4 dB), so `fast` keeps the MLP.
+//! `BarrierGuard::drop`); run with `CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=1` there (`d2rf bench
+//! model` sets them for its side-by-side runs).
 //!
 //! Modules, in the order a reader meets them: [`camera`] (rays, NDC, scene normalisation),
-//! [`encoding`], [`field`] (the `Field` trait, static and dynamic fields), [`kernel`] (sparse
+//! [`encoding`], [`field`] (the `Field` trait, static and dynamic fields), [`grid`] (the plane
+//! field's fused lookup), [`kernel`] (sparse
 //! deformable blur kernel), [`render`] (volume and layered DoF rendering), [`loss`], [`config`],
 //! [`scene`] (the model and its evaluation on rays), [`optim`], [`mod@train`], [`trained`].
 

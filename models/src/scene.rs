@@ -21,16 +21,17 @@ pub struct SceneModel {
 
 impl SceneModel {
     /// Built in a fixed order from `cfg.seed`, so the same config gives the same initial weights.
-    pub fn new(cfg: &TrainConfig, frames: usize, width: usize, device: &Device) -> Result<Self> {
+    pub fn new(cfg: &TrainConfig, frames: usize, (width, height): (usize, usize), device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
         let pb = ParamBuilder::new(&varmap, cfg.seed, device);
         let planes = cfg.representation == Representation::Planes;
+        let res = cfg.planes.resolution(width, height, frames);
         let statics = match (cfg.ablation.uses_static(), planes) {
             (false, _) => None,
             (true, false) => Some(StaticField::mlp(pb.pp("static"), &cfg.static_field, cfg.density)?),
-            (true, true) => Some(StaticField::planes(pb.pp("static"), &cfg.planes, cfg.density)?),
+            (true, true) => Some(StaticField::planes(pb.pp("static"), &cfg.planes, res, cfg.density)?),
         };
-        let dynamic = if planes { DynamicField::planes(pb.pp("dynamic"), &cfg.planes, cfg.density)? } else { DynamicField::mlp(pb.pp("dynamic"), &cfg.dynamic_field, cfg.density)? };
+        let dynamic = if planes { DynamicField::planes(pb.pp("dynamic"), &cfg.planes, res, cfg.density)? } else { DynamicField::mlp(pb.pp("dynamic"), &cfg.dynamic_field, cfg.density)? };
         let kernel = match cfg.ablation {
             Ablation::NoDefocus => None,
             Ablation::NoKernelOpt => Some(BlurKernel::Disk(DiskKernel::new(pb.pp("kernel"), &cfg.kernel, frames, width)?)),

@@ -40,7 +40,7 @@ pub const MODEL_DIR: &str = "model";
 pub const MODEL_WEIGHTS: &str = "model.safetensors";
 pub const MODEL_META: &str = "model.json";
 /// Bumped when the checkpoint or model format changes.
-pub const FORMAT_VERSION: u32 = 1;
+pub const FORMAT_VERSION: u32 = 2;
 
 /// Reported to the caller's callback every `log_every` steps.
 #[derive(Debug, Clone, Serialize)]
@@ -179,7 +179,7 @@ fn step_rng(seed: u64, step: usize) -> StdRng {
 }
 
 fn stage_name(cfg: &TrainConfig, step: usize) -> &'static str {
-    if step < cfg.decay_iter {
+    if step < cfg.kernel_start() {
         "warmup"
     } else if step < 2 * cfg.decay_iter {
         "kernel"
@@ -217,7 +217,7 @@ impl<'a> Trainer<'a> {
                 motion_pixels,
             });
         }
-        let model = SceneModel::new(cfg, n, data.width, device)?;
+        let model = SceneModel::new(cfg, n, (data.width, data.height), device)?;
         let intr = Intrinsics { fx: data.fx, fy: data.fy, cx: data.cx, cy: data.cy };
         Ok(Self { cfg, data, norm, intr, frames, model, device: device.clone() })
     }
@@ -227,8 +227,9 @@ impl<'a> Trainer<'a> {
         let (w, h) = (self.data.width, self.data.height);
         let frame = rng.gen_range(0..self.data.frames.len());
         let pf = &self.frames[frame];
-        let (n_rand, n_hard) = if step < cfg.decay_iter {
-            (cfg.rays, if pf.motion_pixels.is_empty() { 0 } else { cfg.hard_rays })
+        // Without a kernel (warm-up, or `no-defocus`: NSFF keeps its ray count) the warm-up counts.
+        let (n_rand, n_hard) = if !cfg.kernel_active(step) {
+            (cfg.rays, if pf.motion_pixels.is_empty() || step >= cfg.decay_iter { 0 } else { cfg.hard_rays })
         } else if step < 2 * cfg.decay_iter {
             (cfg.kernel_rays, 0)
         } else {

@@ -341,8 +341,8 @@ fn plane_lookup_is_bilinear_with_position_gradients() {
     use d2rf_models::params::ParamBuilder;
     let vm = candle_nn::VarMap::new();
     let pb = ParamBuilder::new(&vm, 3, &DEV);
-    let cfg = PlaneConfig { resolution: 5, time_resolution: 3, channels: 2, hidden: 8, dir_freqs: 0 };
-    let field = PlaneField::new(pb, &cfg, false, 1).unwrap();
+    let cfg = PlaneConfig { channels: 2, hidden: 8, dir_freqs: 0, ..PlaneConfig::default() };
+    let field = PlaneField::new(pb, &cfg, [5, 4, 6, 3], false, 1).unwrap();
     let dirs = Tensor::zeros((1, 3), DType::F32, &DEV).unwrap();
     let sigma_at = |p: [f32; 3]| -> f32 {
         let pts = Tensor::from_vec(p.to_vec(), (1, 3), &DEV).unwrap();

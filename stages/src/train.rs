@@ -40,7 +40,7 @@ impl Stage for Train {
         "train"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "poses", "depth", "flow", "masks"]
