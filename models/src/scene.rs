@@ -149,4 +149,65 @@ impl SceneModel {
         let alpha = alpha_from_density(&dy.sigma.reshape((m, s))?, &rays.dists)?;
         Ok(Warped { rgb: dy.rgb.reshape((m, s, 3))?, alpha, dy })
     }
+
+    /// The dynamic field at two warped point sets (each M·S, 3) at times `t_a` and `t_b`, as one
+    /// field evaluation (one pass over each grid or weight matrix instead of two); same results
+    /// as two [`SceneModel::evaluate_warped`] calls.
+    pub fn evaluate_warped_pair(&self, rays: &RaySet, (pts_a, t_a): (&Tensor, f32), (pts_b, t_b): (&Tensor, f32), noise: Option<&Tensor>) -> Result<(Warped, Warped)> {
+        let (m, s) = (rays.rays(), rays.samples());
+        let n = m * s;
+        let dev = pts_a.device();
+        let dirs = rays.flat_dirs()?;
+        let time = Tensor::cat(&[time_tensor(n, t_a, dev)?, time_tensor(n, t_b, dev)?], 0)?;
+        let noise = match noise {
+            Some(z) => Some(Tensor::cat(&[z, z], 0)?),
+            None => None,
+        };
+        let dy = self.dynamic.forward(&Tensor::cat(&[pts_a, pts_b], 0)?, &Tensor::cat(&[&dirs, &dirs], 0)?, &time, noise.as_ref())?;
+        let part = |i: usize| -> Result<Warped> {
+            let cut = |x: &Tensor| x.narrow(0, i * n, n);
+            let dy = DynamicSample {
+                rgb: cut(&dy.rgb)?,
+                sigma: cut(&dy.sigma)?,
+                sf_bwd: cut(&dy.sf_bwd)?,
+                sf_fwd: cut(&dy.sf_fwd)?,
+                prob_bwd: cut(&dy.prob_bwd)?,
+                prob_fwd: cut(&dy.prob_fwd)?,
+            };
+            let alpha = alpha_from_density(&dy.sigma.reshape((m, s))?, &rays.dists)?;
+            Ok(Warped { rgb: dy.rgb.reshape((m, s, 3))?, alpha, dy })
+        };
+        Ok((part(0)?, part(1)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::Representation;
+
+    /// One batched evaluation of two warped point sets equals two separate evaluations.
+    #[test]
+    fn warped_pair_equals_two_warped_evaluations() {
+        let dev = Device::Cpu;
+        for representation in [Representation::Mlp, Representation::Planes] {
+            let cfg = TrainConfig { representation, ..TrainConfig::preset("smoke").unwrap() };
+            let model = SceneModel::new(&cfg, 4, (16, 12), &dev).unwrap();
+            let (m, s) = (5, 6);
+            let pts = Tensor::rand(-1f32, 1.0, (m, s, 3), &dev).unwrap();
+            let dirs = Tensor::rand(-1f32, 1.0, (m, 3), &dev).unwrap();
+            let z = Tensor::rand(0f32, 1.0, (m, s), &dev).unwrap();
+            let rays = RaySet { pts, dirs, z: z.clone(), dists: z };
+            let a = Tensor::rand(-1f32, 1.0, (m * s, 3), &dev).unwrap();
+            let b = Tensor::rand(-1f32, 1.0, (m * s, 3), &dev).unwrap();
+            let noise = Tensor::rand(0f32, 1.0, (m * s, 1), &dev).unwrap();
+            let (pa, pb) = model.evaluate_warped_pair(&rays, (&a, -0.5), (&b, 0.25), Some(&noise)).unwrap();
+            let qa = model.evaluate_warped(&rays, &a, -0.5, Some(&noise)).unwrap();
+            let qb = model.evaluate_warped(&rays, &b, 0.25, Some(&noise)).unwrap();
+            for (x, y) in [(&pa.rgb, &qa.rgb), (&pa.alpha, &qa.alpha), (&pb.rgb, &qb.rgb), (&pb.alpha, &qb.alpha), (&pb.dy.sf_fwd, &qb.dy.sf_fwd), (&pa.dy.prob_bwd, &qa.dy.prob_bwd)] {
+                let d = (x - y).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(d < 1e-5, "{representation:?}: differs by {d}");
+            }
+        }
+    }
 }

@@ -333,8 +333,7 @@ impl<'a> Trainer<'a> {
         let pts = centre.flat_pts()?;
         let sf_fwd = self.cut_far_flow(&ev.dy.sf_fwd, &pts)?; // (R·S, 3)
         let sf_bwd = self.cut_far_flow(&ev.dy.sf_bwd, &pts)?;
-        let post = self.model.evaluate_warped(&centre, &(&pts + &sf_fwd)?, pf.t_post, noise.as_ref())?;
-        let prev = self.model.evaluate_warped(&centre, &(&pts + &sf_bwd)?, pf.t_prev, noise.as_ref())?;
+        let (post, prev) = self.model.evaluate_warped_pair(&centre, (&(&pts + &sf_fwd)?, pf.t_post), (&(&pts + &sf_bwd)?, pf.t_prev), noise.as_ref())?;
 
         let dyn_c = volume_render(&ev.alpha_dy, &ev.rgb_dy)?;
         let (full_c, w_dd) = match (&ev.alpha_st, &ev.rgb_st) {
@@ -531,10 +530,7 @@ impl<'a> Trainer<'a> {
         let pts = rays.flat_pts()?;
         let fwd = self.cut_far_flow(&ev.dy.sf_fwd, &pts)?;
         let bwd = self.cut_far_flow(&ev.dy.sf_bwd, &pts)?;
-        Ok((
-            self.model.evaluate_warped(rays, &(&pts + fwd)?, pf.t_post, noise)?,
-            self.model.evaluate_warped(rays, &(&pts + bwd)?, pf.t_prev, noise)?,
-        ))
+        self.model.evaluate_warped_pair(rays, (&(&pts + fwd)?, pf.t_post), (&(&pts + bwd)?, pf.t_prev), noise)
     }
 }
 
