@@ -299,3 +299,27 @@ fn demo_end_to_end_smoke() {
     assert_eq!(v["run"]["poses"]["registered"], 24);
     assert!(v["run"]["poses"]["ate_fraction"].as_f64().unwrap() < 1e-4, "imported cameras are the ground truth");
 }
+
+/// `d2rf bench model` end to end on the smoke preset: the defocused and the sharp scene are
+/// synthesised, each variant runs the whole pipeline and is scored; the differences are reported.
+#[test]
+fn bench_model_trains_and_scores_each_variant() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("bm");
+    let o = d2rf(&["bench", "model", "--dir", dir.to_str().unwrap(), "--preset", "smoke", "--variants", "full,oracle", "--json"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let variants = v["variants"].as_array().unwrap();
+    assert_eq!(variants.iter().map(|r| r["variant"].as_str().unwrap()).collect::<Vec<_>>(), ["full", "oracle"]);
+    for r in variants {
+        assert!(r["psnr"].as_f64().is_some_and(|p| p.is_finite() && p > 5.0), "{r}");
+        assert!(r["train_s"].as_f64().unwrap() > 0.0 && r["peak_rss_mib"].as_f64().unwrap() > 10.0, "{r}");
+    }
+    let gap = v["oracle_minus_full_db"].as_f64().unwrap();
+    assert!((gap - (variants[1]["psnr"].as_f64().unwrap() - variants[0]["psnr"].as_f64().unwrap())).abs() < 1e-9);
+    assert!(dir.join("results.json").exists() && dir.join("scene-sharp/scene.json").exists());
+    // An unknown variant is a usage error.
+    let o = d2rf(&["bench", "model", "--dir", dir.to_str().unwrap(), "--variants", "full,bogus"]);
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+}
