@@ -8,7 +8,7 @@
 //! The work is done by the Python worker `flow` (OpenCV / onnxruntime), pairs in parallel threads.
 
 use d2rf_pipeline::{Stage, StageContext, StageError};
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
 use serde_json::Value;
 
 /// OpenCV DIS optical flow settings (OpenCV's names). Defaults are tuned (see the README's bench).
@@ -51,6 +51,13 @@ impl Default for DisParams {
 }
 
 impl DisParams {
+    /// The flow stage's DIS default (`vision_flow.FLOW_DIS_DEFAULTS`): the tuned default with patch
+    /// stride 5 and no variational refinement, about 1.1× DIS medium's time per direction; the stage's
+    /// edge-aware fill (`fill_max_error_px`) does the smoothing instead. Depth and masks keep `default()`.
+    pub fn flow_default() -> Self {
+        DisParams { patch_stride: 5, var_iters: 0, ..DisParams::default() }
+    }
+
     pub fn validate(&self, stage: &str) -> Result<(), StageError> {
         if !["ultrafast", "fast", "medium"].contains(&self.preset.as_str()) {
             return Err(StageError::Params(format!("{stage}: dis.preset must be ultrafast, fast or medium, got {:?}", self.preset)));
@@ -135,6 +142,8 @@ pub struct FlowParams {
     pub method: String,
     /// Classical flow is computed at this scale of the frames and rescaled back (u·W/w, v·H/h).
     pub scale: f64,
+    /// DIS settings; the keys given override `DisParams::flow_default()`.
+    #[serde(default = "DisParams::flow_default", deserialize_with = "flow_dis")]
     pub dis: DisParams,
     /// NSFF's consistency check: |f + b(x+f)| < alpha·(|f| + |b(x+f)|) + beta.
     pub consistency_alpha: f64,
@@ -151,6 +160,27 @@ pub struct FlowParams {
     pub fill_inconsistent: bool,
     pub fill_lambda: f64,
     pub fill_sigma: f64,
+    /// Also filled: the pixels whose forward-backward error |f + b(x+f)| is ≥ this (px), i.e. the fill
+    /// replaces the flow everywhere but where both directions agree closely.
+    pub fill_max_error_px: f64,
+    /// The fill is solved on a grid at most this wide (px; 0 = the frames' size) and interpolated back.
+    pub fill_width: u32,
+}
+
+/// `dis` given partially: the missing keys come from `DisParams::flow_default()`, not `default()`.
+fn flow_dis<'de, D: Deserializer<'de>>(d: D) -> Result<DisParams, D::Error> {
+    use serde::de::Error;
+    let mut v = serde_json::to_value(DisParams::flow_default()).map_err(D::Error::custom)?;
+    match Value::deserialize(d)? {
+        Value::Null => {}
+        Value::Object(given) => {
+            for (k, x) in given {
+                v[k] = x;
+            }
+        }
+        other => return Err(D::Error::custom(format!("dis must be an object, got {other}"))),
+    }
+    serde_json::from_value(v).map_err(D::Error::custom)
 }
 
 impl Default for FlowParams {
@@ -158,7 +188,7 @@ impl Default for FlowParams {
         FlowParams {
             method: "auto".into(),
             scale: 1.0,
-            dis: DisParams::default(),
+            dis: DisParams::flow_default(),
             consistency_alpha: 0.5,
             consistency_beta: 0.5,
             onnx: OnnxParams::default(),
@@ -167,6 +197,8 @@ impl Default for FlowParams {
             fill_inconsistent: true,
             fill_lambda: 5.0,
             fill_sigma: 8.0,
+            fill_max_error_px: 0.5,
+            fill_width: 256,
         }
     }
 }
@@ -190,6 +222,12 @@ impl FlowParams {
         if !(self.fill_lambda.is_finite() && self.fill_lambda > 0.0 && self.fill_sigma.is_finite() && self.fill_sigma > 0.0) {
             return Err(StageError::Params("flow: fill_lambda and fill_sigma must be > 0".into()));
         }
+        if !(self.fill_max_error_px.is_finite() && self.fill_max_error_px > 0.0) {
+            return Err(StageError::Params("flow: fill_max_error_px must be > 0".into()));
+        }
+        if self.fill_width != 0 && self.fill_width < 16 {
+            return Err(StageError::Params("flow: fill_width must be 0 (the frames' size) or ≥ 16".into()));
+        }
         self.dis.validate("flow")?;
         self.onnx.validate("flow")
     }
@@ -212,7 +250,7 @@ impl Stage for Flow {
         "flow"
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames"]
@@ -238,5 +276,34 @@ impl Stage for Flow {
         check_model_file("flow", ctx, "flow_model")?;
         ctx.run_worker("flow", &serde_json::to_value(&p).expect("params serialise"))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn partial_dis_keeps_the_flow_defaults() {
+        let p: FlowParams = serde_json::from_value(json!({"dis": {"grad_iters": 8}})).unwrap();
+        assert_eq!(p.dis, DisParams { grad_iters: 8, ..DisParams::flow_default() });
+        let p: FlowParams = serde_json::from_value(json!({})).unwrap();
+        assert_eq!(p, FlowParams::default());
+        let p: FlowParams = serde_json::from_value(json!({"dis": null})).unwrap();
+        assert_eq!(p.dis, DisParams::flow_default());
+        assert!(serde_json::from_value::<FlowParams>(json!({"dis": {"magic": 1}})).is_err());
+        assert!(serde_json::from_value::<FlowParams>(json!({"dis": 3})).is_err());
+        // depth and masks keep the refined default
+        assert_eq!(DisParams::default().var_iters, 5);
+        assert_eq!(DisParams::flow_default().var_iters, 0);
+    }
+
+    #[test]
+    fn fill_params_are_checked() {
+        assert!(FlowParams::default().validate().is_ok());
+        assert!(FlowParams { fill_max_error_px: 0.0, ..FlowParams::default() }.validate().is_err());
+        assert!(FlowParams { fill_width: 8, ..FlowParams::default() }.validate().is_err());
+        assert!(FlowParams { fill_width: 0, ..FlowParams::default() }.validate().is_ok());
     }
 }

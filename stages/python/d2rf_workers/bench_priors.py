@@ -8,7 +8,9 @@ Request params:
   frames   frames per generated scene (default 8)
   methods  flow configs to compare (default: see FLOW_CONFIGS)
   video    a real clip with a moving subject for the masks bench (e.g. vtest.avi); optional
-  motorcycle   also measure on Middlebury Motorcycle (default true)
+  motorcycle   also measure on Middlebury Motorcycle (default true); each config is timed there
+           alternately with DIS medium (``reps`` times each, default 5, fastest kept): time_vs_dis_medium
+  reps     timing repetitions on Motorcycle
   flow, depth, masks   stage params for the runs (merged over the workers' defaults)
 Real data: Middlebury Motorcycle from scikit-image (rectified: GT flow u = −d, v = 0; inf = missing).
 Returns {"rows": [...], "table": "markdown"}; writes out_dir/bench_<what>.json (+ PNGs for masks).
@@ -19,21 +21,25 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_io import (Cameras, cv2, load_cameras, load_frames, write_json, save_png, consistency_mask,
-                        flow_to_rgb)
+from .vision_io import Cameras, cv2, load_cameras, load_frames, write_json, save_png, flow_to_rgb
 
 MEDIUM = {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride": 3, "grad_iters": 25,
           "var_iters": 5}
-# name: (method, dis settings, scale, fill inconsistent pixels)
+# the flow stage's default fill: (fill_lambda, fill_sigma, fill_max_error_px, fill_width)
+FILL = (5.0, 8.0, 0.5, 256)
+# the previous default's fill: pixels failing NSFF's check only, solved at the frames' size
+FILL_NSFF = (5.0, 8.0, None, 0)
+# name: (method, dis settings (None = vision_flow.FLOW_DIS_DEFAULTS), scale, fill (None = no fill))
 FLOW_CONFIGS = {
-    "dis-medium": ("dis", MEDIUM, 1.0, False),
-    "dis-medium + fill": ("dis", MEDIUM, 1.0, True),
-    "dis tuned (no fill)": ("dis", {}, 1.0, False),
-    "dis (default: tuned + fill)": ("dis", {}, 1.0, True),
-    "deepflow": ("deepflow", None, 1.0, False),
-    "farneback": ("farneback", None, 1.0, False),
+    "dis-medium": ("dis", MEDIUM, 1.0, None),
+    "dis-medium + fill": ("dis", MEDIUM, 1.0, FILL),
+    "dis before (fs0 s4, var 5)": ("dis", "DIS_DEFAULTS", 1.0, None),
+    "dis before + NSFF-check fill": ("dis", "DIS_DEFAULTS", 1.0, FILL_NSFF),
+    "dis tuned (no fill)": ("dis", None, 1.0, None),
+    "dis (default: tuned + fill)": ("dis", None, 1.0, FILL),
+    "deepflow": ("deepflow", None, 1.0, None),
+    "farneback": ("farneback", None, 1.0, None),
 }
-FILL = (5.0, 8.0)  # the flow stage's default fill_lambda, fill_sigma
 
 
 def _timeit(fn, reps=2):
@@ -44,21 +50,39 @@ def _timeit(fn, reps=2):
     return r, (time.perf_counter() - t) / reps
 
 
+def _timeit_vs(fn, base, reps=5):
+    """(fn's result, fn's time, base's time): the two alternate, reps times each after a warm-up, and
+    each time is the fastest of its reps, so that load from other processes hits both alike."""
+    r = fn()
+    base()
+    ts, tb = [], []
+    for _ in range(reps):
+        t = time.perf_counter()
+        base()
+        tb.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return r, min(ts), min(tb)
+
+
 def _flow_fn(name):
-    """fn(a, b) -> flow a→b. With fill, the backward flow is computed too (the check needs it), as the
-    flow stage does for every pair anyway: its time is then that of forward + backward + fill, i.e.
-    what the stage spends per pair for both directions."""
-    from .vision_flow import ClassicalFlow, fill_inconsistent
+    """fn(a, b) -> flow a→b. With a fill, fn does what the flow stage does per pair: forward and
+    backward flow, both consistency masks and both fills (vision_flow.check_and_fill), and returns the
+    filled forward flow: its time is the stage's time per pair for both directions."""
+    from .vision_flow import DIS_DEFAULTS, FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
     if name not in FLOW_CONFIGS:
         raise WorkerError(f"bench: unknown flow config {name!r} (known: {sorted(FLOW_CONFIGS)})")
     method, dis, scale, fill = FLOW_CONFIGS[name]
+    if method == "dis":
+        dis = DIS_DEFAULTS if dis == "DIS_DEFAULTS" else (FLOW_DIS_DEFAULTS if dis is None else dis)
     algo = ClassicalFlow(method, dis, scale)
-    if not fill:
+    if fill is None:
         return algo
 
     def fn(a, b):
         f, bw = algo(a, b), algo(b, a)
-        return fill_inconsistent(a, f, consistency_mask(f, bw), *FILL)
+        return check_and_fill(a, b, f, bw, 0.5, 0.5, fill)[0]
     return fn
 
 
@@ -102,13 +126,17 @@ def bench_flow(p, out):
     for name in configs:
         _flow_fn(name)  # unknown names fail before any work
     l, r, d = motorcycle() if p.get("motorcycle", True) else (None, None, None)
+    medium = _flow_fn("dis-medium")
+    reps = int(p.get("reps", 5))
     for name in (configs if l is not None else []):
         valid = np.isfinite(d)
         algo = _flow_fn(name)
-        f, dt = _timeit(lambda: algo(l, r))
+        # timed alternately with DIS medium: the ratio is robust to a shared machine's load
+        f, dt, dt_med = _timeit_vs(lambda: algo(l, r), lambda: medium(l, r), reps)
         e = np.sqrt((f[..., 0] + np.where(valid, d, 0)) ** 2 + f[..., 1] ** 2)[valid]
         rows.append({"data": "motorcycle 741x500", "method": name, "epe_px": float(e.mean()),
-                     "epe_moving_px": None, "seconds_per_pair": dt, "dirs": 2 if FLOW_CONFIGS[name][3] else 1})
+                     "epe_moving_px": None, "seconds_per_pair": dt, "dirs": 2 if FLOW_CONFIGS[name][3] else 1,
+                     "_vs_medium": dt / dt_med})
         log(f"bench flow: motorcycle {name}: EPE {e.mean():.3f} px, {dt:.3f} s")
         progress(len(rows), len(configs) * 3, "bench flow")
     for sd in scene_dirs(p, out):
@@ -139,7 +167,9 @@ def bench_flow(p, out):
     # time relative to DIS medium measured in the same run on the same data (the machine may be shared)
     base = {r["data"]: r["seconds_per_pair"] for r in rows if r["method"] == "dis-medium"}
     for r in rows:
-        r["time_vs_dis_medium"] = r["seconds_per_pair"] / base[r["data"]] if base.get(r["data"]) else None
+        vs = r.pop("_vs_medium", None)
+        r["time_vs_dis_medium"] = vs if vs is not None else (
+            r["seconds_per_pair"] / base[r["data"]] if base.get(r["data"]) else None)
     return rows
 
 

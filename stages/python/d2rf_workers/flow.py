@@ -4,15 +4,18 @@ Request params (defaults in stages/src/flow.rs):
   method   "auto" (ONNX when a flow model is given, else "dis") | "onnx" | "dis" | "farneback" |
            "deepflow" | "rlof" | "tvl1"
   scale    compute classical flow at scale × the frames' size (vectors are rescaled back)
-  dis      DIS settings (see vision_flow.DIS_DEFAULTS; null = tuned default)
+  dis      DIS settings (see vision_flow.DIS_DEFAULTS); the given keys override
+           vision_flow.FLOW_DIS_DEFAULTS (stride 5, no variational refinement)
   consistency_alpha, consistency_beta   NSFF's check |f + b(x+f)| < α(|f| + |b(x+f)|) + β
   onnx     {input_size, multiple_of, mean, std, scale, color, layout, output_name}: null = from the
            model's metadata, else RAFT-style defaults (see vision_onnx)
   providers   onnxruntime execution providers, in order of preference
   threads  worker threads (0 = all cores)
   previews write colour-wheel PNGs
-  fill_inconsistent, fill_lambda, fill_sigma   replace the flow of pixels failing the check by an
-           edge-aware fill of the consistent flow (vision_flow.fill_inconsistent); masks unchanged
+  fill_inconsistent, fill_lambda, fill_sigma, fill_max_error_px, fill_width   replace the flow of the
+           pixels whose forward-backward error |f + b(x+f)| is ≥ fill_max_error_px (or that leave the
+           view) by an edge-aware fill of the kept flow, solved on a grid ≤ fill_width px wide
+           (vision_flow.fill_inconsistent); the saved masks are still NSFF's check
 Output (out_dir):
   flow/000000_fwd.npy  (frame 0→1), flow/000001_bwd.npy (frame 1→0): H×W×2 float32 pixels
   flow/000000_fwd_mask.png, flow/000001_bwd_mask.png: 255 = forward-backward consistent
@@ -25,8 +28,8 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_flow import ClassicalFlow, fill_inconsistent
-from .vision_io import (check_finite, consistency_mask, flow_to_rgb, load_frames, save_npy, save_png,
+from .vision_flow import FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
+from .vision_io import (check_finite, flow_to_rgb, load_frames, save_npy, save_png,
                         set_cv_threads, parallel_map, stem, write_json, n_threads)
 
 STAGE = "flow"
@@ -50,7 +53,7 @@ def make_flow_fn(params, files, threads):
         log(f"{STAGE}: flow.method={method}: the given flow model is not used")
     local = threading.local()
     scale = float(params.get("scale") or 1.0)
-    dis = params.get("dis") or {}
+    dis = dict(FLOW_DIS_DEFAULTS, **(params.get("dis") or {}))
     ClassicalFlow(method, dis, scale)  # validate params before any work
 
     def fn(a, b, what):
@@ -79,6 +82,7 @@ def run(request):
     previews = bool(p.get("previews", True))
     fill = bool(p.get("fill_inconsistent", True))
     fill_lam, fill_sig = float(p.get("fill_lambda", 5.0)), float(p.get("fill_sigma", 8.0))
+    fill_err, fill_w = float(p.get("fill_max_error_px", 0.5)), int(p.get("fill_width", 256))
     log(f"{STAGE}: {n - 1} pairs at {w}x{h} with {desc['method']} on {pool} thread(s)")
     t0 = time.perf_counter()
 
@@ -88,11 +92,8 @@ def run(request):
         b = fn(imgs[i + 1], imgs[i], what + " (backward)")
         check_finite(f, STAGE, f"forward flow of {what}")
         check_finite(b, STAGE, f"backward flow of {what}")
-        mf = consistency_mask(f, b, alpha, beta)
-        mb = consistency_mask(b, f, alpha, beta)
-        if fill:
-            f = fill_inconsistent(imgs[i], f, mf, fill_lam, fill_sig)
-            b = fill_inconsistent(imgs[i + 1], b, mb, fill_lam, fill_sig)
+        f, b, mf, mb = check_and_fill(imgs[i], imgs[i + 1], f, b, alpha, beta,
+                                      (fill_lam, fill_sig, fill_err, fill_w) if fill else None)
         fi, bi = f"{i:06d}", f"{i + 1:06d}"
         save_npy(os.path.join(out, "flow", f"{fi}_fwd.npy"), f.astype(np.float32))
         save_npy(os.path.join(out, "flow", f"{bi}_bwd.npy"), b.astype(np.float32))
@@ -116,7 +117,8 @@ def run(request):
         "consistent_fraction_bwd": round(float(np.mean([s[1] for s in stats])), 4),
         "mean_magnitude_px": round(float(np.mean([s[2] for s in stats])), 4),
         "consistency": {"alpha": alpha, "beta": beta},
-        "fill_inconsistent": {"on": fill, "lambda": fill_lam, "sigma": fill_sig} if fill else False,
+        "fill_inconsistent": {"on": fill, "lambda": fill_lam, "sigma": fill_sig, "max_error_px": fill_err,
+                              "width": fill_w} if fill else False,
         "files": {"fwd": "flow/{i:06d}_fwd.npy (frame i→i+1)", "bwd": "flow/{i:06d}_bwd.npy (frame i→i−1)",
                   "mask": "flow/{name}_mask.png (255 = consistent)"},
     })

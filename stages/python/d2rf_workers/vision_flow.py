@@ -26,6 +26,13 @@ DIS_DEFAULTS = {
     "spatial_propagation": True,
 }
 
+# The flow stage's DIS default (stages/src/flow.rs DisParams::flow_default): DIS_DEFAULTS with patch
+# stride 5 and no variational refinement: about 1.1x the time of DIS medium per direction at 741x500.
+# The refinement's smoothing is left to the edge-aware fill, which the stage applies to the pixels
+# whose forward-backward error exceeds fill_max_error_px (see fill_inconsistent and the priors bench).
+# The depth and masks stages keep DIS_DEFAULTS.
+FLOW_DIS_DEFAULTS = dict(DIS_DEFAULTS, patch_stride=5, var_iters=0)
+
 
 def _gray(rgb):
     c = cv2()
@@ -99,18 +106,85 @@ class ClassicalFlow:
         return resize_flow(f, w, h)
 
 
-def fill_inconsistent(guide_rgb, flow, ok, lam=5.0, sigma=8.0):
-    """Flow of the pixels where ``ok`` is False (failed the forward-backward check: occluded or out of
-    view) replaced by an edge-aware, confidence-weighted fill of the consistent flow (fast global
-    smoother guided by the frame). ``lam`` is for a 192-px-wide frame and scales with (width/192)²."""
-    from .vision_geom import fill_edge_aware
+_GRIDS = {}
+
+
+def _grid2(h, w):
+    g = _GRIDS.get((h, w))
+    if g is None:
+        g = np.dstack(np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)))
+        g.setflags(write=False)
+        if len(_GRIDS) > 8:
+            _GRIDS.clear()
+        _GRIDS[(h, w)] = g
+    return g
+
+
+def consistency_masks(f, b, alpha=0.5, beta=0.5, max_error=None):
+    """Forward-backward check of ``f`` (i→j) given ``b`` (j→i) with one warp (OpenCV ops), returning
+    ``(ok, strict)``: ``ok`` is vision_io.consistency_mask (NSFF's ``|f + b(x+f)| < α(|f| + |b(x+f)|) + β``,
+    false out of view), ``strict`` is ``|f + b(x+f)| < max_error`` in view (None when max_error is None)."""
+    c = cv2()
+    h, w = f.shape[:2]
+    f = np.ascontiguousarray(f, np.float32)
+    m = _grid2(h, w) + f
+    bw = c.remap(np.ascontiguousarray(b, np.float32), m, None, c.INTER_LINEAR, borderMode=c.BORDER_CONSTANT)
+    lhs = c.magnitude(*c.split(c.add(f, bw)))
+    inside = c.inRange(m, (0.0, 0.0, 0.0, 0.0), (w - 1.0, h - 1.0, 0.0, 0.0)) > 0
+    rhs = c.add(c.magnitude(*c.split(f)), c.magnitude(*c.split(bw)))
+    ok = (lhs < rhs * np.float32(alpha) + np.float32(beta)) & inside
+    strict = None if max_error is None else (lhs < np.float32(max_error)) & inside
+    return ok, strict
+
+
+def fill_inconsistent(guide_rgb, flow, ok, lam=5.0, sigma=8.0, width=256):
+    """Flow of the pixels where ``ok`` is False (failed a forward-backward check: occluded, out of view or
+    inconsistent) replaced by an edge-aware, confidence-weighted fill of the kept flow: one fast global
+    smoother guided by the frame, FGS(u·w, v·w, w), solved on a grid at most ``width`` px wide (0 = the
+    frames' size) and interpolated back. ``lam`` is for a 192-px-wide grid and scales with (width/192)²,
+    so it means the same smoothing in frame pixels whatever the grid."""
+    c = cv2()
     ok = np.asarray(ok, bool)
     if ok.all() or not ok.any():
         return flow
     h, w = ok.shape
-    lam_px = float(lam) * (w / 192.0) ** 2
     wt = ok.astype(np.float32)
-    out = flow.copy()
-    for c in range(2):
-        out[..., c] = np.where(ok, flow[..., c], fill_edge_aware(guide_rgb, flow[..., c], wt, lam_px, sigma))
-    return out
+    st = c.merge([flow[..., 0] * wt, flow[..., 1] * wt, wt])
+    guide = np.ascontiguousarray(guide_rgb)
+    down = max(1, int(np.ceil(w / float(width)))) if width else 1
+    if down > 1:
+        gw, gh = -(-w // down), -(-h // down)
+        st = c.resize(st, (gw, gh), interpolation=c.INTER_AREA)
+        guide = c.resize(guide, (gw, gh), interpolation=c.INTER_AREA)
+    lam_px = float(lam) * (guide.shape[1] / 192.0) ** 2
+    try:
+        o = c.ximgproc.fastGlobalSmootherFilter(guide, st, lam_px, float(sigma))
+    except AttributeError:  # no ximgproc: a plain normalised blur
+        o = c.GaussianBlur(st, (0, 0), 5.0 / down)
+    den = o[..., 2]
+    fl = np.ascontiguousarray(o[..., :2]) / np.maximum(den, 1e-6)[..., None]
+    if not (den > 1e-6).all():
+        fl[den <= 1e-6] = np.median(flow[ok], axis=0)
+    if down > 1:
+        fl = c.resize(fl, (w, h), interpolation=c.INTER_LINEAR)
+    out = np.array(flow, np.float32, copy=True)
+    return c.copyTo(fl.astype(np.float32, copy=False), (~ok).view(np.uint8), out)
+
+
+def check_and_fill(a, b, f, bw, alpha=0.5, beta=0.5, fill=None):
+    """What the flow stage does with a pair's forward flow ``f`` (a→b) and backward flow ``bw`` (b→a):
+    NSFF's consistency masks, and with ``fill`` = (lambda, sigma, max_error_px, width) the edge-aware fill
+    of the pixels failing the check or with a forward-backward error ≥ max_error_px (None = the NSFF
+    check only). Returns (f, bw, mask_f, mask_b); the masks are NSFF's check, unchanged by the fill."""
+    err = None if fill is None else fill[2]
+    mf, kf = consistency_masks(f, bw, alpha, beta, err)
+    mb, kb = consistency_masks(bw, f, alpha, beta, err)
+    if fill is not None:
+        lam, sigma, _, width = fill
+        if kf is not None:
+            kf, kb = kf & mf, kb & mb
+        else:
+            kf, kb = mf, mb
+        f = fill_inconsistent(a, f, kf, lam, sigma, width)
+        bw = fill_inconsistent(b, bw, kb, lam, sigma, width)
+    return f, bw, mf, mb
