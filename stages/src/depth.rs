@@ -11,7 +11,10 @@
 //!   weighted median), with pixels the multi-view check finds moving left out and filled from their
 //!   surroundings, and hole-filled edge-aware from the image; for sideways baselines with enough
 //!   parallax, OpenCV SGBM on the pair rectified with the relative pose replaces the triangulation
-//!   where it has a value (`stereo`).
+//!   where it has a value (`stereo`; 3-way SGBM on colour, block 3, the pair padded so the left border
+//!   is matched, near-zero matches dropped) and its holes are filled along the rectified rows from the
+//!   background side (`stereo_fill`). Each connected moving region is pulled halfway towards one value, a
+//!   high percentile of the disparity on the static ring around it (`moving_fill = ring`).
 //!
 //! Writes `depth/000000.npy` (float32 H×W disparity), `confidence/000000.npy` (float32 0..1),
 //! `preview/000000.png`, `summary.json`.
@@ -63,6 +66,27 @@ pub struct DepthParams {
     pub stereo_min_disparity_px: f64,
     pub stereo_confidence: f64,
     pub stereo_hole_weight: f64,
+    /// SGBM (3-way, colour, P1 = 8·block², P2 = 32·block²) block size and uniqueness ratio (%).
+    pub stereo_block: u32,
+    pub stereo_uniqueness: f64,
+    /// Left-right consistency check on SGBM: drop pixels whose left and right disparities differ by
+    /// more than this (px); < 0 = off (measured worse on Motorcycle: the check's holes are filled worse
+    /// than SGBM's own values).
+    pub stereo_lr_tol_px: f64,
+    /// SGBM values below this fraction of the flow's 0.5th-percentile disparity are dropped (spurious
+    /// near-zero matches).
+    pub stereo_min_disparity_frac: f64,
+    /// SGBM holes: background (filled along the rectified rows from the background side of the
+    /// occlusion, confidence stereo_fill_confidence) | triangulation (the triangulated values).
+    pub stereo_fill: String,
+    pub stereo_fill_confidence: f64,
+    /// Moving regions: ring (each connected moving region is blended, with weight moving_ring_weight,
+    /// towards the moving_ring_percentile-th percentile of the disparity on the moving_ring_px-wide
+    /// static ring around it, px at 192 px width) | fgs (the wide edge-aware fill only).
+    pub moving_fill: String,
+    pub moving_ring_px: f64,
+    pub moving_ring_percentile: f64,
+    pub moving_ring_weight: f64,
     pub onnx: OnnxParams,
     /// onnxruntime execution providers in order of preference.
     pub providers: Vec<String>,
@@ -95,6 +119,16 @@ impl Default for DepthParams {
             stereo_min_disparity_px: 24.0,
             stereo_confidence: 1.0,
             stereo_hole_weight: 1.0,
+            stereo_block: 3,
+            stereo_uniqueness: 15.0,
+            stereo_lr_tol_px: -1.0,
+            stereo_min_disparity_frac: 0.5,
+            stereo_fill: "background".into(),
+            stereo_fill_confidence: 1.0,
+            moving_fill: "ring".into(),
+            moving_ring_px: 3.0,
+            moving_ring_percentile: 90.0,
+            moving_ring_weight: 0.5,
             onnx: OnnxParams::default(),
             providers: default_providers(),
             batch_size: 4,
@@ -139,6 +173,29 @@ impl DepthParams {
                 return bad(format!("{k} must be in [0, 1], got {v}"));
             }
         }
+        if !(self.stereo_block % 2 == 1 && (1..=21).contains(&self.stereo_block)) {
+            return bad(format!("stereo_block must be odd in 1..=21, got {}", self.stereo_block));
+        }
+        if !(self.stereo_uniqueness.is_finite() && (0.0..=100.0).contains(&self.stereo_uniqueness)) {
+            return bad("stereo_uniqueness must be in [0, 100]".into());
+        }
+        if !self.stereo_lr_tol_px.is_finite() {
+            return bad("stereo_lr_tol_px must be finite (< 0 = off)".into());
+        }
+        for (k, v) in [("stereo_min_disparity_frac", self.stereo_min_disparity_frac), ("stereo_fill_confidence", self.stereo_fill_confidence), ("moving_ring_weight", self.moving_ring_weight)] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(format!("{k} must be in [0, 1], got {v}"));
+            }
+        }
+        if !["background", "triangulation"].contains(&self.stereo_fill.as_str()) {
+            return bad(format!("stereo_fill must be background or triangulation, got {:?}", self.stereo_fill));
+        }
+        if !["ring", "fgs"].contains(&self.moving_fill.as_str()) {
+            return bad(format!("moving_fill must be ring or fgs, got {:?}", self.moving_fill));
+        }
+        if !(self.moving_ring_px.is_finite() && self.moving_ring_px > 0.0 && (0.0..=100.0).contains(&self.moving_ring_percentile)) {
+            return bad("moving_ring_px must be > 0 and moving_ring_percentile in [0, 100]".into());
+        }
         if !(0.0..=1.0).contains(&self.keep_confident) {
             return bad("keep_confident must be in [0, 1]".into());
         }
@@ -155,7 +212,7 @@ impl Stage for Depth {
         "depth"
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "sfm"]
@@ -181,5 +238,35 @@ impl Stage for Depth {
         check_model_file("depth", ctx, "depth_model")?;
         ctx.run_worker("depth", &serde_json::to_value(&p).expect("params serialise"))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every scalar default the Python worker reads with `params.get("key", default)` equals the Rust one.
+    #[test]
+    fn python_defaults_agree() {
+        let py = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/python/d2rf_workers/depth.py")).unwrap();
+        let rust = serde_json::to_value(DepthParams::default()).unwrap();
+        let mut checked = 0;
+        for (k, v) in rust.as_object().unwrap() {
+            let pat = format!("params.get(\"{k}\", ");
+            for (pos, _) in py.match_indices(&pat) {
+                let rest = &py[pos + pat.len()..];
+                let lit = rest[..rest.find(')').unwrap()].trim();
+                let ok = match v {
+                    Value::Number(n) => lit.parse::<f64>().ok() == n.as_f64(),
+                    Value::String(s) => lit.trim_matches('"') == s,
+                    Value::Bool(b) => lit == if *b { "True" } else { "False" },
+                    Value::Array(a) => lit == format!("{:?}", a.iter().map(|x| x.as_u64().unwrap()).collect::<Vec<_>>()),
+                    _ => true,
+                };
+                assert!(ok, "depth default {k}: Rust {v}, Python {lit}");
+                checked += 1;
+            }
+        }
+        assert!(checked >= 20, "only {checked} defaults found in depth.py");
     }
 }

@@ -9,9 +9,16 @@ Two paths:
   on the flow correspondence), weights by leverage² (parallax per unit ρ) and by the epipolar residual,
   fuses the neighbours (weighted mean after a gate around the weighted median). Pixels that the
   multi-view check (vision_multiview.motion_score) finds moving are left out and filled from their
-  surroundings (``fill_lambda_moving``). For sideways baselines with a median parallax ≥
-  ``stereo_min_disparity_px``, SGBM on the pair rectified with the relative pose (vision_geom.stereo_rho)
-  replaces the triangulation where it has a value. Holes are filled / smoothed edge-aware from the image
+  surroundings (``fill_lambda_moving``); with ``moving_fill = ring`` (default) each connected moving
+  region is then blended (``moving_ring_weight`` 0.5) towards one value, the ``moving_ring_percentile``-th
+  percentile of the disparity on the static ring around it (a mover occludes its surroundings and stands on the ground it touches: its nearest
+  static neighbours share its depth). For sideways baselines with a median parallax ≥
+  ``stereo_min_disparity_px``, SGBM on the pair rectified with the relative pose (vision_geom.stereo_rho:
+  3-way, colour, block ``stereo_block``, padded so the left border is matched, values below
+  ``stereo_min_disparity_frac`` × the flow's 0.5th-percentile disparity dropped) replaces the
+  triangulation where it has a value; its holes (occlusions, no texture) are filled along the rectified
+  rows from the background side (``stereo_fill = background``; ``triangulation`` keeps the triangulated
+  values there). Holes are filled / smoothed edge-aware from the image
   (fast global smoother, confidence-weighted; lambdas are for a 192-px-wide frame, scaled by
   (width/192)²). Units are 1/z in the SfM's scale; the field's depth losses are scale-shift invariant.
 Output: depth/000000.npy (float32 H×W disparity), confidence/000000.npy (float32 0..1),
@@ -31,6 +38,25 @@ from .vision_io import (check_finite, consistency_mask, disparity_to_rgb, load_b
                         write_json)
 
 STAGE = "depth"
+
+
+def ring_fill(filled, moving, ring_px, pct, weight=1.0):
+    """Each connected moving region is blended (weight) towards one value: the pct-th percentile of the
+    disparity on the static ring around it (ring_px wide). A moving object occludes its surroundings and touches the ground it
+    stands on, so the nearest of its static neighbours (high disparity percentile) is its own depth."""
+    from .vision_io import cv2
+    c = cv2()
+    n, lab = c.connectedComponents(moving.astype(np.uint8), connectivity=8)
+    out = filled.copy()
+    k = c.getStructuringElement(c.MORPH_ELLIPSE, (2 * ring_px + 1, 2 * ring_px + 1))
+    for r in range(1, n):
+        comp = lab == r
+        ring = (c.dilate(comp.astype(np.uint8), k) > 0) & ~moving
+        vals = filled[ring]
+        vals = vals[np.isfinite(vals)]
+        if vals.size >= 4:
+            out[comp] = weight * np.percentile(vals, pct) + (1 - weight) * filled[comp]
+    return out
 
 
 def classical_depth(imgs, cams, params, threads=0, on_done=None):
@@ -53,6 +79,12 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     min_disp = float(params.get("stereo_min_disparity_px", 24.0))
     stereo_conf = float(params.get("stereo_confidence", 1.0))
     tri_weight = float(params.get("stereo_hole_weight", 1.0))  # triangulation's weight in SGBM holes
+    s_block = int(params.get("stereo_block", 3))
+    s_uniq = float(params.get("stereo_uniqueness", 15))
+    s_lr = float(params.get("stereo_lr_tol_px", -1.0))
+    s_minfrac = float(params.get("stereo_min_disparity_frac", 0.5))
+    s_fill = params.get("stereo_fill", "background")
+    s_fill_conf = float(params.get("stereo_fill_confidence", 1.0))
 
     def one(i):
         obs = [observe(i, j, flows, cams) for j in neighbours(i, n, offsets)]
@@ -85,11 +117,19 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
         rel = sigma_flow / np.sqrt(np.maximum(sw, 1e-30)) / np.maximum(np.abs(rho), 1e-30)
         conf = np.where(sw > 0, 1.0 / (1.0 + (rel / 0.05) ** 2), 0.0)
         if stereo:
-            rs = stereo_views(i, obs, moving)
-            if rs is not None:
+            st = stereo_views(i, obs, moving)
+            if st is not None:
+                rs, rsf = st
                 use = np.isfinite(rs) & (rs > 0) & ~moving
                 rho = np.where(use, rs, rho)
                 conf = np.where(use, np.maximum(conf, stereo_conf), conf * tri_weight)
+                if s_fill == "background":
+                    # SGBM's holes (occlusions, no texture): filled along the rectified rows from the
+                    # background side; that value, not the triangulation, carries them
+                    fill = ~use & np.isfinite(rsf) & (rsf > 0) & ~moving
+                    rho = np.where(fill, rsf, rho)
+                    conf = np.where(fill, s_fill_conf, conf)
+                    use = use | fill
                 sw = np.where(use, 1.0, sw)
         flows.done(i)
         return rho, conf, float((sw > 0).mean()), moving
@@ -107,9 +147,11 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
             if par < min_disp:
                 continue
             f = flows(i, j)
-            maxd = float(np.percentile(np.abs(f[..., 0][sel]), 99.5))
+            fx = np.abs(f[..., 0][sel])
+            maxd = float(np.percentile(fx, 99.5))
+            mind = s_minfrac * float(np.percentile(fx, 0.5))
             try:
-                s = stereo_rho(imgs[i], imgs[j], cams.K[i], cams.K[j], R, t, maxd)
+                s = stereo_rho(imgs[i], imgs[j], cams.K[i], cams.K[j], R, t, maxd, s_block, s_uniq, s_lr, mind)
             except Exception as e:  # degenerate rectification (cv2.error): skip this pair
                 log(f"{STAGE}: stereo on frames {i}, {j} skipped ({str(e).splitlines()[0][:120]})")
                 s = None
@@ -119,7 +161,7 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
             return None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmedian(np.stack(srs), axis=0)
+            return tuple(np.nanmedian(np.stack([x[k] for x in srs]), axis=0) for k in (0, 1))
 
     set_cv_threads(threads)
     raw = parallel_map(one, range(n), threads)
@@ -133,6 +175,10 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     lam = float(params.get("fill_lambda", 20.0)) * lam_scale
     sig = float(params.get("fill_sigma", 12.0))
     lam_m = float(params.get("fill_lambda_moving", 1000.0)) * lam_scale
+    m_fill = params.get("moving_fill", "ring")
+    m_ring = max(1, int(round(float(params.get("moving_ring_px", 3.0)) * w / 192.0)))
+    m_pct = float(params.get("moving_ring_percentile", 90.0))
+    m_wt = float(params.get("moving_ring_weight", 0.5))
     for i, (rho, conf, cov, moving) in enumerate(raw):
         if rho is None:
             rho, conf = np.full((h, w), np.median(allv) if allv.size else 1.0), np.zeros((h, w))
@@ -142,6 +188,8 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
         if lam_m > 0 and moving is not None and moving.any():
             # moving regions have no triangulated depth: a wider fill from their surroundings
             filled = np.where(moving, fill_edge_aware(imgs[i], rho, conf, lam_m, sig), filled)
+            if m_fill == "ring":
+                filled = ring_fill(filled, moving, m_ring, m_pct, m_wt)
         keep = float(params.get("keep_confident", 1.0))
         a = np.clip(conf * keep, 0, 1)
         d = (a * rho + (1 - a) * filled).astype(np.float32)

@@ -104,9 +104,55 @@ def sideways(R, t, K_i=None):
     return float(abs(c[0]) / nrm) if nrm > 0 else 0.0
 
 
-def stereo_rho(img_i, img_j, K_i, K_j, R, t, max_disp_px, block=5):
-    """Inverse depth of frame i (camera-i units of t, NaN where unknown) from OpenCV SGBM on the pair
-    rectified with the relative pose (cv2.stereoRectify; X_j = R X_i + t). For sideways baselines."""
+def sgbm_pair(left, right, max_disp_px, block=3, uniqueness=15, lr_tol=-1.0, min_disp_px=0.0, p1=8, p2=32):
+    """Disparity of the left image of a rectified pair (px) from OpenCV SGBM (3-way, colour matching with
+    P1 = p1·block², P2 = p2·block²). The pair is padded on the left by the disparity range, so that the
+    left border gets values too (OpenCV leaves its first numDisparities columns empty). Values at or below
+    ``min_disp_px`` (SGBM's spurious near-zero matches) are dropped. With ``lr_tol`` ≥ 0, a left-right
+    consistency check (the right image's disparity from the matching right matcher) also drops pixels
+    whose two disparities differ by more than lr_tol px. Returns (d with NaN holes, d with its holes
+    filled by scanline_fill)."""
+    from .vision_io import cv2
+    c = cv2()
+    h, w = left.shape[:2]
+    nd = int(16 * np.ceil(max(16.0, 1.25 * float(max_disp_px) + 8) / 16))
+    nd = min(nd, 16 * max(1, (w // 2) // 16))
+    a = c.copyMakeBorder(np.ascontiguousarray(left), 0, 0, nd, 0, c.BORDER_REPLICATE)
+    b = c.copyMakeBorder(np.ascontiguousarray(right), 0, 0, nd, 0, c.BORDER_REPLICATE)
+    sg = c.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=int(block), P1=int(p1 * block * block),
+                             P2=int(p2 * block * block), uniquenessRatio=int(uniqueness), speckleWindowSize=100,
+                             speckleRange=2, mode=c.STEREO_SGBM_MODE_SGBM_3WAY)
+    d = sg.compute(a, b).astype(np.float32)[:, nd:] / 16.0
+    ok = d > max(0.0, float(min_disp_px))
+    if lr_tol >= 0 and hasattr(c, "ximgproc"):
+        dr = -c.ximgproc.createRightMatcher(sg).compute(b, a).astype(np.float32)[:, nd:] / 16.0
+        xs = np.arange(w)[None].repeat(h, 0)
+        xr = np.round(xs - d).astype(int)
+        dm = dr[np.arange(h)[:, None], np.clip(xr, 0, w - 1)]
+        ok &= (xr >= 0) & (np.abs(dm - d) <= lr_tol)
+    d[~ok] = np.nan
+    return d, scanline_fill(d)
+
+
+def scanline_fill(d):
+    """NaN holes of a left image's disparity filled along the row from the left, i.e. from the background
+    side of an occlusion (the pixels a left view sees and the right one does not lie left of their
+    occluder); at the left border, from the right. Rows without any value stay NaN."""
+    h, w = d.shape
+    v = np.isfinite(d)
+    cols = np.arange(w)[None]
+    left = np.maximum.accumulate(np.where(v, cols, -1), 1)
+    right = np.minimum.accumulate(np.where(v, cols, w)[:, ::-1], 1)[:, ::-1]
+    rows = np.arange(h)[:, None]
+    lv = np.where(left >= 0, d[rows, np.clip(left, 0, w - 1)], np.nan)
+    rv = np.where(right < w, d[rows, np.clip(right, 0, w - 1)], np.nan)
+    return np.where(v, d, np.where(np.isfinite(lv), lv, rv)).astype(np.float32)
+
+
+def stereo_rho(img_i, img_j, K_i, K_j, R, t, max_disp_px, block=3, uniqueness=15, lr_tol=-1.0, min_disp_px=0.0):
+    """Inverse depth of frame i (camera-i units of t) from OpenCV SGBM (sgbm_pair) on the pair rectified
+    with the relative pose (cv2.stereoRectify; X_j = R X_i + t), for sideways baselines. Returns
+    (ρ with NaN where SGBM has no value, ρ with those holes filled from the background side), or None."""
     from .vision_io import cv2
     c = cv2()
     h, w = img_i.shape[:2]
@@ -118,28 +164,23 @@ def stereo_rho(img_i, img_j, K_i, K_j, R, t, max_disp_px, block=5):
         return None  # vertical rectification: not a sideways pair
     mi = c.initUndistortRectifyMap(K_i, z5, R1, P1, (w, h), c.CV_32FC1)
     mj = c.initUndistortRectifyMap(K_j, z5, R2, P2, (w, h), c.CV_32FC1)
-    gi = c.cvtColor(img_i, c.COLOR_RGB2GRAY)
-    gj = c.cvtColor(img_j, c.COLOR_RGB2GRAY)
-    ri = c.remap(gi, mi[0], mi[1], c.INTER_LINEAR)
-    rj = c.remap(gj, mj[0], mj[1], c.INTER_LINEAR)
+    ri = c.remap(np.ascontiguousarray(img_i), mi[0], mi[1], c.INTER_LINEAR)
+    rj = c.remap(np.ascontiguousarray(img_j), mj[0], mj[1], c.INTER_LINEAR)
     flip = P2[0, 3] > 0  # camera i is the right one: mirror so that it becomes the left
     if flip:
-        ri, rj = ri[:, ::-1].copy(), rj[:, ::-1].copy()
-    nd = int(16 * np.ceil(max(16.0, 1.25 * float(max_disp_px) + 8) / 16))
-    nd = min(nd, 16 * max(1, (w // 2) // 16))
-    sg = c.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=block, P1=8 * block * block,
-                             P2=32 * block * block, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
-                             mode=c.STEREO_SGBM_MODE_SGBM_3WAY)
-    d = sg.compute(ri, rj).astype(np.float32) / 16.0
+        ri, rj = np.ascontiguousarray(ri[:, ::-1]), np.ascontiguousarray(rj[:, ::-1])
+    d, df = sgbm_pair(ri, rj, max_disp_px, block, uniqueness, lr_tol, min_disp_px)
     if flip:
-        d = d[:, ::-1].copy()
-    d[d <= 0] = np.nan
+        d, df = d[:, ::-1].copy(), df[:, ::-1].copy()
     # back to frame i: the rectified pixel of x is H x̃, H = P1[:, :3] R1 K_i⁻¹; ρ_i = (R1 K_i⁻¹ x̃)_z · d / (f B)
     H = P1[:, :3] @ R1 @ np.linalg.inv(K_i)
-    dd = c.warpPerspective(d, H, (w, h), flags=c.INTER_NEAREST | c.WARP_INVERSE_MAP, borderMode=c.BORDER_CONSTANT,
-                           borderValue=float("nan"))
     fB = abs(P2[0, 3])
     xs, ys = pixel_grid(h, w)
     M = R1 @ np.linalg.inv(K_i)
     rz = M[2, 0] * xs + M[2, 1] * ys + M[2, 2]
-    return (rz * dd / fB).astype(np.float64)
+    out = []
+    for x in (d, df):
+        dd = c.warpPerspective(x, H, (w, h), flags=c.INTER_NEAREST | c.WARP_INVERSE_MAP,
+                               borderMode=c.BORDER_CONSTANT, borderValue=float("nan"))
+        out.append((rz * dd / fB).astype(np.float64))
+    return tuple(out)
