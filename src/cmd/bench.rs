@@ -183,7 +183,8 @@ pub fn model(a: crate::cli::BenchModelArgs) -> Result<ExitCode> {
         }
     }
     let t0 = Instant::now();
-    let queue = std::sync::Mutex::new(a.variants.iter().enumerate().collect::<Vec<_>>());
+    // Popped from the back: the first variants listed start first.
+    let queue = std::sync::Mutex::new(a.variants.iter().enumerate().rev().collect::<Vec<_>>());
     let results = std::sync::Mutex::new(vec![None; a.variants.len()]);
     std::thread::scope(|s| {
         for _ in 0..a.jobs.max(1) {
