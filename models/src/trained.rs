@@ -50,6 +50,19 @@ impl TrainedModel {
         Ok(Self { meta, model, device: device.clone() })
     }
 
+    /// The learned blur kernel of training frame `frame` at pixel centres `pix` (x, y): for each
+    /// pixel its K point offsets (pixels) and weights (Σ = 1). None without a kernel (`no-defocus`).
+    #[allow(clippy::type_complexity)]
+    pub fn kernel_at(&self, frame: usize, pix: &[[f32; 2]]) -> Result<Option<(Vec<Vec<[f32; 2]>>, Vec<Vec<f32>>)>> {
+        let Some(kernel) = &self.model.kernel else { return Ok(None) };
+        let flat: Vec<f32> = pix.iter().flatten().copied().collect();
+        let t = candle_core::Tensor::from_vec(flat, (pix.len(), 2), &self.device)?;
+        let kr = kernel.forward(frame, &t, self.meta.width, self.meta.height, None)?;
+        let offsets: Vec<Vec<Vec<f32>>> = kr.offsets.to_vec3()?;
+        let offsets = offsets.into_iter().map(|p| p.into_iter().map(|o| [o[0], o[1]]).collect()).collect();
+        Ok(Some((offsets, kr.weights.to_vec2()?)))
+    }
+
     /// The i-th training camera (user frame) and its time.
     pub fn training_view(&self, i: usize) -> Option<(Camera, f32)> {
         Some((self.meta.cameras.get(i)?.clone(), *self.meta.times.get(i)?))

@@ -138,3 +138,25 @@ fn mlp_cost() {
         println!("N={n}: forward {t1:.4}s, +backward {:.4}s", t0.elapsed().as_secs_f64());
     }
 }
+
+/// The learned kernel of a trained model: `MODEL=dir cargo test --release -p d2rf-models --test
+/// experiment -- --ignored kernel_stats --nocapture` prints, per frame, the weighted RMS radius of
+/// the kernel points and the largest weight, averaged over a pixel grid.
+#[test]
+#[ignore]
+fn kernel_stats() {
+    let dir = std::env::var("MODEL").expect("MODEL=model dir");
+    let model = TrainedModel::load(std::path::Path::new(&dir), &Device::Cpu).unwrap();
+    let (w, h) = (model.meta.width as f32, model.meta.height as f32);
+    let pix: Vec<[f32; 2]> = (0..8).flat_map(|i| (0..6).map(move |j| [(i as f32 + 0.5) * w / 8.0, (j as f32 + 0.5) * h / 6.0])).collect();
+    for f in 0..model.meta.cameras.len() {
+        let (offs, ws) = model.kernel_at(f, &pix).unwrap().expect("a kernel");
+        let (mut rms, mut wmax) = (0.0, 0.0);
+        for (o, wt) in offs.iter().zip(&ws) {
+            rms += o.iter().zip(wt).map(|(p, w)| w * (p[0] * p[0] + p[1] * p[1])).sum::<f32>().sqrt();
+            wmax += wt.iter().cloned().fold(0.0, f32::max);
+        }
+        let n = pix.len() as f32;
+        println!("frame {f:2}: weighted RMS radius {:.2} px, max weight {:.2}; first pixel {:?} {:?}", rms / n, wmax / n, offs[0], ws[0]);
+    }
+}
