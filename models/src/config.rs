@@ -76,9 +76,9 @@ pub struct TrainConfig {
     /// The step the blur kernel switches on (None: `decay_iter`, as the paper). Earlier gives
     /// the kernel and the sharp field more steps to co-evolve in a short run.
     pub kernel_start: Option<usize>,
-    /// Random rays per step before `decay_iter`.
+    /// Random rays per step while the kernel is off (the warm-up; every step of `no-defocus`).
     pub rays: usize,
-    /// Extra rays hard-mined from the motion mask before `decay_iter`.
+    /// Extra rays hard-mined from the motion mask while the kernel is off, before `decay_iter`.
     pub hard_rays: usize,
     /// Rays (pixels) per step once the kernel is on; each has `kernel.points` kernel rays.
     pub kernel_rays: usize,
