@@ -1,4 +1,5 @@
-//! Why a stage will or won't run: `Fresh | Stale(reason) | Missing`, printed to users.
+//! Why a stage will or won't run: `Fresh | Stale(reason) | Missing` (or `Unchecked`, outside the
+//! run), printed to users.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
@@ -17,6 +18,8 @@ pub enum Freshness {
     Stale(StaleReason),
     /// The stage never ran in this workspace.
     Missing,
+    /// Outside this run (`--until`): it has an artifact, whose freshness was not worked out.
+    Unchecked,
 }
 
 impl Freshness {
@@ -31,6 +34,7 @@ impl fmt::Display for Freshness {
             Freshness::Fresh => f.write_str("fresh"),
             Freshness::Stale(r) => write!(f, "stale: {r}"),
             Freshness::Missing => f.write_str("missing"),
+            Freshness::Unchecked => f.write_str("not checked (outside this run)"),
         }
     }
 }

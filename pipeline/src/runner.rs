@@ -343,7 +343,7 @@ impl Runner<'_> {
             Some(p) => (Some(p.key.clone()), Some(self.workspace.artifact_dir(&p))),
             None => (None, None),
         };
-        let freshness = if key.is_some() { Freshness::Stale(StaleReason::InputPending { inputs: vec![] }) } else { Freshness::Missing };
+        let freshness = if key.is_some() { Freshness::Unchecked } else { Freshness::Missing };
         StageReport { stage: s.name().to_string(), freshness, outcome: Outcome::NotRequested, key, artifact }
     }
 

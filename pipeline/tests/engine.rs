@@ -326,6 +326,14 @@ fn until_runs_only_what_is_needed() {
     assert_eq!(outcome(&r, "left"), "built");
     assert_eq!(outcome(&r, "right"), "not_requested");
     assert_eq!(outcome(&r, "join"), "not_requested");
+    let freshness = |r: &d2rf_pipeline::RunReport, s: &str| r.stages.iter().find(|x| x.stage == s).unwrap().freshness.clone();
+    assert_eq!(freshness(&r, "join"), d2rf_pipeline::Freshness::Missing);
+    // Once everything ran, a later `--until left` leaves join's artifact unchecked, not "stale".
+    f.run(&f.plan(&[]), RunRequest::default());
+    let r = f.run(&f.plan(&[]), RunRequest { until: Some("left".into()), ..Default::default() });
+    assert_eq!(outcome(&r, "left"), "reused");
+    assert_eq!(freshness(&r, "join"), d2rf_pipeline::Freshness::Unchecked);
+    assert_eq!(freshness(&r, "join").to_string(), "not checked (outside this run)");
 }
 
 #[test]
