@@ -24,7 +24,8 @@ fn cell(u: f32, r: usize) -> (usize, f32, bool) {
     (i as usize, g - i, inside)
 }
 
-/// The four corners of the cell of point `n` with their bilinear weights, plus the fractions.
+/// The cell of one point: its first corner's row, the fractions along a and b, and whether the
+/// point lies inside the grid along each.
 #[derive(Clone, Copy)]
 struct Corners {
     base: usize,
@@ -32,6 +33,20 @@ struct Corners {
     fb: f32,
     inside_a: bool,
     inside_b: bool,
+}
+
+impl Corners {
+    /// The four corner rows of the grid, (a0,b0), (a0,b1), (a1,b0), (a1,b1), with their bilinear
+    /// weights; `rb` is the grid's size along b.
+    fn weighted_rows(&self, rb: usize) -> [(usize, f32); 4] {
+        let (fa, fb) = (self.fa, self.fb);
+        [
+            (self.base, (1.0 - fa) * (1.0 - fb)),
+            (self.base + 1, (1.0 - fa) * fb),
+            (self.base + rb, fa * (1.0 - fb)),
+            (self.base + rb + 1, fa * fb),
+        ]
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -69,13 +84,10 @@ impl CustomOp2 for Lookup {
         let coords = contiguous(cs, cl, "the coordinates")?;
         let (_, c) = dims2(gl, "the grid")?;
         let (n, d) = dims2(cl, "the coordinates")?;
-        let rb = self.rb;
         let mut out = vec![0f32; n * c];
         for (p, o) in out.chunks_exact_mut(c).enumerate() {
-            let k = self.corners(coords, d, p);
-            let w = [(1.0 - k.fa) * (1.0 - k.fb), (1.0 - k.fa) * k.fb, k.fa * (1.0 - k.fb), k.fa * k.fb];
-            for (off, wk) in [0, 1, rb, rb + 1].into_iter().zip(w) {
-                let row = &grid[(k.base + off) * c..(k.base + off + 1) * c];
+            for (row, wk) in self.corners(coords, d, p).weighted_rows(self.rb) {
+                let row = &grid[row * c..(row + 1) * c];
                 for (o, g) in o.iter_mut().zip(row) {
                     *o += wk * g;
                 }
@@ -110,14 +122,11 @@ impl CustomOp2 for GridGrad {
         let grad = contiguous(gs, gl, "the gradient")?;
         let (n, d) = dims2(cl, "the coordinates")?;
         let (_, c) = dims2(gl, "the gradient")?;
-        let rb = self.op.rb;
         let mut out = vec![0f32; self.cells * c];
         for p in 0..n {
-            let k = self.op.corners(coords, d, p);
-            let w = [(1.0 - k.fa) * (1.0 - k.fb), (1.0 - k.fa) * k.fb, k.fa * (1.0 - k.fb), k.fa * k.fb];
             let g = &grad[p * c..(p + 1) * c];
-            for (off, wk) in [0, 1, rb, rb + 1].into_iter().zip(w) {
-                let row = &mut out[(k.base + off) * c..(k.base + off + 1) * c];
+            for (row, wk) in self.op.corners(coords, d, p).weighted_rows(self.op.rb) {
+                let row = &mut out[row * c..(row + 1) * c];
                 for (o, g) in row.iter_mut().zip(g) {
                     *o += wk * g;
                 }
@@ -219,7 +228,8 @@ mod tests {
         cv[3] = -0.9999; // just inside the near border
         let coords = Var::from_tensor(&Tensor::from_vec(cv, (n, 3), &dev).unwrap()).unwrap();
         let upstream = Tensor::randn(0f32, 1.0, (n, c), &dev).unwrap();
-        let run = |f: fn(&Tensor, &Tensor, (usize, usize), (usize, usize)) -> Result<Tensor>| {
+        type LookupFn = fn(&Tensor, &Tensor, (usize, usize), (usize, usize)) -> Result<Tensor>;
+        let run = |f: LookupFn| {
             let out = f(grid.as_tensor(), coords.as_tensor(), (0, ra), (2, rb)).unwrap();
             let loss = (&out * &upstream).unwrap().sum_all().unwrap();
             let g = loss.backward().unwrap();
