@@ -14,16 +14,23 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Runs this very binary with `args`; fails with its stderr when it fails.
-fn d2rf(args: &[&str]) -> Result<f64> {
+/// Runs this very binary with `args` and extra environment `envs`: its stdout and wall seconds;
+/// fails with its stderr when it fails.
+fn run_d2rf<S: AsRef<std::ffi::OsStr>>(args: &[S], envs: &[(&str, &str)]) -> Result<(String, f64)> {
     let exe = std::env::current_exe().context("locating the d2rf binary")?;
     let t0 = Instant::now();
-    let o = Command::new(exe).args(args).output().context("running d2rf")?;
+    let o = Command::new(exe).args(args).envs(envs.iter().copied()).output().context("running d2rf")?;
     let s = t0.elapsed().as_secs_f64();
     if !o.status.success() {
-        bail!("d2rf {} failed: {}", args.join(" "), String::from_utf8_lossy(&o.stderr));
+        let shown: Vec<_> = args.iter().map(|a| a.as_ref().to_string_lossy()).collect();
+        bail!("d2rf {} failed: {}", shown.join(" "), String::from_utf8_lossy(&o.stderr));
     }
-    Ok(s)
+    Ok((String::from_utf8_lossy(&o.stdout).into_owned(), s))
+}
+
+/// Seconds one run of this binary with `args` takes.
+fn d2rf(args: &[&str]) -> Result<f64> {
+    Ok(run_d2rf(args, &[])?.1)
 }
 
 /// A 640×360, 10 s, 30 fps clip (textured pan) made with the worker environment's OpenCV.
@@ -116,15 +123,9 @@ pub fn poses(a: BenchPosesArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Runs this binary with `args` (single-threaded candle, so variants can run side by side) and
-/// returns its stdout; fails with its stderr when it fails.
+/// Runs this binary with `args`, single-threaded candle (so variants can run side by side): its stdout.
 fn d2rf_output(args: &[String]) -> Result<String> {
-    let exe = std::env::current_exe().context("locating the d2rf binary")?;
-    let o = Command::new(exe).args(args).env("CANDLE_NUM_THREADS", "1").env("RAYON_NUM_THREADS", "1").output().context("running d2rf")?;
-    if !o.status.success() {
-        bail!("d2rf {} failed: {}", args.join(" "), String::from_utf8_lossy(&o.stderr));
-    }
-    Ok(String::from_utf8_lossy(&o.stdout).into_owned())
+    Ok(run_d2rf(args, &[("CANDLE_NUM_THREADS", "1"), ("RAYON_NUM_THREADS", "1")])?.0)
 }
 
 fn read_json(path: &Path) -> Result<serde_json::Value> {
@@ -150,12 +151,8 @@ fn model_variant(a: &crate::cli::BenchModelArgs, variant: &str, scene: &Path, sh
     // The oracle is scored against the same sharp right views as every other variant.
     let eval = d2rf_output(&["eval".into(), "-w".into(), path(&ws)?, "--gt".into(), path(scene)?, "--json".into()])?;
     let eval: serde_json::Value = serde_json::from_str(&eval).context("parsing d2rf eval --json")?;
-    let artifact = |stage: &str| -> Result<std::path::PathBuf> {
-        let p = read_json(&ws.join("current").join(format!("{stage}.json")))?;
-        Ok(ws.join("cache").join(format!("{stage}-v{}", p["version"])).join(p["key"].as_str().context("a key")?))
-    };
-    let train = read_json(&artifact("train")?.join("summary.json"))?;
-    let render = read_json(&artifact("render")?.join("summary.json"))?;
+    let train = read_json(&super::tools::current_artifact(&ws, "train")?.join("summary.json"))?;
+    let render = read_json(&super::tools::current_artifact(&ws, "render")?.join("summary.json"))?;
     let m = &eval["renders"]["mean"];
     Ok(json!({
         "variant": variant,

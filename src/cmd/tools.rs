@@ -12,7 +12,7 @@ use super::UsageError;
 use crate::cli::{EvalArgs, ExportArgs, ImportArgs, RenderArgs, SynthArgs};
 
 /// The current artifact of `stage` in a workspace, or a clear error.
-fn current_artifact(workspace: &Path, stage: &str) -> Result<PathBuf> {
+pub(crate) fn current_artifact(workspace: &Path, stage: &str) -> Result<PathBuf> {
     if !Workspace::exists(workspace) {
         return Err(UsageError(format!("{}: not a d2rf workspace", workspace.display())).into());
     }
