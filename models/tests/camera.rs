@@ -3,24 +3,9 @@
 mod common;
 
 use d2rf_models::camera::SceneNormalization;
-use d2rf_models::{scene_normalization, Mat4, TrainConfig};
+use d2rf_models::{scene_normalization, TrainConfig};
 
-fn rot_y(a: f32) -> [[f32; 3]; 3] {
-    [[a.cos(), 0.0, a.sin()], [0.0, 1.0, 0.0], [-a.sin(), 0.0, a.cos()]]
-}
-
-/// S·M with S = similarity (rotation r, translation t, scale s) applied to a camera-to-world.
-fn transform(m: &Mat4, r: [[f32; 3]; 3], t: [f32; 3], s: f32) -> Mat4 {
-    let mut o = [[0.0; 4]; 4];
-    for i in 0..3 {
-        for j in 0..4 {
-            let v: f32 = (0..3).map(|k| r[i][k] * m[k][j]).sum();
-            o[i][j] = if j == 3 { s * v + t[i] } else { v };
-        }
-    }
-    o[3][3] = 1.0;
-    o
-}
+use common::{rot_y, similarity};
 
 #[test]
 fn normalisation_is_invariant_to_the_users_world_frame() {
@@ -29,7 +14,7 @@ fn normalisation_is_invariant_to_the_users_world_frame() {
     let mut moved = data.clone();
     let (r, t, s) = (rot_y(0.7), [3.0, -2.0, 10.0], 2.5);
     for f in &mut moved.frames {
-        f.c2w = transform(&f.c2w, r, t, s);
+        f.c2w = similarity(&f.c2w, r, t, s);
         f.near_far = f.near_far.map(|b| [b[0] * s, b[1] * s]);
     }
     moved.near *= s;

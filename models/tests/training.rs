@@ -13,6 +13,15 @@ fn smoke() -> TrainConfig {
     TrainConfig::preset("smoke").unwrap()
 }
 
+/// Loads the model in `dir`, renders training view `i` (`chunk` rays at a time) and checks that
+/// every colour and depth value is finite.
+fn assert_view_renders_finite(dir: &Path, i: usize, chunk: usize, what: &str) {
+    let m = TrainedModel::load(dir, &Device::Cpu).unwrap();
+    let (cam, t) = m.training_view(i).unwrap();
+    let r = m.render(&cam, t, chunk).unwrap();
+    assert!(r.rgb.iter().chain(&r.depth).all(|x| x.is_finite()), "{what}");
+}
+
 fn quiet() -> impl FnMut(&TrainProgress) {
     |_p: &TrainProgress| {}
 }
@@ -140,10 +149,7 @@ fn lr_times_100_stays_finite_or_is_recovered_by_the_guard() {
     let log = std::fs::read_to_string(dir.path().join(d2rf_models::LOG_FILE)).unwrap();
     let events = log.lines().filter(|l| l.contains("\"nonfinite\"")).count();
     assert_eq!(events, s.nonfinite_events);
-    let model = TrainedModel::load(dir.path(), &Device::Cpu).unwrap();
-    let (cam, t) = model.training_view(0).unwrap();
-    let r = model.render(&cam, t, 4096).unwrap();
-    assert!(r.rgb.iter().chain(&r.depth).all(|x| x.is_finite()));
+    assert_view_renders_finite(dir.path(), 0, 4096, "");
 }
 
 #[test]
@@ -175,10 +181,7 @@ fn plane_representation_trains_and_renders() {
     let first: f32 = psnrs[..5].iter().sum::<f32>() / 5.0;
     let last: f32 = psnrs[psnrs.len() - 5..].iter().sum::<f32>() / 5.0;
     assert!(last > first + 1.0, "psnr {first} -> {last}");
-    let m = TrainedModel::load(dir.path(), &Device::Cpu).unwrap();
-    let (cam, t) = m.training_view(0).unwrap();
-    let r = m.render(&cam, t, 64).unwrap();
-    assert!(r.rgb.iter().chain(&r.depth).all(|x| x.is_finite()));
+    assert_view_renders_finite(dir.path(), 0, 64, "");
 }
 
 #[test]
@@ -204,10 +207,7 @@ fn trains_without_priors_and_without_ndc() {
                 assert!(v.get("full").is_some());
             }
         }
-        let m = TrainedModel::load(dir.path(), &Device::Cpu).unwrap();
-        let (cam, t) = m.training_view(2).unwrap();
-        let r = m.render(&cam, t, 50).unwrap();
-        assert!(r.rgb.iter().chain(&r.depth).all(|x| x.is_finite()), "ndc {ndc}");
+        assert_view_renders_finite(dir.path(), 2, 50, &format!("ndc {ndc}"));
     }
 }
 
@@ -218,19 +218,7 @@ fn renders_are_in_the_users_world_frame() {
     let data = common::scene(3, 12, 8);
     let mut moved = data.clone();
     let (a, s) = (0.4f32, 3.0f32);
-    let r = [[a.cos(), 0.0, a.sin()], [0.0, 1.0, 0.0], [-a.sin(), 0.0, a.cos()]];
-    let tr = [1.0, 2.0, -5.0];
-    let map = |m: &d2rf_models::Mat4| {
-        let mut o = [[0.0f32; 4]; 4];
-        for i in 0..3 {
-            for j in 0..4 {
-                let v: f32 = (0..3).map(|k| r[i][k] * m[k][j]).sum();
-                o[i][j] = if j == 3 { s * v + tr[i] } else { v };
-            }
-        }
-        o[3][3] = 1.0;
-        o
-    };
+    let map = |m: &d2rf_models::Mat4| common::similarity(m, common::rot_y(a), [1.0, 2.0, -5.0], s);
     for f in &mut moved.frames {
         f.c2w = map(&f.c2w);
         f.near_far = f.near_far.map(|b| [b[0] * s, b[1] * s]);

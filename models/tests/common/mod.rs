@@ -1,7 +1,7 @@
 //! A tiny synthetic forward-facing dynamic scene for tests.
 #![allow(dead_code)]
 
-use d2rf_models::{Dataset, Frame};
+use d2rf_models::{Dataset, Frame, Mat4};
 
 /// `frames` frames of W×H: a textured background plane at depth 4 and a square moving right at
 /// depth 2; the camera slides along x. Disparity, zero-ish flows and motion masks included.
@@ -48,4 +48,22 @@ pub fn scene(frames: usize, w: usize, h: usize) -> Dataset {
         });
     }
     Dataset::new(w, h, f, f, w as f32 / 2.0, h as f32 / 2.0, 1.5, 6.0, out)
+}
+
+/// Rotation by `a` radians about y.
+pub fn rot_y(a: f32) -> [[f32; 3]; 3] {
+    [[a.cos(), 0.0, a.sin()], [0.0, 1.0, 0.0], [-a.sin(), 0.0, a.cos()]]
+}
+
+/// S·M with S = similarity (rotation r, translation t, scale s) applied to a camera-to-world.
+pub fn similarity(m: &Mat4, r: [[f32; 3]; 3], t: [f32; 3], s: f32) -> Mat4 {
+    let mut o = [[0.0; 4]; 4];
+    for i in 0..3 {
+        for j in 0..4 {
+            let v: f32 = (0..3).map(|k| r[i][k] * m[k][j]).sum();
+            o[i][j] = if j == 3 { s * v + t[i] } else { v };
+        }
+    }
+    o[3][3] = 1.0;
+    o
 }
