@@ -14,6 +14,8 @@ use std::path::{Path, PathBuf};
 use d2rf_pipeline::{Progress, PythonEnv, StageError};
 use serde_json::{json, Value};
 
+use crate::depth::DepthParams;
+
 /// What to measure on.
 #[derive(Debug, Clone)]
 pub struct PriorsBenchOptions {
@@ -31,7 +33,8 @@ pub struct PriorsBenchOptions {
     /// Also measure on Middlebury Motorcycle (flow, depth).
     pub motorcycle: bool,
     /// Stage params for the masks bench's runs and the depth bench: {"flow": {…}, "depth": {…},
-    /// "masks": {…}} (each merged over the worker's defaults).
+    /// "masks": {…}} (flow and masks merged over the workers' defaults; depth merged over
+    /// `DepthParams::default()`, the depth stage's own params).
     pub stage_params: Value,
 }
 
@@ -74,6 +77,13 @@ fn run(what: &str, env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &
             }
         }
     }
+    // The depth runs get the depth stage's own params (the defaults in one place: DepthParams), with
+    // the overrides merged over them, so the bench measures what a pipeline run computes.
+    let mut depth = serde_json::to_value(DepthParams::default()).expect("params serialise");
+    if let Some(over) = params.get("depth") {
+        merge(&mut depth, over);
+    }
+    params["depth"] = depth;
     let request = json!({
         "params": params,
         "inputs": {},
@@ -83,6 +93,23 @@ fn run(what: &str, env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &
     let json = env.run_worker("bench_priors", &request, progress, None)?;
     let table = json.get("table").and_then(Value::as_str).unwrap_or_default().to_string();
     Ok(PriorsBench { json, table })
+}
+
+/// Merges `over` into `base`: objects key by key (recursively), anything else replaced.
+fn merge(base: &mut Value, over: &Value) {
+    match (base.as_object_mut(), over.as_object()) {
+        (Some(b), Some(o)) => {
+            for (k, v) in o {
+                match b.get_mut(k) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        b.insert(k.clone(), v.clone());
+                    }
+                }
+            }
+        }
+        _ => *base = over.clone(),
+    }
 }
 
 /// Flow EPE and seconds per pair on Motorcycle and synthetic scenes, per flow configuration.
@@ -99,4 +126,23 @@ pub fn bench_depth(env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &
 /// Mask IoU against synthetic GT, seconds per frame of flow, depth and masks; masks on a real clip.
 pub fn bench_masks(env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &PriorsBenchOptions) -> Result<PriorsBench, StageError> {
     run("masks", env, progress, out_dir, opts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_merge_over_the_stage_defaults() {
+        let mut base = serde_json::to_value(DepthParams::default()).unwrap();
+        merge(&mut base, &json!({"median_px": 0.0, "dis": {"patch_size": 6}, "offsets": [1]}));
+        let d = DepthParams::default();
+        assert_eq!(base["median_px"], json!(0.0));
+        assert_eq!(base["offsets"], json!([1]));
+        assert_eq!(base["dis"]["patch_size"], json!(6));
+        assert_eq!(base["dis"]["patch_stride"], json!(d.dis.patch_stride), "the rest of dis stays");
+        assert_eq!(base["fuse_quantile"], json!(d.fuse_quantile));
+        let p: DepthParams = serde_json::from_value(base).expect("still a DepthParams");
+        p.validate().unwrap();
+    }
 }

@@ -14,7 +14,11 @@
 //!   where it has a value (`stereo`; 3-way SGBM on colour, block 3, the pair padded so the left border
 //!   is matched, near-zero matches dropped) and its holes are filled along the rectified rows from the
 //!   background side (`stereo_fill`). Each connected moving region is pulled halfway towards one value, a
-//!   high percentile of the disparity on the static ring around it (`moving_fill = ring`).
+//!   high percentile of the disparity on the static ring around it (`moving_fill = ring`). The
+//!   neighbours' values are fused by a low weighted quantile (`fuse_quantile`: next to depth edges the
+//!   flow is biased towards the foreground), the output is median-filtered (`median_px`, not SGBM's
+//!   values) and averaged over time with the neighbours' maps carried over by the poses
+//!   (`temporal_offsets`, where they agree within `temporal_tolerance`).
 //!
 //! Writes `depth/000000.npy` (float32 H×W disparity), `confidence/000000.npy` (float32 0..1),
 //! `preview/000000.png`, `summary.json`.
@@ -45,6 +49,19 @@ pub struct DepthParams {
     /// classical: edge-aware fill (fast global smoother) strength and colour sigma.
     pub fill_lambda: f64,
     pub fill_sigma: f64,
+    /// classical: the neighbours' triangulated values are fused by their weighted `fuse_quantile`
+    /// quantile (after the gate around the weighted median); < 0 = the weighted mean. A low quantile:
+    /// next to a depth edge the background's flow is pulled towards the foreground's, so the
+    /// neighbours' values there are biased near.
+    pub fuse_quantile: f64,
+    /// classical: median filter of the output disparity over (2r+1)² windows, r = median_px at 192 px
+    /// width (scaled with the width); 0 = off. SGBM's values are left as they are.
+    pub median_px: f64,
+    /// classical: each frame's disparity averaged with those of frames i ± temporal_offsets carried over
+    /// with the poses, where they agree within temporal_tolerance (relative); moving pixels keep their
+    /// own value, as do SGBM's. Empty = off.
+    pub temporal_offsets: Vec<u32>,
+    pub temporal_tolerance: f64,
     /// classical: 1 = keep confident triangulated values as they are; 0 = output the smoothed field.
     pub keep_confident: f64,
     /// Neighbour offsets (both sides) triangulated against; empty = 1..=neighbors.
@@ -54,9 +71,10 @@ pub struct DepthParams {
     pub motion_noise_k: f64,
     pub motion_min_px: f64,
     pub motion_refine_lambda: f64,
-    /// Fill of moving regions (wider than `fill_lambda`). All lambdas are for a 192-px-wide frame and
-    /// scale with (width/192)².
+    /// Fill of moving regions (wider than `fill_lambda`; colour sigma `fill_sigma_moving`). All
+    /// lambdas are for a 192-px-wide frame and scale with (width/192)².
     pub fill_lambda_moving: f64,
+    pub fill_sigma_moving: f64,
     /// Rectified stereo (OpenCV SGBM on the pair rectified with the relative pose) for neighbours whose
     /// baseline is sideways (|c_x|/|c| ≥ stereo_min_sideways) with a median parallax of at least
     /// stereo_min_disparity_px; where SGBM has a value it replaces the triangulation (confidence
@@ -106,7 +124,11 @@ impl Default for DepthParams {
             flow_sigma_px: 0.5,
             max_epipolar_px: 1.5,
             fill_lambda: 20.0,
-            fill_sigma: 12.0,
+            fill_sigma: 8.0,
+            fuse_quantile: 0.1,
+            median_px: 5.0,
+            temporal_offsets: vec![1, 2, 4, 8, 12],
+            temporal_tolerance: 0.3,
             keep_confident: 1.0,
             offsets: vec![1, 2, 4, 8],
             exclude_moving: true,
@@ -114,6 +136,7 @@ impl Default for DepthParams {
             motion_min_px: 0.3,
             motion_refine_lambda: 200.0,
             fill_lambda_moving: 1000.0,
+            fill_sigma_moving: 12.0,
             stereo: true,
             stereo_min_sideways: 0.9,
             stereo_min_disparity_px: 24.0,
@@ -160,10 +183,22 @@ impl DepthParams {
         if self.offsets.len() > 16 || self.offsets.iter().any(|&k| k == 0 || k > 1000) {
             return bad("offsets: at most 16, each in 1..=1000".into());
         }
-        for (k, v) in [("motion_noise_k", self.motion_noise_k), ("motion_min_px", self.motion_min_px), ("fill_lambda_moving", self.fill_lambda_moving), ("stereo_min_disparity_px", self.stereo_min_disparity_px)] {
+        for (k, v) in [("motion_noise_k", self.motion_noise_k), ("motion_min_px", self.motion_min_px), ("fill_lambda_moving", self.fill_lambda_moving), ("fill_sigma_moving", self.fill_sigma_moving), ("stereo_min_disparity_px", self.stereo_min_disparity_px)] {
             if !(v.is_finite() && v > 0.0) {
                 return bad(format!("{k} must be > 0, got {v}"));
             }
+        }
+        if !(self.fuse_quantile.is_finite() && self.fuse_quantile <= 1.0) {
+            return bad(format!("fuse_quantile must be in [0, 1] (< 0 = weighted mean), got {}", self.fuse_quantile));
+        }
+        if !(self.median_px.is_finite() && (0.0..=50.0).contains(&self.median_px)) {
+            return bad(format!("median_px must be in [0, 50] (0 = off), got {}", self.median_px));
+        }
+        if self.temporal_offsets.len() > 16 || self.temporal_offsets.iter().any(|&k| k == 0 || k > 1000) {
+            return bad("temporal_offsets: at most 16, each in 1..=1000".into());
+        }
+        if !(self.temporal_tolerance.is_finite() && self.temporal_tolerance > 0.0) {
+            return bad(format!("temporal_tolerance must be > 0, got {}", self.temporal_tolerance));
         }
         if !(self.motion_refine_lambda.is_finite() && self.motion_refine_lambda >= 0.0) {
             return bad("motion_refine_lambda must be ≥ 0".into());
@@ -212,7 +247,7 @@ impl Stage for Depth {
         "depth"
     }
     fn version(&self) -> u32 {
-        3
+        4
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "sfm"]
@@ -268,5 +303,23 @@ mod tests {
             }
         }
         assert!(checked >= 20, "only {checked} defaults found in depth.py");
+    }
+
+    /// The Python this build embeds (and runs as the stage's worker) is this checkout's. Two clones
+    /// building into one CARGO_TARGET_DIR share the build script's output (cargo's unit hashes do not
+    /// depend on the checkout's path) and its `rerun-if-changed` paths name the other clone's files,
+    /// so a binary could embed the other clone's workers: a pipeline run then computes what the
+    /// other version of depth.py computes, unlike a bench run from the sources.
+    #[test]
+    fn embedded_workers_are_this_checkouts() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("python");
+        let mut stale = vec![];
+        for (rel, text) in crate::WORKERS.files {
+            let disk = std::fs::read_to_string(root.join(rel)).unwrap_or_default();
+            if disk != *text {
+                stale.push(*rel);
+            }
+        }
+        assert!(stale.is_empty(), "the embedded {stale:?} differ from {} (stale build script output: `cargo clean -p d2rf-stages`)", root.display());
     }
 }

@@ -7,7 +7,9 @@ Two paths:
   each neighbour at the offsets ±``offsets`` (default 1, 2, 4, 8) it computes flow both ways, keeps
   forward-backward consistent pixels, triangulates inverse depth ρ along the epipolar line (least squares
   on the flow correspondence), weights by leverage² (parallax per unit ρ) and by the epipolar residual,
-  fuses the neighbours (weighted mean after a gate around the weighted median). Pixels that the
+  fuses the neighbours (after a gate around the weighted median, their weighted ``fuse_quantile``-th
+  quantile, default 0.1: next to a depth edge the background's flow is pulled towards the foreground's,
+  so there the neighbours' values are biased near; < 0 = the weighted mean). Pixels that the
   multi-view check (vision_multiview.motion_score) finds moving are left out and filled from their
   surroundings (``fill_lambda_moving``); with ``moving_fill = ring`` (default) each connected moving
   region is then blended (``moving_ring_weight`` 0.5) towards one value, the ``moving_ring_percentile``-th
@@ -20,7 +22,10 @@ Two paths:
   rows from the background side (``stereo_fill = background``; ``triangulation`` keeps the triangulated
   values there). Holes are filled / smoothed edge-aware from the image
   (fast global smoother, confidence-weighted; lambdas are for a 192-px-wide frame, scaled by
-  (width/192)²). Units are 1/z in the SfM's scale; the field's depth losses are scale-shift invariant.
+  (width/192)²). The result is median-filtered (``median_px`` at 192 px width; SGBM's values are kept)
+  and then averaged over time (temporal_fuse): each frame with the maps of frames i ± ``temporal_offsets``
+  carried over with the poses, where they agree within ``temporal_tolerance``; moving pixels keep their
+  own values. Units are 1/z in the SfM's scale; the field's depth losses are scale-shift invariant.
 Output: depth/000000.npy (float32 H×W disparity), confidence/000000.npy (float32 0..1),
 preview/000000.png (turbo colour map), summary.json.
 """
@@ -31,8 +36,9 @@ import warnings
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_geom import fill_edge_aware, sideways, stereo_rho
-from .vision_multiview import FlowCache, motion_score, neighbours, observe, refine_score, weighted_median
+from .vision_geom import fill_edge_aware, median_filter, sideways, stereo_rho
+from .vision_multiview import (FlowCache, motion_score, neighbours, observe, refine_score, weighted_median,
+                               weighted_quantile)
 from .vision_io import (check_finite, consistency_mask, disparity_to_rgb, load_bounds, load_cameras,
                         load_frames, n_threads, parallel_map, save_npy, save_png, set_cv_threads, stem,
                         write_json)
@@ -56,6 +62,50 @@ def ring_fill(filled, moving, ring_px, pct, weight=1.0):
         vals = vals[np.isfinite(vals)]
         if vals.size >= 4:
             out[comp] = weight * np.percentile(vals, pct) + (1 - weight) * filled[comp]
+    return out
+
+
+def temporal_fuse(disps, movings, keeps, cams, offsets, tol):
+    """Each frame's disparity averaged with its neighbours' (frames i ± offsets), carried over with the
+    poses: pixel x of frame i at its own ρ_i lands at q in frame j, frame j's ρ_j(q) is taken back into
+    frame i's coordinates, and the values within ``tol`` (relative) of ρ_i are averaged with it. Moving
+    pixels of frame j are not used; pixels of frame i in ``keeps`` (moving, or from SGBM) keep their own
+    value. The fused flow's errors differ from frame to frame (other neighbours, other defocus), the
+    scene does not."""
+    from .vision_io import cv2, pixel_grid
+    c = cv2()
+    n = len(disps)
+    h, w = disps[0].shape
+    xs, ys = pixel_grid(h, w)
+    pix = np.stack([xs, ys, np.ones_like(xs)], -1).astype(np.float64)
+    out = []
+    for i in range(n):
+        di = disps[i].astype(np.float64)
+        acc, cnt = di.copy(), np.ones_like(di)
+        ray = pix @ np.linalg.inv(cams.K[i]).T
+        for j in neighbours(i, n, offsets):
+            if not (cams.registered[i] and cams.registered[j]):
+                continue
+            R, t = cams.relative(i, j)
+            q = ((ray / di[..., None]) @ R.T + t) @ cams.K[j].T
+            front = q[..., 2] > 1e-9
+            qz = np.where(front, q[..., 2], 1.0)
+            qx, qy = (q[..., 0] / qz).astype(np.float32), (q[..., 1] / qz).astype(np.float32)
+            rj = c.remap(disps[j].astype(np.float32), qx, qy, c.INTER_LINEAR, borderMode=c.BORDER_CONSTANT,
+                         borderValue=float("nan")).astype(np.float64)
+            mj = movings[j] if movings[j] is not None else np.zeros((h, w), bool)
+            mj = c.remap(mj.astype(np.uint8), qx, qy, c.INTER_NEAREST, borderMode=c.BORDER_CONSTANT, borderValue=1) > 0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                Xj = np.stack([qx, qy, np.ones_like(qx)], -1).astype(np.float64) @ np.linalg.inv(cams.K[j]).T / rj[..., None]
+                cz = ((Xj - t) @ R)[..., 2]  # Rᵀ(X_j − t): back in camera i
+                ci = 1.0 / cz
+            ok = front & np.isfinite(ci) & (ci > 0) & ~mj & (np.abs(ci - di) <= tol * di)
+            acc += np.where(ok, ci, 0.0)
+            cnt += ok
+        f = acc / cnt
+        if keeps[i] is not None:
+            f = np.where(keeps[i], di, f)
+        out.append(f.astype(np.float32))
     return out
 
 
@@ -85,13 +135,14 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     s_minfrac = float(params.get("stereo_min_disparity_frac", 0.5))
     s_fill = params.get("stereo_fill", "background")
     s_fill_conf = float(params.get("stereo_fill_confidence", 1.0))
+    fuse_q = float(params.get("fuse_quantile", 0.1))
 
     def one(i):
         obs = [observe(i, j, flows, cams) for j in neighbours(i, n, offsets)]
         obs = [o for o in obs if o is not None]
         if not obs:
             flows.done(i)
-            return None, None, 0.0, None
+            return None, None, 0.0, None, None
         score, rstar = motion_score(obs, (h, w), float(params.get("motion_noise_k", 4.0)),
                                     float(params.get("motion_min_px", 0.3)))
         if exclude and len(obs) > 1:
@@ -112,10 +163,17 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
             med = np.nan_to_num(weighted_median(rhos, wts))
             wts = wts * (np.abs(rhos - med) <= 0.25 * np.abs(med) + 1e-12)
         sw = wts.sum(0)
-        rho = (rhos * wts).sum(0) / np.maximum(sw, 1e-30)
+        if fuse_q >= 0:
+            # a low weighted quantile: next to a depth edge the flow of the background is pulled
+            # towards the foreground's (patches straddle the edge, defocus mixes the two), so the
+            # neighbours' values there are biased near; elsewhere they agree and any quantile will do
+            rho = np.nan_to_num(weighted_quantile(rhos, wts, fuse_q))
+        else:
+            rho = (rhos * wts).sum(0) / np.maximum(sw, 1e-30)
         # relative error of the fused value: sigma_rho / rho, sigma_rho = sigma_flow / sqrt(sum lever²)
         rel = sigma_flow / np.sqrt(np.maximum(sw, 1e-30)) / np.maximum(np.abs(rho), 1e-30)
         conf = np.where(sw > 0, 1.0 / (1.0 + (rel / 0.05) ** 2), 0.0)
+        from_stereo = None
         if stereo:
             st = stereo_views(i, obs, moving)
             if st is not None:
@@ -131,8 +189,9 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
                     conf = np.where(fill, s_fill_conf, conf)
                     use = use | fill
                 sw = np.where(use, 1.0, sw)
+                from_stereo = use
         flows.done(i)
-        return rho, conf, float((sw > 0).mean()), moving
+        return rho, conf, float((sw > 0).mean()), moving, from_stereo
 
     def stereo_views(i, obs, moving):
         """Median SGBM inverse depth over the sideways neighbours with enough parallax (None if none)."""
@@ -173,13 +232,17 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     allv = np.concatenate([g[np.isfinite(g) & (g > 0)].ravel()[::97] for g in good])
     lo, hi = (np.percentile(allv, [0.5, 99.5]) if allv.size else (1e-3, 1.0))
     lam = float(params.get("fill_lambda", 20.0)) * lam_scale
-    sig = float(params.get("fill_sigma", 12.0))
+    sig = float(params.get("fill_sigma", 8.0))
     lam_m = float(params.get("fill_lambda_moving", 1000.0)) * lam_scale
     m_fill = params.get("moving_fill", "ring")
     m_ring = max(1, int(round(float(params.get("moving_ring_px", 3.0)) * w / 192.0)))
     m_pct = float(params.get("moving_ring_percentile", 90.0))
     m_wt = float(params.get("moving_ring_weight", 0.5))
-    for i, (rho, conf, cov, moving) in enumerate(raw):
+    sig_m = float(params.get("fill_sigma_moving", 12.0))
+    med_r = int(round(float(params.get("median_px", 5.0)) * w / 192.0))
+    t_offsets = params.get("temporal_offsets", [1, 2, 4, 8, 12])
+    t_tol = float(params.get("temporal_tolerance", 0.3))
+    for i, (rho, conf, cov, moving, from_stereo) in enumerate(raw):
         if rho is None:
             rho, conf = np.full((h, w), np.median(allv) if allv.size else 1.0), np.zeros((h, w))
         rho = np.clip(np.nan_to_num(rho, nan=lo), lo, hi)
@@ -187,17 +250,26 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
         filled = fill_edge_aware(imgs[i], rho, conf, lam, sig)
         if lam_m > 0 and moving is not None and moving.any():
             # moving regions have no triangulated depth: a wider fill from their surroundings
-            filled = np.where(moving, fill_edge_aware(imgs[i], rho, conf, lam_m, sig), filled)
+            filled = np.where(moving, fill_edge_aware(imgs[i], rho, conf, lam_m, sig_m), filled)
             if m_fill == "ring":
                 filled = ring_fill(filled, moving, m_ring, m_pct, m_wt)
         keep = float(params.get("keep_confident", 1.0))
         a = np.clip(conf * keep, 0, 1)
-        d = (a * rho + (1 - a) * filled).astype(np.float32)
+        d = np.clip(a * rho + (1 - a) * filled, lo, hi).astype(np.float32)
+        if med_r > 0:
+            # speckle and streaks of the fused flow, a few px wide (SGBM's values keep their edges)
+            md = median_filter(d, med_r)
+            d = md if from_stereo is None else np.where(from_stereo, d, md)
         out_d.append(np.clip(d, lo, hi).astype(np.float32))
         out_c.append(conf)
         cover.append(cov)
         if on_done:
             on_done(i)
+    if t_offsets and n > 1:
+        movings = [r[3] for r in raw]
+        keeps = [np.logical_or(m, s) if m is not None and s is not None else (m if s is None else s)
+                 for m, s in ((r[3], r[4]) for r in raw)]
+        out_d = [np.clip(d, lo, hi) for d in temporal_fuse(out_d, movings, keeps, cams, t_offsets, t_tol)]
     return out_d, out_c, {"coverage": float(np.mean(cover)), "disparity_range": [float(lo), float(hi)]}
 
 

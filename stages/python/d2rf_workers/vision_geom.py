@@ -96,6 +96,24 @@ def fill_edge_aware(guide_rgb, value, weight, lam=200.0, sigma=12.0):
     return np.where(den > 1e-6, out, np.median(v[wt > 0]) if (wt > 0).any() else 0.0).astype(np.float32)
 
 
+def median_filter(d, radius):
+    """Median of a positive map over (2·radius+1)² windows. OpenCV's median has large windows only for
+    8-bit images, so the map is quantised to 256 levels of its log range first (steps of
+    log(max/min)/255, e.g. 0.6 % for a 5:1 range); the result is exact up to that step."""
+    from .vision_io import cv2
+    c = cv2()
+    d = np.asarray(d, np.float32)
+    ok = np.isfinite(d) & (d > 0)
+    if radius < 1 or not ok.any():
+        return d
+    a, b = np.log(float(d[ok].min())), np.log(float(d[ok].max()))
+    if b - a < 1e-9:
+        return d
+    q = np.round((np.log(np.where(ok, d, np.exp(a))) - a) / (b - a) * 255).astype(np.uint8)
+    m = c.medianBlur(q, 2 * int(radius) + 1)
+    return np.where(ok, np.exp(a + m.astype(np.float32) * ((b - a) / 255)), d).astype(np.float32)
+
+
 def sideways(R, t, K_i=None):
     """How sideways the baseline is in camera i (|t_x| / |t|, 0..1) — where rectified stereo applies."""
     t = np.asarray(t, float)

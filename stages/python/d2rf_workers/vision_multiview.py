@@ -80,16 +80,22 @@ def observe(i, j, flows, cams, border=1.0, alpha=0.5, beta=0.5):
     return {"rho": rho, "lever": lever, "resid": resid, "ok": ok, "future": j > i, "j": j}
 
 
-def weighted_median(vals, wts):
-    """Per-pixel weighted median along axis 0 (weights ≥ 0); NaN where all weights are 0."""
+def weighted_quantile(vals, wts, q):
+    """Per-pixel weighted q-quantile along axis 0 (weights ≥ 0; the smallest value whose cumulative
+    weight reaches q of the total); NaN where all weights are 0."""
     order = np.argsort(vals, 0)
     v = np.take_along_axis(vals, order, 0)
     w = np.take_along_axis(wts, order, 0)
     cw = np.cumsum(w, 0)
     tot = cw[-1]
-    idx = np.minimum((cw < 0.5 * tot[None]).sum(0), len(vals) - 1)
-    med = np.take_along_axis(v, idx[None], 0)[0]
-    return np.where(tot > 0, med, np.nan)
+    idx = np.minimum((cw < q * tot[None]).sum(0), len(vals) - 1)
+    out = np.take_along_axis(v, idx[None], 0)[0]
+    return np.where(tot > 0, out, np.nan)
+
+
+def weighted_median(vals, wts):
+    """Per-pixel weighted median along axis 0 (weights ≥ 0); NaN where all weights are 0."""
+    return weighted_quantile(vals, wts, 0.5)
 
 
 def motion_score(obs, shape, noise_k=4.0, min_px=0.3, sigma_flow=0.3, range_k=3.0):
