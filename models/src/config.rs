@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::field::{DensityActivation, MlpConfig, PlaneConfig, Representation};
-use crate::kernel::KernelConfig;
+use crate::kernel::{KernelConfig, KernelKind};
 
 /// The paper's ablations (Table 2) plus the NSFF-like baseline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -54,11 +54,16 @@ pub struct LossWeights {
     /// Kernel alignment loss weight, on while `decay_iter < step < align_end · iterations`.
     pub align: f64,
     pub align_end: f64,
+    /// (1 − accumulated opacity)² of the centre rays. The layered render is normalised by its
+    /// opacity (eq. 8), so a field trained through the kernel from the start can stay partly
+    /// transparent and renders dark without the kernel; forward-facing video is opaque
+    /// everywhere (the last sample reaches infinity). Not in the paper (0 there).
+    pub opacity: f64,
 }
 
 impl Default for LossWeights {
     fn default() -> Self {
-        Self { depth: 0.02, flow: 0.01, smooth: 0.1, sf_reg: 0.1, cycle: 1.0, prob_reg: 0.1, entropy: 1e-3, align: 0.1, align_end: 0.8 }
+        Self { depth: 0.02, flow: 0.01, smooth: 0.1, sf_reg: 0.1, cycle: 1.0, prob_reg: 0.1, entropy: 1e-3, align: 0.1, align_end: 0.8, opacity: 0.0 }
     }
 }
 
@@ -78,7 +83,7 @@ pub struct TrainConfig {
     pub kernel_start: Option<usize>,
     /// Random rays per step while the kernel is off (the warm-up; every step of `no-defocus`).
     pub rays: usize,
-    /// Extra rays hard-mined from the motion mask while the kernel is off, before `decay_iter`.
+    /// Extra rays hard-mined from the motion mask before `decay_iter` (with or without the kernel).
     pub hard_rays: usize,
     /// Rays (pixels) per step once the kernel is on; each has `kernel.points` kernel rays.
     pub kernel_rays: usize,
@@ -189,8 +194,10 @@ impl TrainConfig {
 
     /// The CPU default: factorised planes at one grid point per pixel (several times faster to fit
     /// than the paper's MLPs on a CPU: measured in the crate docs), 24 samples, 2000 steps; the
-    /// depth prior is kept strong (0.1) for the first 1000 steps, so geometry forms before the
-    /// kernel starts.
+    /// depth prior is kept strong (0.1) for the first 1000 steps. The blur model is the thin lens
+    /// (aperture + per-frame focus), on from step 0 so the fields never learn the blur themselves,
+    /// with the opacity term that keeps them opaque (README "Measured": the paper's schedule —
+    /// kernel after a warm-up — leaves the blur in the fields).
     pub fn fast() -> Self {
         let field = MlpConfig { depth: 4, width: 64, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
         Self {
@@ -199,8 +206,9 @@ impl TrainConfig {
             decay_iter: 1000,
             rays: 192,
             hard_rays: 64,
-            // 64 pixels × 5 kernel rays keep the kernel stage near the warm-up's cost per step.
-            kernel_rays: 64,
+            kernel_start: Some(0),
+            // 192 + 64 hard-mined pixels, as the warm-up of `no-defocus`, each with 5 kernel rays.
+            kernel_rays: 192,
             late_rays: 64,
             samples: 24,
             lr: 1e-2,
@@ -208,12 +216,12 @@ impl TrainConfig {
             raw_noise_std: 1.0,
             representation: Representation::Planes,
             planes: PlaneConfig::default(),
-            kernel: KernelConfig { hidden: 32, depth: 2, embed_dim: 16, ..KernelConfig::default() },
+            kernel: KernelConfig { hidden: 32, depth: 2, embed_dim: 16, kind: KernelKind::ThinLens, ..KernelConfig::default() },
             kernel_cross_time: false,
             chain: false,
             static_field: field.clone(),
             dynamic_field: field,
-            weights: LossWeights { depth: 0.1, ..LossWeights::default() },
+            weights: LossWeights { depth: 0.1, opacity: 0.1, ..LossWeights::default() },
             checkpoint_every: 250,
             log_every: 25,
             snapshot_every: 50,
@@ -228,6 +236,8 @@ impl TrainConfig {
             preset: "smoke".into(),
             iterations: 24,
             decay_iter: 8,
+            // The paper's schedule and kernel (the tests cover the warm-up → kernel switch).
+            kernel_start: None,
             rays: 32,
             hard_rays: 16,
             kernel_rays: 16,

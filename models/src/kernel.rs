@@ -4,6 +4,13 @@
 //! per-frame pattern (tanh-bounded to the kernel radius), a small MLP of the encoded pixel position,
 //! point and frame embedding predicts a point offset, a ray-origin shift (the rays pivot through
 //! camera depth 1) and a weight logit; weights are a softmax over the K points (Σ g_j = 1).
+//!
+//! `kind = "thin-lens"` replaces the MLP by the thin-lens model the blur physically follows:
+//! kernel rays leave a disk-shaped aperture and pivot through the frame's focus plane, so a
+//! point at depth z is spread over a disk of radius c·|near/z − δ_t| pixels (paper eq. 4) — the
+//! depth dependence comes from the ray geometry, not from a network. Two kinds of parameter: one
+//! aperture (`c`, shared by the clip) and one focus disparity per frame (`δ_t`); in training the
+//! aperture points are the centre plus K − 1 points drawn stratified over the rest of the disk.
 
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
@@ -26,11 +33,36 @@ pub struct KernelConfig {
     pub depth: usize,
     /// Per-frame embedding channels (code: 32).
     pub embed_dim: usize,
+    /// The kernel model: `sparse` (the paper's learned points) or `thin-lens`.
+    pub kind: KernelKind,
+    /// Thin lens: draw the aperture points at random each step instead of the fixed pattern.
+    /// Measured worse: with 5 random points per pixel the loss also penalises the render's
+    /// variance, which grows with the aperture, so the learned blur shrinks (README "Measured").
+    pub random_aperture: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum KernelKind {
+    #[default]
+    Sparse,
+    ThinLens,
+}
+
+/// What a kernel needs to know about the image and the camera.
+#[derive(Debug, Clone, Copy)]
+pub struct KernelGeometry {
+    pub width: usize,
+    pub height: usize,
+    pub fx: f32,
+    pub fy: f32,
+    /// Normalised near bound (camera depth; rays pivot through depth 1).
+    pub near: f32,
 }
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32 }
+        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, random_aperture: false }
     }
 }
 
@@ -80,7 +112,7 @@ impl SparseKernel {
     }
 
     /// pix: (R, 2) pixel centres; jitter: (R, K, 2) pixels (training) or None.
-    pub fn forward(&self, frame: usize, pix: &Tensor, width: usize, height: usize, jitter: Option<&Tensor>) -> Result<KernelRays> {
+    fn forward(&self, frame: usize, pix: &Tensor, width: usize, height: usize, jitter: Option<&Tensor>) -> Result<KernelRays> {
         let r = pix.dim(0)?;
         let k = self.points;
         let base = (self.pattern.get(frame)?.tanh()? * self.radius as f64)?; // (K, 2)
@@ -149,10 +181,72 @@ impl DiskKernel {
     }
 }
 
+/// The thin-lens kernel (`kind = "thin-lens"`). With the CoC scale `c` (pixels, the blur of a
+/// point at the near bound focused at infinity) and focus `δ_t` = near/z_focus ∈ (0, 1), an
+/// aperture point u (unit disk) gives the kernel ray with origin shift `a·(u_x, −u_y)`,
+/// a = c·near/fx, through pixel offset `c·(near − δ_t)·(u_x, fy/fx·u_y)`: it meets the centre
+/// ray at the focus depth and is displaced by `c·u·(near/z − δ_t)` pixels at depth z (the y
+/// component scaled by fy/fx).
+pub struct ThinLensKernel {
+    coc: Tensor,   // (1, 1): c = 2·radius·exp(coc)
+    focus: Tensor, // (F, 1): δ_t = sigmoid(focus_t)
+    radius: f32,
+    points: usize,
+}
+
+impl ThinLensKernel {
+    pub fn new(pb: ParamBuilder, cfg: &KernelConfig, frames: usize, width: usize) -> Result<Self> {
+        // Zeros: focus mid-range and a blur of `radius` pixels at the near bound.
+        Ok(Self { coc: pb.get((1, 1), "coc", Init::Zeros)?, focus: pb.get((frames, 1), "focus", Init::Zeros)?, radius: cfg.scaled(width).0, points: cfg.points })
+    }
+
+    /// The CoC scale c (pixels) and the focus δ_t of `frame`.
+    pub fn lens(&self, frame: usize) -> Result<(f32, f32)> {
+        let c = (self.coc.exp()? * (2.0 * self.radius as f64))?.flatten_all()?.to_vec1::<f32>()?[0];
+        let d = candle_nn::ops::sigmoid(&self.focus.get(frame)?)?.to_vec1::<f32>()?[0];
+        Ok((c, d))
+    }
+
+    /// `u`: (R, K, 2) uniform samples in [0, 1) (training: stratified random aperture points);
+    /// None: the sectors' mid-angles at the annulus's RMS radius.
+    fn forward(&self, frame: usize, pix: &Tensor, geom: &KernelGeometry, u: Option<&Tensor>) -> Result<KernelRays> {
+        let r = pix.dim(0)?;
+        let k = self.points;
+        let dev = pix.device();
+        let u = match u {
+            Some(u) => u.clone(),
+            None => Tensor::from_vec([0.5f32, 0.5].repeat(r * k), (r, k, 2), dev)?,
+        };
+        // Point 0 is the centre ray (it stands for the inner disk of area 1/K, so the pinhole
+        // render the test time uses is itself supervised); point j ≥ 1 lies in sector j of the
+        // annulus outside it, at angle 2π(j − 1 + u₀)/(K − 1), area-uniform in radius.
+        let inner = 1.0 / k as f64;
+        let sector = Tensor::arange(0u32, k as u32, dev)?.to_dtype(candle_core::DType::F32)?.affine(1.0, -1.0)?.reshape((1, k, 1))?;
+        let theta = u.narrow(2, 0, 1)?.broadcast_add(&sector)?.affine(2.0 * std::f64::consts::PI / (k - 1).max(1) as f64, 0.0)?;
+        let rho = u.narrow(2, 1, 1)?.affine(1.0 - inner, inner)?.sqrt()?;
+        let outer = Tensor::from_vec((0..k).map(|j| if j == 0 { 0f32 } else { 1.0 }).collect::<Vec<_>>(), (1, k, 1), dev)?;
+        let rho = rho.broadcast_mul(&outer)?;
+        let (ux, uy) = ((theta.cos()? * &rho)?, (theta.sin()? * &rho)?); // (R, K, 1) each
+        let c = (self.coc.exp()? * (2.0 * self.radius as f64))?.reshape((1, 1, 1))?;
+        let delta = candle_nn::ops::sigmoid(&self.focus.get(frame)?)?.reshape((1, 1, 1))?;
+        let lever = c.broadcast_mul(&delta.affine(-1.0, geom.near as f64)?)?; // c·(near − δ)
+        let offsets = Tensor::cat(&[ux.broadcast_mul(&lever)?, uy.broadcast_mul(&lever)?.affine((geom.fy / geom.fx) as f64, 0.0)?], 2)?;
+        let a = c.affine((geom.near / geom.fx) as f64, 0.0)?;
+        let shift = Tensor::cat(&[ux.broadcast_mul(&a)?, uy.broadcast_mul(&a)?.neg()?], 2)?;
+        Ok(KernelRays {
+            offsets,
+            shift,
+            weights: Tensor::full(1.0 / k as f32, (r, k), dev)?,
+            align: Tensor::zeros((), candle_core::DType::F32, dev)?,
+        })
+    }
+}
+
 /// The blur model of a run.
 pub enum BlurKernel {
     Sparse(SparseKernel),
     Disk(DiskKernel),
+    ThinLens(ThinLensKernel),
 }
 
 impl BlurKernel {
@@ -160,20 +254,82 @@ impl BlurKernel {
         match self {
             BlurKernel::Sparse(k) => k.points,
             BlurKernel::Disk(k) => k.points,
+            BlurKernel::ThinLens(k) => k.points,
         }
     }
 
-    pub fn forward(&self, frame: usize, pix: &Tensor, width: usize, height: usize, jitter: Option<&Tensor>) -> Result<KernelRays> {
+    /// The training-time randomness of the kernel for R pixels: the sparse kernel's Gaussian
+    /// point jitter, the thin lens's aperture samples; None for the fixed disk.
+    pub fn training_noise(&self, rng: &mut impl rand::Rng, r: usize, cfg: &KernelConfig, width: usize, device: &Device) -> Result<Option<Tensor>> {
+        let k = self.points();
+        Ok(match self {
+            BlurKernel::Sparse(_) => Some(jitter_tensor(rng, r, k, cfg.scaled(width).1, device)?),
+            BlurKernel::ThinLens(_) if !cfg.random_aperture => None,
+            BlurKernel::ThinLens(_) => Some(Tensor::from_vec((0..r * k * 2).map(|_| rng.gen::<f32>()).collect::<Vec<_>>(), (r, k, 2), device)?),
+            BlurKernel::Disk(_) => None,
+        })
+    }
+
+    /// Kernel rays for pixel centres `pix` (R, 2) of `frame`; `noise` from `training_noise`
+    /// (None: the deterministic kernel).
+    pub fn forward(&self, frame: usize, pix: &Tensor, geom: &KernelGeometry, noise: Option<&Tensor>) -> Result<KernelRays> {
         match self {
-            BlurKernel::Sparse(k) => k.forward(frame, pix, width, height, jitter),
+            BlurKernel::Sparse(k) => k.forward(frame, pix, geom.width, geom.height, noise),
             BlurKernel::Disk(k) => k.forward(frame, pix),
+            BlurKernel::ThinLens(k) => k.forward(frame, pix, geom, noise),
         }
     }
 }
 
 /// Zero-mean Gaussian jitter (R, K, 2) from our own RNG.
-pub fn jitter_tensor(rng: &mut impl rand::Rng, r: usize, k: usize, std: f32, device: &Device) -> Result<Tensor> {
+fn jitter_tensor(rng: &mut impl rand::Rng, r: usize, k: usize, std: f32, device: &Device) -> Result<Tensor> {
     let d = rand_distr::Normal::new(0.0f32, std.max(1e-12)).expect("valid std");
     let v: Vec<f32> = (0..r * k * 2).map(|_| rand_distr::Distribution::sample(&d, rng)).collect();
     Ok(Tensor::from_vec(v, (r, k, 2), device)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::{camera_rays, mat4_tensor, Intrinsics};
+    use crate::params::ParamBuilder;
+    use candle_nn::VarMap;
+
+    /// Kernel rays of the thin lens meet the centre ray at the focus depth and are displaced by
+    /// c·u·(near/z − δ) pixels at depth z (y scaled by fy/fx): the CoC of eq. 4, from the ray geometry alone.
+    #[test]
+    fn thin_lens_rays_follow_the_coc() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let cfg = KernelConfig { kind: KernelKind::ThinLens, ..KernelConfig::default() };
+        let lens = ThinLensKernel::new(ParamBuilder::new(&vm, 0, &dev), &cfg, 3, 940).unwrap();
+        let geom = KernelGeometry { width: 940, height: 360, fx: 500.0, fy: 480.0, near: 0.8 };
+        let intr = Intrinsics { fx: geom.fx, fy: geom.fy, cx: 470.0, cy: 180.0 };
+        let (c, delta) = lens.lens(1).unwrap();
+        assert!((c - 20.0).abs() < 1e-4 && (delta - 0.5).abs() < 1e-6, "init: c = 2·radius, δ = ½ ({c}, {delta})");
+        let pix = Tensor::new(&[[300.5f32, 100.5]], &dev).unwrap();
+        let u = Tensor::new(&[[[0.1f32, 0.7], [0.3, 0.2], [0.5, 0.9], [0.7, 0.4], [0.9, 1.0]]], &dev).unwrap();
+        let kr = lens.forward(1, &pix, &geom, Some(&u)).unwrap();
+        let kpix = pix.unsqueeze(1).unwrap().broadcast_add(&kr.offsets).unwrap().reshape((5, 2)).unwrap();
+        let eye = mat4_tensor(&[[1., 0., 0., 0.], [0., 1., 0., 0.], [0., 0., 1., 0.], [0., 0., 0., 1.]], &dev).unwrap();
+        let (o, d) = camera_rays(&kpix, Some(&kr.shift.reshape((5, 2)).unwrap()), intr, &eye).unwrap();
+        let (o, d): (Vec<Vec<f32>>, Vec<Vec<f32>>) = (o.to_vec2().unwrap(), d.to_vec2().unwrap());
+        let uv: Vec<Vec<f32>> = u.squeeze(0).unwrap().to_vec2().unwrap();
+        for z in [0.8f32, 1.6, 3.0, 50.0] {
+            for k in 0..5 {
+                // The point at camera depth z (the camera looks down −z), projected back.
+                let t = (-z - o[k][2]) / d[k][2];
+                let p: Vec<f32> = (0..3).map(|i| o[k][i] + t * d[k][i]).collect();
+                let (x, y) = (intr.cx + intr.fx * p[0] / z, intr.cy - intr.fy * p[1] / z);
+                let theta = 2.0 * std::f32::consts::PI * (k as f32 - 1.0 + uv[k][0]) / 4.0;
+                let rho = if k == 0 { 0.0 } else { (0.2 + 0.8 * uv[k][1]).sqrt() };
+                let coc = c * (geom.near / z - delta);
+                // Pixels that are not square see the aperture's disk as an ellipse (fy/fx).
+                let (ex, ey) = (300.5 + coc * rho * theta.cos(), 100.5 + coc * intr.fy / intr.fx * rho * theta.sin());
+                assert!((x - ex).abs() < 2e-3 && (y - ey).abs() < 2e-3, "z {z} point {k}: ({x}, {y}) vs ({ex}, {ey})");
+            }
+        }
+        let w: Vec<Vec<f32>> = kr.weights.to_vec2().unwrap();
+        assert!(w[0].iter().all(|&x| (x - 0.2).abs() < 1e-6));
+    }
 }

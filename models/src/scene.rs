@@ -7,7 +7,7 @@ use crate::camera::{camera_rays, intervals, ndc_rays, ndc_to_world, points_along
 use crate::config::{Ablation, TrainConfig};
 use crate::error::Result;
 use crate::field::{DynamicField, DynamicSample, Representation, StaticField};
-use crate::kernel::{BlurKernel, DiskKernel, SparseKernel};
+use crate::kernel::{BlurKernel, DiskKernel, KernelKind, SparseKernel, ThinLensKernel};
 use crate::params::ParamBuilder;
 use crate::render::alpha_from_density;
 
@@ -35,6 +35,7 @@ impl SceneModel {
         let kernel = match cfg.ablation {
             Ablation::NoDefocus => None,
             Ablation::NoKernelOpt => Some(BlurKernel::Disk(DiskKernel::new(pb.pp("kernel"), &cfg.kernel, frames, width)?)),
+            _ if cfg.kernel.kind == KernelKind::ThinLens => Some(BlurKernel::ThinLens(ThinLensKernel::new(pb.pp("kernel"), &cfg.kernel, frames, width)?)),
             _ => Some(BlurKernel::Sparse(SparseKernel::new(pb.pp("kernel"), &cfg.kernel, frames, width)?)),
         };
         Ok(Self { varmap, statics, dynamic, kernel })

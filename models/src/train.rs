@@ -26,7 +26,7 @@ use crate::camera::{mat4_tensor, sample_depths, Camera, Intrinsics, Mat4, NdcSpa
 use crate::config::{Ablation, TrainConfig};
 use crate::data::Dataset;
 use crate::error::{io_err, Error, Result};
-use crate::kernel::jitter_tensor;
+use crate::kernel::KernelGeometry;
 use crate::loss::{blend_entropy, masked_mae, masked_mse, psnr, ssi_depth_loss};
 use crate::optim::Adam;
 use crate::render::{
@@ -227,14 +227,16 @@ impl<'a> Trainer<'a> {
         let (w, h) = (self.data.width, self.data.height);
         let frame = rng.gen_range(0..self.data.frames.len());
         let pf = &self.frames[frame];
-        // Without a kernel (warm-up, or `no-defocus`: NSFF keeps its ray count) the warm-up counts.
-        let (n_rand, n_hard) = if !cfg.kernel_active(step) {
-            (cfg.rays, if pf.motion_pixels.is_empty() || step >= cfg.decay_iter { 0 } else { cfg.hard_rays })
+        // Without a kernel (warm-up, or `no-defocus`: NSFF keeps its ray count) the warm-up count.
+        let n_rand = if !cfg.kernel_active(step) {
+            cfg.rays
         } else if step < 2 * cfg.decay_iter {
-            (cfg.kernel_rays, 0)
+            cfg.kernel_rays
         } else {
-            (cfg.late_rays, 0)
+            cfg.late_rays
         };
+        // Hard mining from the motion masks until `decay_iter`, with or without the kernel.
+        let n_hard = if pf.motion_pixels.is_empty() || step >= cfg.decay_iter { 0 } else { cfg.hard_rays };
         let mut idx: Vec<usize> = (0..n_rand).map(|_| rng.gen_range(0..w * h)).collect();
         for _ in 0..n_hard {
             idx.push(pf.motion_pixels[rng.gen_range(0..pf.motion_pixels.len())] as usize);
@@ -336,12 +338,14 @@ impl<'a> Trainer<'a> {
         let (post, prev) = self.model.evaluate_warped_pair(&centre, (&(&pts + &sf_fwd)?, pf.t_post), (&(&pts + &sf_bwd)?, pf.t_prev), noise.as_ref())?;
 
         let dyn_c = volume_render(&ev.alpha_dy, &ev.rgb_dy)?;
-        let (full_c, w_dd) = match (&ev.alpha_st, &ev.rgb_st) {
+        let (full_c, w_dd, acc) = match (&ev.alpha_st, &ev.rgb_st) {
             (Some(a_st), Some(c_st)) => {
                 let bl = volume_render_blended(&ev.alpha_dy, &ev.rgb_dy, a_st, c_st, &ev.blend)?;
-                (bl.rgb, bl.w_dy.sum_keepdim(1)?.detach())
+                let w_dy = bl.w_dy.sum_keepdim(1)?;
+                let acc = (&w_dy + bl.w_st.sum_keepdim(1)?)?;
+                (bl.rgb, w_dy.detach(), acc)
             }
-            _ => (dyn_c.rgb.clone(), dyn_c.acc.detach()),
+            _ => (dyn_c.rgb.clone(), dyn_c.acc.detach(), dyn_c.acc.clone()),
         };
         let post_c = volume_render(&post.alpha, &post.rgb)?;
         let prev_c = volume_render(&prev.alpha, &prev.rgb)?;
@@ -434,6 +438,11 @@ impl<'a> Trainer<'a> {
             terms.push(("entropy", l.clone()));
             total = (total + (l * w.entropy)?)?;
         }
+        if w.opacity > 0.0 {
+            let l = acc.neg()?.affine(1.0, 1.0)?.sqr()?.mean_all()?;
+            terms.push(("opacity", l.clone()));
+            total = (total + (l * w.opacity)?)?;
+        }
         // Data terms, decayed by 10 every decay_iter steps.
         let decay = 10f64.powi((step / cfg.decay_iter) as i32);
         if let Some(d) = &b.disparity {
@@ -483,9 +492,9 @@ impl<'a> Trainer<'a> {
         let r = pix.dim(0)?;
         let s = cfg.samples;
         let k = kernel.points();
-        let (_, jit_std) = cfg.kernel.scaled(self.data.width);
-        let jitter = jitter_tensor(rng, r, k, jit_std, &self.device)?;
-        let kr = kernel.forward(b.frame, pix, self.data.width, self.data.height, Some(&jitter))?;
+        let noise = kernel.training_noise(rng, r, &cfg.kernel, self.data.width, &self.device)?;
+        let geom = KernelGeometry { width: self.data.width, height: self.data.height, fx: self.data.fx, fy: self.data.fy, near: self.norm.near };
+        let kr = kernel.forward(b.frame, pix, &geom, noise.as_ref())?;
         let kpix = pix.unsqueeze(1)?.broadcast_add(&kr.offsets)?.reshape((r * k, 2))?;
         let shift = kr.shift.reshape((r * k, 2))?;
         // All kernel rays of a pixel share its strata: the same sample index is the same layer.

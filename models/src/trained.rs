@@ -7,6 +7,7 @@ use candle_core::{Device, Tensor};
 
 use crate::camera::{mat4_tensor, sample_depths, Camera, Intrinsics};
 use crate::error::{io_err, Error, Result};
+use crate::kernel::{BlurKernel, KernelGeometry};
 use crate::render::{volume_render, volume_render_blended, weighted_sum};
 use crate::scene::{ray_set, to_world, SceneModel};
 use crate::train::{invert_rigid, ModelMeta, FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
@@ -57,10 +58,21 @@ impl TrainedModel {
         let Some(kernel) = &self.model.kernel else { return Ok(None) };
         let flat: Vec<f32> = pix.iter().flatten().copied().collect();
         let t = candle_core::Tensor::from_vec(flat, (pix.len(), 2), &self.device)?;
-        let kr = kernel.forward(frame, &t, self.meta.width, self.meta.height, None)?;
+        let m = &self.meta;
+        let geom = KernelGeometry { width: m.width, height: m.height, fx: m.fx, fy: m.fy, near: m.normalization.near };
+        let kr = kernel.forward(frame, &t, &geom, None)?;
         let offsets: Vec<Vec<Vec<f32>>> = kr.offsets.to_vec3()?;
         let offsets = offsets.into_iter().map(|p| p.into_iter().map(|o| [o[0], o[1]]).collect()).collect();
         Ok(Some((offsets, kr.weights.to_vec2()?)))
+    }
+
+    /// The thin-lens kernel of training frame `frame`: its CoC scale c (pixels of blur of a point
+    /// at the near bound focused at infinity) and focus δ (near / focus depth). None for other kernels.
+    pub fn lens(&self, frame: usize) -> Result<Option<(f32, f32)>> {
+        match &self.model.kernel {
+            Some(BlurKernel::ThinLens(k)) => Ok(Some(k.lens(frame)?)),
+            _ => Ok(None),
+        }
     }
 
     /// The i-th training camera (user frame) and its time.

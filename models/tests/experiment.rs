@@ -38,8 +38,8 @@ fn sweep() {
     let data = common::scene(4, 16, 12);
     let base = TrainConfig { iterations: 300, log_every: 1, checkpoint_every: 1000, ablation: Ablation::NoDefocus, ..TrainConfig::preset("smoke").unwrap() };
     let runs: Vec<(&str, TrainConfig)> = vec![
-        ("bare", TrainConfig { raw_noise_std: 0.0, lr: 5e-3, weights: d2rf_models::LossWeights { depth: 0.0, flow: 0.0, smooth: 0.0, sf_reg: 0.0, cycle: 0.0, prob_reg: 0.0, entropy: 0.0, align: 0.0, align_end: 0.8 }, ..base.clone() }),
-        ("bare nostatic", TrainConfig { raw_noise_std: 0.0, lr: 5e-3, ablation: Ablation::NoStatic, weights: d2rf_models::LossWeights { depth: 0.0, flow: 0.0, smooth: 0.0, sf_reg: 0.0, cycle: 0.0, prob_reg: 0.0, entropy: 0.0, align: 0.0, align_end: 0.8 }, ..base.clone() }),
+        ("bare", TrainConfig { raw_noise_std: 0.0, lr: 5e-3, weights: d2rf_models::LossWeights { depth: 0.0, flow: 0.0, smooth: 0.0, sf_reg: 0.0, cycle: 0.0, prob_reg: 0.0, entropy: 0.0, align: 0.0, align_end: 0.8, opacity: 0.0 }, ..base.clone() }),
+        ("bare nostatic", TrainConfig { raw_noise_std: 0.0, lr: 5e-3, ablation: Ablation::NoStatic, weights: d2rf_models::LossWeights { depth: 0.0, flow: 0.0, smooth: 0.0, sf_reg: 0.0, cycle: 0.0, prob_reg: 0.0, entropy: 0.0, align: 0.0, align_end: 0.8, opacity: 0.0 }, ..base.clone() }),
         ("base lr1e-3", base.clone()),
         ("noise0", TrainConfig { raw_noise_std: 0.0, ..base.clone() }),
         ("noise0 lr5e-3", TrainConfig { raw_noise_std: 0.0, lr: 5e-3, ..base.clone() }),
@@ -141,7 +141,8 @@ fn mlp_cost() {
 
 /// The learned kernel of a trained model: `MODEL=dir cargo test --release -p d2rf-models --test
 /// experiment -- --ignored kernel_stats --nocapture` prints, per frame, the weighted RMS radius of
-/// the kernel points and the largest weight, averaged over a pixel grid.
+/// the kernel points and the largest weight, averaged over a pixel grid (the thin lens: its CoC
+/// scale and focus).
 #[test]
 #[ignore]
 fn kernel_stats() {
@@ -150,6 +151,10 @@ fn kernel_stats() {
     let (w, h) = (model.meta.width as f32, model.meta.height as f32);
     let pix: Vec<[f32; 2]> = (0..8).flat_map(|i| (0..6).map(move |j| [(i as f32 + 0.5) * w / 8.0, (j as f32 + 0.5) * h / 6.0])).collect();
     for f in 0..model.meta.cameras.len() {
+        if let Some((c, delta)) = model.lens(f).unwrap() {
+            println!("frame {f:2}: thin lens c {c:.2} px, focus δ {delta:.3}");
+            continue;
+        }
         let (offs, ws) = model.kernel_at(f, &pix).unwrap().expect("a kernel");
         let (mut rms, mut wmax) = (0.0, 0.0);
         for (o, wt) in offs.iter().zip(&ws) {

@@ -51,6 +51,11 @@ fn every_trainable_variable_receives_a_gradient() {
     check_all_vars_get_gradient(&cfg, 2 * cfg.decay_iter + 1, None);
     let planes = TrainConfig { representation: d2rf_models::Representation::Planes, kernel_cross_time: true, ..smoke() };
     check_all_vars_get_gradient(&planes, 2 * planes.decay_iter, None);
+    // The thin-lens kernel from step 0 with the opacity term (its aperture and focus learn).
+    let mut lens = TrainConfig { kernel_start: Some(0), ..smoke() };
+    lens.kernel.kind = d2rf_models::KernelKind::ThinLens;
+    lens.weights.opacity = 0.1;
+    check_all_vars_get_gradient(&lens, 0, None);
     for ab in [Ablation::NoKernelOpt, Ablation::NoLayered, Ablation::NoStatic, Ablation::NoCrossTime, Ablation::NoDefocus] {
         let cfg = TrainConfig { ablation: ab, ..smoke() };
         check_all_vars_get_gradient(&cfg, cfg.decay_iter, None);
