@@ -160,7 +160,7 @@ impl TrainConfig {
             preset: "paper".into(),
             iterations: 300_000,
             decay_iter: 32_000,
-            kernel_start: None,
+            kernel_start: Some(32_000),
             rays: 1024,
             hard_rays: 512,
             kernel_rays: 512,
@@ -236,8 +236,9 @@ impl TrainConfig {
             preset: "smoke".into(),
             iterations: 24,
             decay_iter: 8,
-            // The paper's schedule and kernel (the tests cover the warm-up → kernel switch).
-            kernel_start: None,
+            // The paper's schedule and kernel (the tests cover the warm-up → kernel switch);
+            // explicit, as the plan's params take their types from the `fast` defaults.
+            kernel_start: Some(8),
             rays: 32,
             hard_rays: 16,
             kernel_rays: 16,
