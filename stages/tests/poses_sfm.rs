@@ -54,7 +54,8 @@ fn sfm_aligns_to_ground_truth_after_a_retry() {
     let sc = dir.path().join("scene");
     scene(e, &sc, json!({"n": 12, "width": 160, "height": 90}));
     let out = dir.path().join("sfm");
-    run_stage(e, &Sfm, json!({"ladder": forced_ladder()}), &[("frames", &sc)], &[], &out).expect("sfm");
+    // One COLMAP thread: with several, its results vary from run to run (a loaded CI machine saw 4.2°).
+    run_stage(e, &Sfm, json!({"ladder": forced_ladder(), "num_threads": 1}), &[("frames", &sc)], &[], &out).expect("sfm");
     let s = summary(&out);
     let attempts = s["attempts"].as_array().unwrap();
     assert_eq!(attempts.len(), 2, "{s}");
@@ -145,7 +146,9 @@ fn poses_stage_reuses_or_masks() {
 
     // A computed first pass with a large moving fraction: the masked pass runs (masks from the scene).
     let sfm2 = dir.path().join("sfm2");
-    run_stage(e, &Sfm, json!({}), &[("frames", &sc)], &[], &sfm2).unwrap();
+    // One COLMAP thread (the masked pass reuses these settings): with several, the masked pass
+    // failed once on a loaded CI machine.
+    run_stage(e, &Sfm, json!({"num_threads": 1}), &[("frames", &sc)], &[], &sfm2).unwrap();
     let masks2 = dir.path().join("masks2");
     std::fs::create_dir_all(&masks2).unwrap();
     copy_dir(&sc.join("masks"), &masks2.join("masks"));
