@@ -200,11 +200,17 @@ impl ThinLensKernel {
         Ok(Self { coc: pb.get((1, 1), "coc", Init::Zeros)?, focus: pb.get((frames, 1), "focus", Init::Zeros)?, radius: cfg.scaled(width).0, points: cfg.points })
     }
 
+    /// The CoC scale c (pixels) and the focus δ_t of `frame`, as (1, 1, 1) tensors.
+    fn lens_tensors(&self, frame: usize) -> Result<(Tensor, Tensor)> {
+        let c = (self.coc.exp()? * (2.0 * self.radius as f64))?.reshape((1, 1, 1))?;
+        let delta = candle_nn::ops::sigmoid(&self.focus.get(frame)?)?.reshape((1, 1, 1))?;
+        Ok((c, delta))
+    }
+
     /// The CoC scale c (pixels) and the focus δ_t of `frame`.
     pub fn lens(&self, frame: usize) -> Result<(f32, f32)> {
-        let c = (self.coc.exp()? * (2.0 * self.radius as f64))?.flatten_all()?.to_vec1::<f32>()?[0];
-        let d = candle_nn::ops::sigmoid(&self.focus.get(frame)?)?.to_vec1::<f32>()?[0];
-        Ok((c, d))
+        let (c, delta) = self.lens_tensors(frame)?;
+        Ok((c.flatten_all()?.to_vec1::<f32>()?[0], delta.flatten_all()?.to_vec1::<f32>()?[0]))
     }
 
     /// `u`: (R, K, 2) uniform samples in [0, 1) (training: stratified random aperture points);
@@ -227,8 +233,7 @@ impl ThinLensKernel {
         let outer = Tensor::from_vec((0..k).map(|j| if j == 0 { 0f32 } else { 1.0 }).collect::<Vec<_>>(), (1, k, 1), dev)?;
         let rho = rho.broadcast_mul(&outer)?;
         let (ux, uy) = ((theta.cos()? * &rho)?, (theta.sin()? * &rho)?); // (R, K, 1) each
-        let c = (self.coc.exp()? * (2.0 * self.radius as f64))?.reshape((1, 1, 1))?;
-        let delta = candle_nn::ops::sigmoid(&self.focus.get(frame)?)?.reshape((1, 1, 1))?;
+        let (c, delta) = self.lens_tensors(frame)?;
         let lever = c.broadcast_mul(&delta.affine(-1.0, geom.near as f64)?)?; // c·(near − δ)
         let offsets = Tensor::cat(&[ux.broadcast_mul(&lever)?, uy.broadcast_mul(&lever)?.affine((geom.fy / geom.fx) as f64, 0.0)?], 2)?;
         let a = c.affine((geom.near / geom.fx) as f64, 0.0)?;
