@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::field::{DensityActivation, MlpConfig, PlaneConfig, Representation};
-use crate::kernel::{KernelConfig, KernelKind};
+use crate::kernel::{ApertureSampling, KernelConfig, KernelKind};
 
 /// The paper's ablations (Table 2) plus the NSFF-like baseline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -292,6 +292,12 @@ impl TrainConfig {
         }
         if self.kernel.points == 0 {
             return bad("kernel.points must be > 0");
+        }
+        if self.kernel.aperture != ApertureSampling::Fixed && self.kernel.kind != KernelKind::ThinLens {
+            return bad("kernel.aperture random or paired needs kernel.kind thin-lens");
+        }
+        if self.kernel.aperture == ApertureSampling::Paired && (self.kernel.points < 2 || self.kernel.points % 2 == 1) {
+            return bad("kernel.aperture paired needs an even number of kernel.points (two estimates of K/2)");
         }
         if self.static_field.depth == 0 || self.dynamic_field.depth == 0 {
             return bad("field depth must be > 0");

@@ -35,10 +35,25 @@ pub struct KernelConfig {
     pub embed_dim: usize,
     /// The kernel model: `sparse` (the paper's learned points) or `thin-lens`.
     pub kind: KernelKind,
-    /// Thin lens: draw the aperture points at random each step instead of the fixed pattern.
-    /// Measured worse: with 5 random points per pixel the loss also penalises the render's
-    /// variance, which grows with the aperture, so the learned blur shrinks (README "Measured").
-    pub random_aperture: bool,
+    /// Thin lens: how the aperture points are placed in training (README "Measured").
+    pub aperture: ApertureSampling,
+}
+
+/// Where the thin lens's K aperture points lie in training (at test the kernel is off).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ApertureSampling {
+    /// The centre ray plus K − 1 points at the mid-angles of the annulus sectors outside it.
+    #[default]
+    Fixed,
+    /// The same strata, the points drawn at random each step. The squared error of a K-sample
+    /// estimate also penalises its variance, which grows with the aperture: the blur shrinks.
+    Random,
+    /// Two independent stratified estimates of K/2 random points each over the whole disk; the
+    /// loss is the product of their errors, (A − t)(B − t), whose expectation is the squared
+    /// error of the disk's true integral: no variance penalty and no aliasing of a fixed
+    /// pattern (K even).
+    Paired,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -62,7 +77,7 @@ pub struct KernelGeometry {
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, random_aperture: false }
+        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, aperture: ApertureSampling::Fixed }
     }
 }
 
@@ -192,12 +207,19 @@ pub struct ThinLensKernel {
     focus: Tensor, // (F, 1): δ_t = sigmoid(focus_t)
     radius: f32,
     points: usize,
+    paired: bool,
 }
 
 impl ThinLensKernel {
     pub fn new(pb: ParamBuilder, cfg: &KernelConfig, frames: usize, width: usize) -> Result<Self> {
         // Zeros: focus mid-range and a blur of `radius` pixels at the near bound.
-        Ok(Self { coc: pb.get((1, 1), "coc", Init::Zeros)?, focus: pb.get((frames, 1), "focus", Init::Zeros)?, radius: cfg.scaled(width).0, points: cfg.points })
+        Ok(Self {
+            coc: pb.get((1, 1), "coc", Init::Zeros)?,
+            focus: pb.get((frames, 1), "focus", Init::Zeros)?,
+            radius: cfg.scaled(width).0,
+            points: cfg.points,
+            paired: cfg.aperture == ApertureSampling::Paired,
+        })
     }
 
     /// The CoC scale c (pixels) and the focus δ_t of `frame`, as (1, 1, 1) tensors.
@@ -213,8 +235,8 @@ impl ThinLensKernel {
         Ok((c.flatten_all()?.to_vec1::<f32>()?[0], delta.flatten_all()?.to_vec1::<f32>()?[0]))
     }
 
-    /// `u`: (R, K, 2) uniform samples in [0, 1) (training: stratified random aperture points);
-    /// None: the sectors' mid-angles at the annulus's RMS radius.
+    /// `u`: (R, K, 2) uniform samples in [0, 1) placing each point in its stratum (None: the
+    /// strata's mid-points), as `ApertureSampling` describes.
     fn forward(&self, frame: usize, pix: &Tensor, geom: &KernelGeometry, u: Option<&Tensor>) -> Result<KernelRays> {
         let r = pix.dim(0)?;
         let k = self.points;
@@ -223,15 +245,22 @@ impl ThinLensKernel {
             Some(u) => u.clone(),
             None => Tensor::from_vec([0.5f32, 0.5].repeat(r * k), (r, k, 2), dev)?,
         };
-        // Point 0 is the centre ray (it stands for the inner disk of area 1/K, so the pinhole
-        // render the test time uses is itself supervised); point j ≥ 1 lies in sector j of the
-        // annulus outside it, at angle 2π(j − 1 + u₀)/(K − 1), area-uniform in radius.
-        let inner = 1.0 / k as f64;
-        let sector = Tensor::arange(0u32, k as u32, dev)?.to_dtype(candle_core::DType::F32)?.affine(1.0, -1.0)?.reshape((1, k, 1))?;
-        let theta = u.narrow(2, 0, 1)?.broadcast_add(&sector)?.affine(2.0 * std::f64::consts::PI / (k - 1).max(1) as f64, 0.0)?;
+        let column = |v: Vec<f32>| Tensor::from_vec(v, (1, k, 1), dev);
+        // Per point: its sector index, the number of sectors, and the inner radius² of its strata.
+        let (sector, sectors, inner) = if self.paired {
+            // Two sets of m = K/2 sectors over the whole disk.
+            let m = (k / 2).max(1);
+            (column((0..k).map(|j| (j % m) as f32).collect())?, m, 0.0)
+        } else {
+            // Point 0 is the centre ray (it stands for the inner disk of area 1/K, so the pinhole
+            // render the test time uses is itself supervised); point j ≥ 1 lies in sector j of
+            // the annulus outside it.
+            (column((0..k).map(|j| j as f32 - 1.0).collect())?, (k - 1).max(1), 1.0 / k as f64)
+        };
+        // Angle 2π(sector + u₀)/sectors, radius area-uniform between inner and 1.
+        let theta = u.narrow(2, 0, 1)?.broadcast_add(&sector)?.affine(2.0 * std::f64::consts::PI / sectors as f64, 0.0)?;
         let rho = u.narrow(2, 1, 1)?.affine(1.0 - inner, inner)?.sqrt()?;
-        let outer = Tensor::from_vec((0..k).map(|j| if j == 0 { 0f32 } else { 1.0 }).collect::<Vec<_>>(), (1, k, 1), dev)?;
-        let rho = rho.broadcast_mul(&outer)?;
+        let rho = if self.paired { rho } else { rho.broadcast_mul(&column((0..k).map(|j| if j == 0 { 0.0 } else { 1.0 }).collect())?)? };
         let (ux, uy) = ((theta.cos()? * &rho)?, (theta.sin()? * &rho)?); // (R, K, 1) each
         let (c, delta) = self.lens_tensors(frame)?;
         let lever = c.broadcast_mul(&delta.affine(-1.0, geom.near as f64)?)?; // c·(near − δ)
@@ -263,13 +292,18 @@ impl BlurKernel {
         }
     }
 
+    /// The K points form two independent estimates (points 0..K/2 and K/2..K; `ApertureSampling::Paired`).
+    pub fn paired(&self) -> bool {
+        matches!(self, BlurKernel::ThinLens(k) if k.paired)
+    }
+
     /// The training-time randomness of the kernel for R pixels: the sparse kernel's Gaussian
     /// point jitter, the thin lens's aperture samples; None for the fixed disk.
     pub fn training_noise(&self, rng: &mut impl rand::Rng, r: usize, cfg: &KernelConfig, width: usize, device: &Device) -> Result<Option<Tensor>> {
         let k = self.points();
         Ok(match self {
             BlurKernel::Sparse(_) => Some(jitter_tensor(rng, r, k, cfg.scaled(width).1, device)?),
-            BlurKernel::ThinLens(_) if !cfg.random_aperture => None,
+            BlurKernel::ThinLens(_) if cfg.aperture == ApertureSampling::Fixed => None,
             BlurKernel::ThinLens(_) => Some(Tensor::from_vec((0..r * k * 2).map(|_| rng.gen::<f32>()).collect::<Vec<_>>(), (r, k, 2), device)?),
             BlurKernel::Disk(_) => None,
         })
@@ -336,5 +370,42 @@ mod tests {
         }
         let w: Vec<Vec<f32>> = kr.weights.to_vec2().unwrap();
         assert!(w[0].iter().all(|&x| (x - 0.2).abs() < 1e-6));
+    }
+
+    /// Paired aperture points: two sets of K/2 stratified points, each set on its own a uniform
+    /// sample of the whole disk (mean offset 0, mean squared radius ½ of the CoC²), none outside it.
+    #[test]
+    fn paired_aperture_points_sample_the_whole_disk_twice() {
+        use rand::SeedableRng;
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let cfg = KernelConfig { kind: KernelKind::ThinLens, points: 6, aperture: ApertureSampling::Paired, ..KernelConfig::default() };
+        let kernel = BlurKernel::ThinLens(ThinLensKernel::new(ParamBuilder::new(&vm, 0, &dev), &cfg, 2, 940).unwrap());
+        assert!(kernel.paired());
+        let geom = KernelGeometry { width: 940, height: 360, fx: 500.0, fy: 500.0, near: 0.8 };
+        let BlurKernel::ThinLens(lens) = &kernel else { unreachable!() };
+        let (c, delta) = lens.lens(0).unwrap();
+        let coc = c * (geom.near - delta);
+        let n = 4000;
+        let pix = Tensor::zeros((n, 2), candle_core::DType::F32, &dev).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let noise = kernel.training_noise(&mut rng, n, &cfg, 940, &dev).unwrap().expect("random points");
+        let kr = kernel.forward(0, &pix, &geom, Some(&noise)).unwrap();
+        let off: Vec<Vec<Vec<f32>>> = kr.offsets.to_vec3().unwrap();
+        for set in [0..3, 3..6] {
+            let (mut mx, mut my, mut r2) = (0f64, 0f64, 0f64);
+            for o in &off {
+                for p in &o[set.clone()] {
+                    let d = ((p[0] / coc).powi(2) + (p[1] / coc).powi(2)) as f64;
+                    assert!(d <= 1.0 + 1e-5, "a point outside the disk: {d}");
+                    mx += p[0] as f64 / coc as f64;
+                    my += p[1] as f64 / coc as f64;
+                    r2 += d;
+                }
+            }
+            let m = (n * 3) as f64;
+            assert!((mx / m).abs() < 0.02 && (my / m).abs() < 0.02, "mean offset ({}, {})", mx / m, my / m);
+            assert!((r2 / m - 0.5).abs() < 0.02, "mean squared radius {}", r2 / m);
+        }
     }
 }

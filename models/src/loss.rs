@@ -17,6 +17,41 @@ pub fn masked_mae(pred: &Tensor, gt: &Tensor, mask: Option<&Tensor>) -> Result<T
     masked_mean(&d, mask)
 }
 
+/// A photometric render of R pixels: one estimate, or two independent estimates of the same
+/// expected colour (the thin lens's `ApertureSampling::Paired`).
+pub enum Render {
+    One(Tensor),
+    Pair(Tensor, Tensor),
+}
+
+impl Render {
+    /// The colour (R, 3): the mean of a pair.
+    pub fn mean(&self) -> Result<Tensor> {
+        match self {
+            Render::One(a) => Ok(a.clone()),
+            Render::Pair(a, b) => Ok(((a + b)? * 0.5)?),
+        }
+    }
+
+    /// The first `n` pixels.
+    pub fn head(&self, n: usize) -> Result<Render> {
+        Ok(match self {
+            Render::One(a) => Render::One(a.narrow(0, 0, n)?),
+            Render::Pair(a, b) => Render::Pair(a.narrow(0, 0, n)?, b.narrow(0, 0, n)?),
+        })
+    }
+
+    /// The squared error, or for a pair the product of the two errors: its expectation is the
+    /// squared error of the estimates' common expectation, without their variance (which the
+    /// squared error of a noisy estimate also contains).
+    pub fn loss(&self, gt: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        match self {
+            Render::One(a) => masked_mse(a, gt, mask),
+            Render::Pair(a, b) => masked_mean(&((a - gt)? * (b - gt)?)?, mask),
+        }
+    }
+}
+
 /// Mean of x (…, C) weighted by mask (…, 1), repeated over the channels.
 pub fn masked_mean(x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
     match mask {
@@ -59,4 +94,28 @@ pub fn blend_entropy(b: &Tensor) -> Result<Tensor> {
 /// PSNR of an MSE on [0, 1] images.
 pub fn psnr(mse: f32) -> f32 {
     -10.0 * mse.max(1e-12).log10()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// A pair's loss is the mean product of its errors: two estimates straddling the target
+    /// score −1 where the squared error of either is 1 and that of their mean is 0.
+    #[test]
+    fn pair_loss_is_the_product_of_the_errors() {
+        let dev = Device::Cpu;
+        let gt = Tensor::new(&[[0.5f32, 0.5, 0.5], [0.2, 0.2, 0.2]], &dev).unwrap();
+        let a = (&gt + 1.0).unwrap();
+        let b = (&gt - 1.0).unwrap();
+        let scalar = |t: Tensor| t.to_scalar::<f32>().unwrap();
+        assert!((scalar(Render::Pair(a.clone(), b.clone()).loss(&gt, None).unwrap()) + 1.0).abs() < 1e-6);
+        assert!((scalar(Render::One(a.clone()).loss(&gt, None).unwrap()) - 1.0).abs() < 1e-6);
+        assert!(scalar(masked_mse(&Render::Pair(a.clone(), b.clone()).mean().unwrap(), &gt, None).unwrap()).abs() < 1e-6);
+        // Masked: only the second pixel counts, with errors 1 and 0.5.
+        let b2 = (&gt + 0.5).unwrap();
+        let m = Tensor::new(&[[0f32], [1.0]], &dev).unwrap();
+        assert!((scalar(Render::Pair(a, b2).loss(&gt, Some(&m)).unwrap()) - 0.5).abs() < 1e-6);
+    }
 }

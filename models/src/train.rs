@@ -27,7 +27,7 @@ use crate::config::{Ablation, TrainConfig};
 use crate::data::Dataset;
 use crate::error::{io_err, Error, Result};
 use crate::kernel::KernelGeometry;
-use crate::loss::{blend_entropy, masked_mae, masked_mse, psnr, ssi_depth_loss};
+use crate::loss::{blend_entropy, masked_mae, masked_mse, psnr, ssi_depth_loss, Render};
 use crate::optim::Adam;
 use crate::render::{
     kernel_weighted_renders, kernel_weighted_renders_blended, layered_dof, layered_dof_blended, volume_render, volume_render_blended, weighted_sum,
@@ -361,7 +361,7 @@ impl<'a> Trainer<'a> {
         let (rgb_full, rgb_dy, rgb_post, rgb_prev, align) = if kernel_on {
             self.kernel_renders(b, &pix, &z, rng, cross)?
         } else {
-            (full_c.clone(), dyn_c.rgb.clone(), Some(post_c.rgb.clone()), Some(prev_c.rgb.clone()), None)
+            (Render::One(full_c.clone()), Render::One(dyn_c.rgb.clone()), Some(post_c.rgb.clone()), Some(prev_c.rgb.clone()), None)
         };
         let (rgb_post, rgb_prev) = match (rgb_post, rgb_prev) {
             (Some(a), Some(b)) => (a, b),
@@ -371,11 +371,15 @@ impl<'a> Trainer<'a> {
         let stage1 = step < cfg.decay_iter;
         let mask_dd = if stage1 { None } else { Some(&w_dd) };
         let n_rand = b.n_rand.min(r);
-        let full = masked_mse(&rgb_full.narrow(0, 0, n_rand)?, &gt.narrow(0, 0, n_rand)?, None)?;
-        let mse_report = full.clone();
+        let (rgb_full, gt_rand) = (rgb_full.head(n_rand)?, gt.narrow(0, 0, n_rand)?);
+        let full = rgb_full.loss(&gt_rand, None)?;
+        let mse_report = match rgb_full {
+            Render::One(_) => full.clone(),
+            Render::Pair(..) => masked_mse(&rgb_full.mean()?, &gt_rand, None)?.detach(),
+        };
         terms.push(("full", full.clone()));
         let mut total = full;
-        let l_dy = masked_mse(&rgb_dy, &gt, mask_dd)?;
+        let l_dy = rgb_dy.loss(&gt, mask_dd)?;
         terms.push(("dynamic", l_dy.clone()));
         total = (total + l_dy)?;
         if cross {
@@ -485,7 +489,7 @@ impl<'a> Trainer<'a> {
         z: &Tensor,
         rng: &mut StdRng,
         cross: bool,
-    ) -> Result<(Tensor, Tensor, Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    ) -> Result<(Render, Render, Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let cfg = self.cfg;
         let kernel = self.model.kernel.as_ref().expect("kernel on");
         let pf = &self.frames[b.frame];
@@ -508,27 +512,48 @@ impl<'a> Trainer<'a> {
             Ok(x.reshape(d)?)
         };
         let layered = cfg.ablation != Ablation::NoLayered;
-        let single = |alpha: &Tensor, rgb: &Tensor| -> Result<Tensor> {
+        // The kernel points [from, from + n) as one estimate, their weights renormalised.
+        let set = |from: usize, n: usize| -> Result<Set> {
+            let kw = kr.weights.narrow(1, from, n)?;
+            let kw = kw.broadcast_div(&kw.sum_keepdim(1)?)?;
+            Ok(Set { kw, from, n })
+        };
+        let sets = if kernel.paired() { vec![set(0, k / 2)?, set(k / 2, k - k / 2)?] } else { vec![set(0, k)?] };
+        let pick = |x: &Tensor, st: &Set| -> Result<Tensor> { Ok(per(x)?.narrow(1, st.from, st.n)?) };
+        let single = |alpha: &Tensor, rgb: &Tensor, st: &Set| -> Result<Tensor> {
+            let (a, c) = (pick(alpha, st)?, pick(rgb, st)?);
             if layered {
-                Ok(layered_dof(&per(alpha)?, &per(rgb)?, &kr.weights)?.rgb)
+                Ok(layered_dof(&a, &c, &st.kw)?.rgb)
             } else {
-                kernel_weighted_renders(&per(alpha)?, &per(rgb)?, &kr.weights)
+                kernel_weighted_renders(&a, &c, &st.kw)
             }
         };
-        let full = match (&ev.alpha_st, &ev.rgb_st) {
-            (Some(a_st), Some(c_st)) => {
-                if layered {
-                    layered_dof_blended(&per(&ev.alpha_dy)?, &per(&ev.rgb_dy)?, &per(a_st)?, &per(c_st)?, &per(&ev.blend)?, &kr.weights)?.rgb
-                } else {
-                    kernel_weighted_renders_blended(&per(&ev.alpha_dy)?, &per(&ev.rgb_dy)?, &per(a_st)?, &per(c_st)?, &per(&ev.blend)?, &kr.weights)?
+        let full_of = |st: &Set| -> Result<Tensor> {
+            match (&ev.alpha_st, &ev.rgb_st) {
+                (Some(a_st), Some(c_st)) => {
+                    let (a_dy, c_dy, a_st, c_st, bl) = (pick(&ev.alpha_dy, st)?, pick(&ev.rgb_dy, st)?, pick(a_st, st)?, pick(c_st, st)?, pick(&ev.blend, st)?);
+                    if layered {
+                        Ok(layered_dof_blended(&a_dy, &c_dy, &a_st, &c_st, &bl, &st.kw)?.rgb)
+                    } else {
+                        kernel_weighted_renders_blended(&a_dy, &c_dy, &a_st, &c_st, &bl, &st.kw)
+                    }
                 }
+                _ => single(&ev.alpha_dy, &ev.rgb_dy, st),
             }
-            _ => single(&ev.alpha_dy, &ev.rgb_dy)?,
         };
-        let dy = single(&ev.alpha_dy, &ev.rgb_dy)?;
+        let estimates = |f: &dyn Fn(&Set) -> Result<Tensor>| -> Result<Render> {
+            let v = sets.iter().map(f).collect::<Result<Vec<_>>>()?;
+            Ok(match <[Tensor; 2]>::try_from(v) {
+                Ok([a, b]) => Render::Pair(a, b),
+                Err(mut v) => Render::One(v.remove(0)),
+            })
+        };
+        let full = estimates(&full_of)?;
+        let dy = estimates(&|st| single(&ev.alpha_dy, &ev.rgb_dy, st))?;
         let (post, prev) = if cross && cfg.kernel_cross_time {
             let w = self.warped_pair(&rays, &ev, pf, noise.as_ref())?;
-            (Some(single(&w.0.alpha, &w.0.rgb)?), Some(single(&w.1.alpha, &w.1.rgb)?))
+            let all = set(0, k)?;
+            (Some(single(&w.0.alpha, &w.0.rgb, &all)?), Some(single(&w.1.alpha, &w.1.rgb, &all)?))
         } else {
             (None, None)
         };
@@ -568,6 +593,13 @@ pub fn latest_checkpoint(run_dir: &Path) -> Result<Option<PathBuf>> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(Error::Io { path: latest, source: e }),
     }
+}
+
+/// Kernel points `from..from + n` of every pixel, as one estimate with weights `kw` (R, n).
+struct Set {
+    kw: Tensor,
+    from: usize,
+    n: usize,
 }
 
 struct RunState {

@@ -56,6 +56,11 @@ fn every_trainable_variable_receives_a_gradient() {
     lens.kernel.kind = d2rf_models::KernelKind::ThinLens;
     lens.weights.opacity = 0.1;
     check_all_vars_get_gradient(&lens, 0, None);
+    // Paired aperture estimates (the product loss), also through the kernel's cross-time renders.
+    lens.kernel.aperture = d2rf_models::kernel::ApertureSampling::Paired;
+    lens.kernel.points = 4;
+    lens.kernel_cross_time = true;
+    check_all_vars_get_gradient(&lens, 0, None);
     for ab in [Ablation::NoKernelOpt, Ablation::NoLayered, Ablation::NoStatic, Ablation::NoCrossTime, Ablation::NoDefocus] {
         let cfg = TrainConfig { ablation: ab, ..smoke() };
         check_all_vars_get_gradient(&cfg, cfg.decay_iter, None);
