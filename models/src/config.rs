@@ -59,11 +59,13 @@ pub struct LossWeights {
     /// transparent and renders dark without the kernel; forward-facing video is opaque
     /// everywhere (the last sample reaches infinity). Not in the paper (0 there).
     pub opacity: f64,
+    /// Total variation of the fields' planes (`Field::roughness`; MLPs have none). Not in the paper.
+    pub tv: f64,
 }
 
 impl Default for LossWeights {
     fn default() -> Self {
-        Self { depth: 0.02, flow: 0.01, smooth: 0.1, sf_reg: 0.1, cycle: 1.0, prob_reg: 0.1, entropy: 1e-3, align: 0.1, align_end: 0.8, opacity: 0.0 }
+        Self { depth: 0.02, flow: 0.01, smooth: 0.1, sf_reg: 0.1, cycle: 1.0, prob_reg: 0.1, entropy: 1e-3, align: 0.1, align_end: 0.8, opacity: 0.0, tv: 0.0 }
     }
 }
 

@@ -24,6 +24,12 @@ pub struct FieldRaw {
 /// A field representation: pts (N, 3), unit dirs (N, 3), time (N, 1) in [−1, 1] if time-varying.
 pub trait Field {
     fn forward(&self, pts: &Tensor, dirs: &Tensor, time: Option<&Tensor>) -> Result<FieldRaw>;
+
+    /// A smoothness penalty on the representation's own parameters (planes: total variation),
+    /// None where it has none (MLPs).
+    fn roughness(&self) -> Result<Option<Tensor>> {
+        Ok(None)
+    }
 }
 
 /// The NeRF/NSFF MLP: `depth` ReLU layers of `width`, the encoded input re-concatenated into
@@ -183,6 +189,10 @@ impl StaticField {
         Ok(Self::new(Box::new(PlaneField::new(pb, cfg, res, false, 1)?), activation))
     }
 
+    pub fn roughness(&self) -> Result<Option<Tensor>> {
+        self.field.roughness()
+    }
+
     /// pts, dirs (N, 3); noise (N, 1) added to raw density in training.
     pub fn forward(&self, pts: &Tensor, dirs: &Tensor, noise: Option<&Tensor>) -> Result<StaticSample> {
         let raw = self.field.forward(pts, dirs, None)?;
@@ -211,6 +221,10 @@ impl DynamicField {
 
     pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig, res: [usize; 4], activation: DensityActivation) -> Result<Self> {
         Ok(Self::new(Box::new(PlaneField::new(pb, cfg, res, true, 8)?), activation))
+    }
+
+    pub fn roughness(&self) -> Result<Option<Tensor>> {
+        self.field.roughness()
     }
 
     /// pts, dirs (N, 3); time (N, 1) in [−1, 1]; noise (N, 1).
@@ -340,5 +354,54 @@ impl Field for PlaneField {
         let d = positional_encoding(dirs, self.cfg.dir_freqs)?;
         let h2 = self.rgb_hidden.forward(&Tensor::cat(&[h, d], 1)?)?.relu()?;
         Ok(FieldRaw { rgb: self.rgb_out.forward(&h2)?, sigma, aux })
+    }
+
+    /// K-Planes' total variation: per plane, the mean squared difference of neighbouring grid
+    /// points along each of its two axes, summed over the planes.
+    fn roughness(&self) -> Result<Option<Tensor>> {
+        let mut total: Option<Tensor> = None;
+        for (a, b, grid) in &self.planes {
+            let (ra, rb) = (self.res[*a], self.res[*b]);
+            let g = grid.reshape((ra, rb, self.cfg.channels))?;
+            let da = (g.narrow(0, 1, ra - 1)? - g.narrow(0, 0, ra - 1)?)?.sqr()?.mean_all()?;
+            let db = (g.narrow(1, 1, rb - 1)? - g.narrow(1, 0, rb - 1)?)?.sqr()?.mean_all()?;
+            let l = (da + db)?;
+            total = Some(match total {
+                None => l,
+                Some(t) => (t + l)?,
+            });
+        }
+        Ok(total)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// Total variation of the planes: 0 for constant planes; a unit step along x in every plane
+    /// that has x (xy, xz) adds 1/(Rx − 1) per plane (one of Rx − 1 neighbour pairs differs by 1).
+    #[test]
+    fn plane_roughness_is_the_mean_squared_neighbour_difference() {
+        let dev = Device::Cpu;
+        let vm = candle_nn::VarMap::new();
+        let cfg = PlaneConfig { channels: 2, hidden: 8, ..PlaneConfig::default() };
+        let res = [5, 4, 3, 2];
+        let field = PlaneField::new(ParamBuilder::new(&vm, 0, &dev), &cfg, res, false, 1).unwrap();
+        let vars = vm.data().lock().unwrap().clone();
+        let set = |step: bool| {
+            for (name, var) in vars.iter().filter(|(n, _)| n.starts_with("plane_")) {
+                let (ra, rb) = (res[name.as_bytes()[6] as usize - b'0' as usize], res[name.as_bytes()[7] as usize - b'0' as usize]);
+                let x_axis = name == "plane_01" || name == "plane_02";
+                let v: Vec<f32> = (0..ra * rb * 2).map(|i| if step && x_axis && i / (rb * 2) >= 2 { 2.0 } else { 1.0 }).collect();
+                Var::set(var, &Tensor::from_vec(v, (ra * rb, 2), &dev).unwrap()).unwrap();
+            }
+        };
+        set(false);
+        let tv = |f: &PlaneField| f.roughness().unwrap().unwrap().to_scalar::<f32>().unwrap();
+        assert!(tv(&field).abs() < 1e-9);
+        set(true);
+        assert!((tv(&field) - 2.0 / 4.0).abs() < 1e-6, "{}", tv(&field));
     }
 }

@@ -9,8 +9,8 @@
 //! kernel rays leave a disk-shaped aperture and pivot through the frame's focus plane, so a
 //! point at depth z is spread over a disk of radius c·|near/z − δ_t| pixels (paper eq. 4) — the
 //! depth dependence comes from the ray geometry, not from a network. Two kinds of parameter: one
-//! aperture (`c`, shared by the clip) and one focus disparity per frame (`δ_t`); in training the
-//! aperture points are the centre plus K − 1 points drawn stratified over the rest of the disk.
+//! aperture (`c`, shared by the clip) and one focus disparity per frame (`δ_t`); where the K
+//! aperture points lie in training is [`ApertureSampling`].
 
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};

@@ -20,6 +20,18 @@ pub struct SceneModel {
 }
 
 impl SceneModel {
+    /// The fields' smoothness penalty ([`crate::field::Field::roughness`]), summed.
+    pub fn roughness(&self) -> Result<Option<Tensor>> {
+        let st = match &self.statics {
+            Some(f) => f.roughness()?,
+            None => None,
+        };
+        Ok(match (st, self.dynamic.roughness()?) {
+            (Some(a), Some(b)) => Some((a + b)?),
+            (a, b) => a.or(b),
+        })
+    }
+
     /// Built in a fixed order from `cfg.seed`, so the same config gives the same initial weights.
     pub fn new(cfg: &TrainConfig, frames: usize, (width, height): (usize, usize), device: &Device) -> Result<Self> {
         let varmap = VarMap::new();

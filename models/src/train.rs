@@ -447,6 +447,12 @@ impl<'a> Trainer<'a> {
             terms.push(("opacity", l.clone()));
             total = (total + (l * w.opacity)?)?;
         }
+        if w.tv > 0.0 {
+            if let Some(l) = self.model.roughness()? {
+                terms.push(("tv", l.clone()));
+                total = (total + (l * w.tv)?)?;
+            }
+        }
         // Data terms, decayed by 10 every decay_iter steps.
         let decay = 10f64.powi((step / cfg.decay_iter) as i32);
         if let Some(d) = &b.disparity {
@@ -513,14 +519,14 @@ impl<'a> Trainer<'a> {
         };
         let layered = cfg.ablation != Ablation::NoLayered;
         // The kernel points [from, from + n) as one estimate, their weights renormalised.
-        let set = |from: usize, n: usize| -> Result<Set> {
+        let set = |from: usize, n: usize| -> Result<PointSet> {
             let kw = kr.weights.narrow(1, from, n)?;
             let kw = kw.broadcast_div(&kw.sum_keepdim(1)?)?;
-            Ok(Set { kw, from, n })
+            Ok(PointSet { kw, from, n })
         };
         let sets = if kernel.paired() { vec![set(0, k / 2)?, set(k / 2, k - k / 2)?] } else { vec![set(0, k)?] };
-        let pick = |x: &Tensor, st: &Set| -> Result<Tensor> { Ok(per(x)?.narrow(1, st.from, st.n)?) };
-        let single = |alpha: &Tensor, rgb: &Tensor, st: &Set| -> Result<Tensor> {
+        let pick = |x: &Tensor, st: &PointSet| -> Result<Tensor> { Ok(per(x)?.narrow(1, st.from, st.n)?) };
+        let single = |alpha: &Tensor, rgb: &Tensor, st: &PointSet| -> Result<Tensor> {
             let (a, c) = (pick(alpha, st)?, pick(rgb, st)?);
             if layered {
                 Ok(layered_dof(&a, &c, &st.kw)?.rgb)
@@ -528,7 +534,7 @@ impl<'a> Trainer<'a> {
                 kernel_weighted_renders(&a, &c, &st.kw)
             }
         };
-        let full_of = |st: &Set| -> Result<Tensor> {
+        let full_of = |st: &PointSet| -> Result<Tensor> {
             match (&ev.alpha_st, &ev.rgb_st) {
                 (Some(a_st), Some(c_st)) => {
                     let (a_dy, c_dy, a_st, c_st, bl) = (pick(&ev.alpha_dy, st)?, pick(&ev.rgb_dy, st)?, pick(a_st, st)?, pick(c_st, st)?, pick(&ev.blend, st)?);
@@ -541,7 +547,7 @@ impl<'a> Trainer<'a> {
                 _ => single(&ev.alpha_dy, &ev.rgb_dy, st),
             }
         };
-        let estimates = |f: &dyn Fn(&Set) -> Result<Tensor>| -> Result<Render> {
+        let estimates = |f: &dyn Fn(&PointSet) -> Result<Tensor>| -> Result<Render> {
             let v = sets.iter().map(f).collect::<Result<Vec<_>>>()?;
             Ok(match <[Tensor; 2]>::try_from(v) {
                 Ok([a, b]) => Render::Pair(a, b),
@@ -596,7 +602,7 @@ pub fn latest_checkpoint(run_dir: &Path) -> Result<Option<PathBuf>> {
 }
 
 /// Kernel points `from..from + n` of every pixel, as one estimate with weights `kw` (R, n).
-struct Set {
+struct PointSet {
     kw: Tensor,
     from: usize,
     n: usize,

@@ -49,7 +49,8 @@ fn every_trainable_variable_receives_a_gradient() {
     // Late stage with the chain term, both directions.
     check_all_vars_get_gradient(&cfg, 2 * cfg.decay_iter, None);
     check_all_vars_get_gradient(&cfg, 2 * cfg.decay_iter + 1, None);
-    let planes = TrainConfig { representation: d2rf_models::Representation::Planes, kernel_cross_time: true, ..smoke() };
+    let mut planes = TrainConfig { representation: d2rf_models::Representation::Planes, kernel_cross_time: true, ..smoke() };
+    planes.weights.tv = 1e-3;
     check_all_vars_get_gradient(&planes, 2 * planes.decay_iter, None);
     // The thin-lens kernel from step 0 with the opacity term (its aperture and focus learn).
     let mut lens = TrainConfig { kernel_start: Some(0), ..smoke() };
