@@ -518,10 +518,15 @@ impl<'a> Trainer<'a> {
             Ok(x.reshape(d)?)
         };
         let layered = cfg.ablation != Ablation::NoLayered;
-        // The kernel points [from, from + n) as one estimate, their weights renormalised.
+        // The kernel points [from, from + n) as one estimate: all K keep their weights (Σ = 1),
+        // a part's are renormalised.
         let set = |from: usize, n: usize| -> Result<PointSet> {
-            let kw = kr.weights.narrow(1, from, n)?;
-            let kw = kw.broadcast_div(&kw.sum_keepdim(1)?)?;
+            let kw = if n == k {
+                kr.weights.clone()
+            } else {
+                let kw = kr.weights.narrow(1, from, n)?;
+                kw.broadcast_div(&kw.sum_keepdim(1)?)?
+            };
             Ok(PointSet { kw, from, n })
         };
         let sets = if kernel.paired() { vec![set(0, k / 2)?, set(k / 2, k - k / 2)?] } else { vec![set(0, k)?] };
