@@ -296,10 +296,13 @@ impl TrainConfig {
             return bad("kernel.points must be > 0");
         }
         if self.kernel.aperture != ApertureSampling::Fixed && self.kernel.kind != KernelKind::ThinLens {
-            return bad("kernel.aperture random or paired needs kernel.kind thin-lens");
+            return bad("kernel.aperture random, paired or dense needs kernel.kind thin-lens");
         }
         if self.kernel.aperture == ApertureSampling::Paired && (self.kernel.points < 2 || self.kernel.points % 2 == 1) {
             return bad("kernel.aperture paired needs an even number of kernel.points (two estimates of K/2)");
+        }
+        if self.kernel.aperture == ApertureSampling::Dense && (self.kernel.patch == 0 || !(self.kernel.margin_px > 0.0 && self.kernel.margin_px.is_finite())) {
+            return bad("kernel.aperture dense needs kernel.patch > 0 and a positive kernel.margin_px");
         }
         if self.static_field.depth == 0 || self.dynamic_field.depth == 0 {
             return bad("field depth must be > 0");
@@ -311,6 +314,15 @@ impl TrainConfig {
     pub fn lr_at(&self, step: usize) -> f64 {
         let period = if self.lr_decay_steps == 0 { self.iterations } else { self.lr_decay_steps };
         self.lr * 0.1f64.powf(step as f64 / period.max(1) as f64)
+    }
+
+    /// Whether the batch at `step` is patches blurred on the pixel grid (`kernel.aperture =
+    /// "dense"`; the `no-layered` and `no-kernel-opt` ablations keep their kernel rays).
+    pub fn dense_blur(&self, step: usize) -> bool {
+        self.kernel_active(step)
+            && self.kernel.kind == KernelKind::ThinLens
+            && self.kernel.aperture == ApertureSampling::Dense
+            && !matches!(self.ablation, Ablation::NoLayered | Ablation::NoKernelOpt)
     }
 
     /// The step the blur kernel switches on.

@@ -37,6 +37,14 @@ pub struct KernelConfig {
     pub kind: KernelKind,
     /// Thin lens: how the aperture points are placed in training (README "Measured").
     pub aperture: ApertureSampling,
+    /// `aperture = "dense"`: the side of a patch's supervised square, pixels.
+    pub patch: usize,
+    /// `aperture = "dense"`: the patch margin (the largest CoC radius + ½), pixels at
+    /// `reference_width`.
+    pub margin_px: f32,
+    /// Photometric terms see the blurred render also where the dynamic field renders (the blend's
+    /// dynamic share); off compares those pixels with the pinhole render (README "Measured").
+    pub dynamic_blur: bool,
 }
 
 /// Where the thin lens's K aperture points lie in training (at test the kernel is off).
@@ -54,6 +62,9 @@ pub enum ApertureSampling {
     /// error of the disk's true integral: no variance penalty and no aliasing of a fixed
     /// pattern (K even).
     Paired,
+    /// No kernel rays: the batch is patches of pinhole rays and the disk is integrated over the
+    /// pixel grid ([`crate::blur`]).
+    Dense,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -77,11 +88,16 @@ pub struct KernelGeometry {
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, aperture: ApertureSampling::Fixed }
+        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, aperture: ApertureSampling::Fixed, patch: 8, margin_px: 28.0, dynamic_blur: true }
     }
 }
 
 impl KernelConfig {
+    /// `aperture = "dense"`: the patch margin in pixels of an image `width` pixels wide.
+    pub fn margin(&self, width: usize) -> usize {
+        (self.margin_px * width as f32 / self.reference_width).ceil().max(1.0) as usize
+    }
+
     /// Radius and jitter scaled to an image `width` pixels wide.
     pub fn scaled(&self, width: usize) -> (f32, f32) {
         let s = width as f32 / self.reference_width;
@@ -235,6 +251,13 @@ impl ThinLensKernel {
         Ok((c.flatten_all()?.to_vec1::<f32>()?[0], delta.flatten_all()?.to_vec1::<f32>()?[0]))
     }
 
+    /// The CoC radius c·|disparity − δ_t| (pixels) of points at `disparity` = near/z (any shape).
+    pub fn coc_radius(&self, frame: usize, disparity: &Tensor) -> Result<Tensor> {
+        let (c, delta) = self.lens_tensors(frame)?;
+        let d = disparity.broadcast_sub(&delta.flatten_all()?)?.abs()?;
+        Ok(d.broadcast_mul(&c.flatten_all()?)?)
+    }
+
     /// `u`: (R, K, 2) uniform samples in [0, 1) placing each point in its stratum (None: the
     /// strata's mid-points), as `ApertureSampling` describes.
     fn forward(&self, frame: usize, pix: &Tensor, geom: &KernelGeometry, u: Option<&Tensor>) -> Result<KernelRays> {
@@ -303,7 +326,7 @@ impl BlurKernel {
         let k = self.points();
         Ok(match self {
             BlurKernel::Sparse(_) => Some(jitter_tensor(rng, r, k, cfg.scaled(width).1, device)?),
-            BlurKernel::ThinLens(_) if cfg.aperture == ApertureSampling::Fixed => None,
+            BlurKernel::ThinLens(_) if matches!(cfg.aperture, ApertureSampling::Fixed | ApertureSampling::Dense) => None,
             BlurKernel::ThinLens(_) => Some(Tensor::from_vec((0..r * k * 2).map(|_| rng.gen::<f32>()).collect::<Vec<_>>(), (r, k, 2), device)?),
             BlurKernel::Disk(_) => None,
         })

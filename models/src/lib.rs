@@ -29,6 +29,7 @@
 //! deformable blur kernel), [`render`] (volume and layered DoF rendering), [`loss`], [`config`],
 //! [`scene`] (the model and its evaluation on rays), [`optim`], [`mod@train`], [`trained`].
 
+pub mod blur;
 pub mod camera;
 pub mod config;
 pub mod data;

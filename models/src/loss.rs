@@ -41,6 +41,15 @@ impl Render {
         })
     }
 
+    /// (1 − w)·self + w·sharp per pixel: w (R, 1) of the pixels compared with the pinhole render.
+    pub fn mix(&self, sharp: &Tensor, w: &Tensor) -> Result<Render> {
+        let m = |a: &Tensor| -> Result<Tensor> { Ok((a + (sharp - a)?.broadcast_mul(w)?)?) };
+        Ok(match self {
+            Render::One(a) => Render::One(m(a)?),
+            Render::Pair(a, b) => Render::Pair(m(a)?, m(b)?),
+        })
+    }
+
     /// The squared error, or for a pair the product of the two errors: its expectation is the
     /// squared error of the estimates' common expectation, without their variance (which the
     /// squared error of a noisy estimate also contains).

@@ -26,11 +26,12 @@ use crate::camera::{mat4_tensor, sample_depths, Camera, Intrinsics, Mat4, NdcSpa
 use crate::config::{Ablation, TrainConfig};
 use crate::data::Dataset;
 use crate::error::{io_err, Error, Result};
-use crate::kernel::KernelGeometry;
+use crate::blur::PatchLayout;
+use crate::kernel::{BlurKernel, KernelGeometry};
 use crate::loss::{blend_entropy, masked_mae, masked_mse, psnr, ssi_depth_loss, Render};
 use crate::optim::Adam;
 use crate::render::{
-    kernel_weighted_renders, kernel_weighted_renders_blended, layered_dof, layered_dof_blended, volume_render, volume_render_blended, weighted_sum,
+    kernel_weighted_renders, kernel_weighted_renders_blended, layered_dof, layered_dof_blended, volume_render, volume_render_blended, weighted_sum, Composite,
 };
 use crate::scene::{ray_set, to_world, Evaluated, RaySet, SceneModel, Warped};
 
@@ -149,6 +150,14 @@ struct Batch {
     disparity: Option<Vec<f32>>,
     flow_fwd: Option<(Vec<f32>, Vec<f32>)>, // (R·2 target pixel positions, R mask)
     flow_bwd: Option<(Vec<f32>, Vec<f32>)>,
+    /// Patches blurred on the pixel grid (`kernel.aperture = "dense"`): the rows above are the
+    /// supervised pixels and random ones; the margin pixels (`margin_pix`, centres) are rendered
+    /// for the blur only.
+    patches: Option<PatchLayout>,
+    margin_pix: Vec<f32>,
+    /// The rows the scale-shift-invariant depth term sees: its median and spread need pixels
+    /// spread over the frame, so a batch of patches appends random pixels for it.
+    depth_rows: std::ops::Range<usize>,
 }
 
 impl Batch {
@@ -237,10 +246,30 @@ impl<'a> Trainer<'a> {
         };
         // Hard mining from the motion masks until `decay_iter`, with or without the kernel.
         let n_hard = if pf.motion_pixels.is_empty() || step >= cfg.decay_iter { 0 } else { cfg.hard_rays };
-        let mut idx: Vec<usize> = (0..n_rand).map(|_| rng.gen_range(0..w * h)).collect();
-        for _ in 0..n_hard {
-            idx.push(pf.motion_pixels[rng.gen_range(0..pf.motion_pixels.len())] as usize);
-        }
+        let (idx, patches) = if cfg.dense_blur(step) {
+            // As many `patch`² squares as the random ray count asks for (at least one), one
+            // square of about `hard_rays` pixels centred on a moving pixel, and `rays / 2`
+            // random pixels for the depth term.
+            let p = cfg.kernel.patch;
+            let n_rand = ((n_rand as f64 / (p * p) as f64).round() as usize).max(1);
+            let pi = p as i64;
+            let mut patches: Vec<(i64, i64, usize)> = (0..n_rand).map(|_| (rng.gen_range(1 - pi..w as i64), rng.gen_range(1 - pi..h as i64), p)).collect();
+            if n_hard > 0 {
+                let side = ((n_hard as f64).sqrt().round() as usize).clamp(1, p);
+                let j = pf.motion_pixels[rng.gen_range(0..pf.motion_pixels.len())] as i64;
+                let half = (side / 2) as i64;
+                patches.push((j % w as i64 - half, j / w as i64 - half, side));
+            }
+            let extra: Vec<u32> = (0..(cfg.rays / 2).max(2)).map(|_| rng.gen_range(0..w * h) as u32).collect();
+            let layout = PatchLayout::new(w, h, cfg.kernel.margin(w), &patches, n_rand, extra.len());
+            (layout.supervised.iter().chain(&extra).map(|&j| j as usize).collect(), Some(layout))
+        } else {
+            let mut idx: Vec<usize> = (0..n_rand).map(|_| rng.gen_range(0..w * h)).collect();
+            for _ in 0..n_hard {
+                idx.push(pf.motion_pixels[rng.gen_range(0..pf.motion_pixels.len())] as usize);
+            }
+            (idx, None)
+        };
         let f = &self.data.frames[frame];
         let mut pix = Vec::with_capacity(idx.len() * 2);
         let mut rgb = Vec::with_capacity(idx.len() * 3);
@@ -266,7 +295,12 @@ impl<'a> Trainer<'a> {
             })
         };
         let n = self.data.frames.len();
+        let depth_rows = patches.as_ref().map_or(0, |l| l.supervised.len())..idx.len();
+        let centre = |j: u32| [(j as usize % w) as f32 + 0.5, (j as usize / w) as f32 + 0.5];
+        let margin_pix = patches.as_ref().map_or(Vec::new(), |l| l.margin_pixels.iter().flat_map(|&j| centre(j)).collect());
         Batch {
+            margin_pix,
+            depth_rows,
             frame,
             n_rand,
             flow_fwd: flow(&f.flow_fwd, &f.flow_fwd_mask, frame + 1 < n),
@@ -274,6 +308,7 @@ impl<'a> Trainer<'a> {
             pix,
             rgb,
             disparity,
+            patches,
         }
     }
 
@@ -338,15 +373,7 @@ impl<'a> Trainer<'a> {
         let (post, prev) = self.model.evaluate_warped_pair(&centre, (&(&pts + &sf_fwd)?, pf.t_post), (&(&pts + &sf_bwd)?, pf.t_prev), noise.as_ref())?;
 
         let dyn_c = volume_render(&ev.alpha_dy, &ev.rgb_dy)?;
-        let (full_c, w_dd, acc) = match (&ev.alpha_st, &ev.rgb_st) {
-            (Some(a_st), Some(c_st)) => {
-                let bl = volume_render_blended(&ev.alpha_dy, &ev.rgb_dy, a_st, c_st, &ev.blend)?;
-                let w_dy = bl.w_dy.sum_keepdim(1)?;
-                let acc = (&w_dy + bl.w_st.sum_keepdim(1)?)?;
-                (bl.rgb, w_dy.detach(), acc)
-            }
-            _ => (dyn_c.rgb.clone(), dyn_c.acc.detach(), dyn_c.acc.clone()),
-        };
+        let (full_c, w_full, w_dd, acc) = full_render(&ev, &dyn_c)?;
         let post_c = volume_render(&post.alpha, &post.rgb)?;
         let prev_c = volume_render(&prev.alpha, &prev.rgb)?;
         let prob_fwd = ev.dy.prob_fwd.reshape((r, s))?;
@@ -355,13 +382,44 @@ impl<'a> Trainer<'a> {
         let p_post = (post_c.weights.detach() * prob_fwd.neg()?.affine(1.0, 1.0)?)?.sum_keepdim(1)?;
         let p_prev = (prev_c.weights.detach() * prob_bwd.neg()?.affine(1.0, 1.0)?)?.sum_keepdim(1)?;
 
-        // ---- Photometric renders: through the blur kernel once it is on.
+        // ---- Photometric renders: through the blur kernel once it is on; with patches, of the
+        // supervised pixels only (the first `n_rand` from random pixels, the rest hard-mined).
         let kernel_on = cfg.kernel_active(step) && self.model.kernel.is_some();
         let cross = cfg.ablation.uses_cross_time();
-        let (rgb_full, rgb_dy, rgb_post, rgb_prev, align) = if kernel_on {
-            self.kernel_renders(b, &pix, &z, rng, cross)?
+        let (gt_ph, w_dd_ph, full_ph, dyn_ph, n_rand) = match &b.patches {
+            Some(l) => {
+                let at = |x: &Tensor| x.narrow(0, 0, l.supervised.len());
+                (at(&gt)?, at(&w_dd)?, at(&full_c)?, at(&dyn_c.rgb)?, l.n_random)
+            }
+            None => (gt.clone(), w_dd.clone(), full_c.clone(), dyn_c.rgb.clone(), b.n_rand.min(r)),
+        };
+        let (rgb_full, rgb_dy, rgb_post, rgb_prev, align) = match (&b.patches, &self.model.kernel) {
+            (Some(layout), Some(BlurKernel::ThinLens(lens))) => {
+                // The margin pixels, for their colour and depth.
+                let nm = b.margin_pix.len() / 2;
+                let mpix = Tensor::from_vec(b.margin_pix.clone(), (nm, 2), dev)?;
+                let mz = sample_depths(nm, s, near, far, Some(&uniform(rng, nm * s)), dev)?;
+                let mrays = ray_set(&mpix, None, self.intr, &pf.c2w, &self.norm, &mz)?;
+                let mev = self.model.evaluate(&mrays, pf.t, self.noise(rng, nm * s)?.as_ref())?;
+                let mdyn = volume_render(&mev.alpha_dy, &mev.rgb_dy)?;
+                let (m_full, m_wfull, _, _) = full_render(&mev, &mdyn)?;
+                // The CoC of each pixel's expected depth; the blur does not move the geometry.
+                let blur = |rgb: (&Tensor, &Tensor), w: (&Tensor, &Tensor)| -> Result<Tensor> {
+                    let disp = Tensor::cat(&[self.disparity(w.0, &centre.z)?, self.disparity(w.1, &mz)?], 0)?;
+                    let radius = lens.coc_radius(b.frame, &disp.detach())?;
+                    layout.blur(&Tensor::cat(&[rgb.0, rgb.1], 0)?, &radius)
+                };
+                let full = blur((&full_c, &m_full), (&w_full, &m_wfull))?;
+                let dy = blur((&dyn_c.rgb, &mdyn.rgb), (&dyn_c.weights, &mdyn.weights))?;
+                (Render::One(full), Render::One(dy), None, None, None)
+            }
+            _ if kernel_on => self.kernel_renders(b, &pix, &z, rng, cross)?,
+            _ => (Render::One(full_c.clone()), Render::One(dyn_c.rgb.clone()), None, None, None),
+        };
+        let (rgb_full, rgb_dy) = if kernel_on && !cfg.kernel.dynamic_blur {
+            (rgb_full.mix(&full_ph, &w_dd_ph)?, rgb_dy.mix(&dyn_ph, &w_dd_ph)?)
         } else {
-            (Render::One(full_c.clone()), Render::One(dyn_c.rgb.clone()), Some(post_c.rgb.clone()), Some(prev_c.rgb.clone()), None)
+            (rgb_full, rgb_dy)
         };
         let (rgb_post, rgb_prev) = match (rgb_post, rgb_prev) {
             (Some(a), Some(b)) => (a, b),
@@ -370,8 +428,7 @@ impl<'a> Trainer<'a> {
 
         let stage1 = step < cfg.decay_iter;
         let mask_dd = if stage1 { None } else { Some(&w_dd) };
-        let n_rand = b.n_rand.min(r);
-        let (rgb_full, gt_rand) = (rgb_full.head(n_rand)?, gt.narrow(0, 0, n_rand)?);
+        let (rgb_full, gt_rand) = (rgb_full.head(n_rand)?, gt_ph.narrow(0, 0, n_rand)?);
         let full = rgb_full.loss(&gt_rand, None)?;
         let mse_report = match rgb_full {
             Render::One(_) => full.clone(),
@@ -379,7 +436,7 @@ impl<'a> Trainer<'a> {
         };
         terms.push(("full", full.clone()));
         let mut total = full;
-        let l_dy = rgb_dy.loss(&gt, mask_dd)?;
+        let l_dy = rgb_dy.loss(&gt_ph, if stage1 { None } else { Some(&w_dd_ph) })?;
         terms.push(("dynamic", l_dy.clone()));
         total = (total + l_dy)?;
         if cross {
@@ -456,8 +513,9 @@ impl<'a> Trainer<'a> {
         // Data terms, decayed by 10 every decay_iter steps.
         let decay = 10f64.powi((step / cfg.decay_iter) as i32);
         if let Some(d) = &b.disparity {
-            let disp = Tensor::from_vec(d.clone(), (r, 1), dev)?;
-            let depth = dyn_c.weights.mul(&centre.z)?.sum_keepdim(1)?;
+            let rows = b.depth_rows.clone();
+            let disp = Tensor::from_vec(d[rows.clone()].to_vec(), (rows.len(), 1), dev)?;
+            let depth = dyn_c.weights.mul(&centre.z)?.sum_keepdim(1)?.narrow(0, rows.start, rows.len())?;
             let l = ssi_depth_loss(&depth, &disp)?;
             terms.push(("depth", l.clone()));
             total = (total + (l * (w.depth / decay))?)?;
@@ -571,12 +629,36 @@ impl<'a> Trainer<'a> {
         Ok((full, dy, post, prev, Some(kr.align)))
     }
 
+    /// Expected disparity near/z of renders with per-sample weights w (R, S) at sample depths z
+    /// (R, S): NDC depth t is 1 − ndc_near/z; the thin lens measures disparity from `norm.near`.
+    fn disparity(&self, w: &Tensor, z: &Tensor) -> Result<Tensor> {
+        let d = match &self.norm.ndc {
+            Some(ndc) => z.affine(-(self.norm.near / ndc.near) as f64, (self.norm.near / ndc.near) as f64)?,
+            None => z.recip()?.affine(self.norm.near as f64, 0.0)?,
+        };
+        Ok((w * d)?.sum_keepdim(1)?)
+    }
+
     fn warped_pair(&self, rays: &RaySet, ev: &Evaluated, pf: &PreparedFrame, noise: Option<&Tensor>) -> Result<(Warped, Warped)> {
         let pts = rays.flat_pts()?;
         let fwd = self.cut_far_flow(&ev.dy.sf_fwd, &pts)?;
         let bwd = self.cut_far_flow(&ev.dy.sf_bwd, &pts)?;
         self.model.evaluate_warped_pair(rays, (&(&pts + fwd)?, pf.t_post), (&(&pts + bwd)?, pf.t_prev), noise)
     }
+}
+
+/// The blended (or, without a static field, dynamic) render of evaluated rays: colour (R, 3),
+/// per-sample weights (R, S), the dynamic share (R, 1, detached) and the opacity (R, 1).
+fn full_render(ev: &Evaluated, dyn_c: &Composite) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
+    Ok(match (&ev.alpha_st, &ev.rgb_st) {
+        (Some(a_st), Some(c_st)) => {
+            let bl = volume_render_blended(&ev.alpha_dy, &ev.rgb_dy, a_st, c_st, &ev.blend)?;
+            let w_dy = bl.w_dy.sum_keepdim(1)?;
+            let acc = (&w_dy + bl.w_st.sum_keepdim(1)?)?;
+            (bl.rgb, (&bl.w_dy + &bl.w_st)?, w_dy.detach(), acc)
+        }
+        _ => (dyn_c.rgb.clone(), dyn_c.weights.clone(), dyn_c.acc.detach(), dyn_c.acc.clone()),
+    })
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {

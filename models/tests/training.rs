@@ -62,6 +62,15 @@ fn every_trainable_variable_receives_a_gradient() {
     lens.kernel.points = 4;
     lens.kernel_cross_time = true;
     check_all_vars_get_gradient(&lens, 0, None);
+    // The disk integrated over the pixel grid on patches (aperture and focus learn through the
+    // CoC radii), also with the dynamic pixels compared unblurred, after the hard mining stops.
+    lens.kernel.aperture = d2rf_models::kernel::ApertureSampling::Dense;
+    lens.kernel.patch = 4;
+    lens.kernel.margin_px = 200.0;
+    lens.kernel.radius_px = 200.0; // CoCs under ½ px are one tap, without a gradient
+    check_all_vars_get_gradient(&lens, 0, None);
+    lens.kernel.dynamic_blur = false;
+    check_all_vars_get_gradient(&lens, lens.decay_iter, None);
     for ab in [Ablation::NoKernelOpt, Ablation::NoLayered, Ablation::NoStatic, Ablation::NoCrossTime, Ablation::NoDefocus] {
         let cfg = TrainConfig { ablation: ab, ..smoke() };
         check_all_vars_get_gradient(&cfg, cfg.decay_iter, None);
