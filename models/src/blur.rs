@@ -8,9 +8,11 @@
 //! render's expected depth), with tap weights w_q(d) = clamp(r_q + 0.5 − |d|, 0, 1) / Σ_d clamp(…);
 //! a supervised pixel p is Σ_q w_q(p − q) C_q / Σ_q w_q(p − q) over the in-image q within the
 //! margin. That is the image formation of a disk-PSF camera for one surface per pixel (outside the
-//! image counts as transparent, as in `synth::defocus`). Each rendered ray serves every supervised
-//! pixel its CoC reaches, so a 16² patch with a 6 px margin costs 3 rays per supervised pixel
-//! where K = 5 kernel rays cost 6 (with the centre ray).
+//! image counts as transparent, as in `synth::defocus`: with the scene's true depth and lens this
+//! reproduces the bench's defocused frames to 37–40 dB PSNR). Each rendered ray serves every
+//! supervised pixel its CoC reaches; the margin rays are rendered for colour and depth only, so
+//! an 8² patch with a 6 px margin (20² rays) costs about what K = 5 kernel rays per pixel cost.
+//! Measured (README): it trains worse than the kernel rays so far — an option, not the default.
 //!
 //! Patches are placed so that every pixel of the image is supervised equally often: the inner
 //! (supervised) square may hang over the image edge, and the rendered square, clamped into the
@@ -27,10 +29,8 @@ use crate::error::Result;
 /// their colour and depth only (the blur's sources).
 #[derive(Debug, Clone)]
 pub struct PatchLayout {
-    /// Image pixels (y·W + x) of the supervised rows, those of the random patches first.
+    /// Image pixels (y·W + x) of the supervised rows.
     pub supervised: Vec<u32>,
-    /// How many of `supervised` come from the random (not hard-mined) patches.
-    pub n_random: usize,
     /// Image pixels of the margin rows (they follow `supervised.len() + extra` rows).
     pub margin_pixels: Vec<u32>,
     extra: usize,
@@ -64,10 +64,9 @@ struct Placed {
 
 impl PatchLayout {
     /// Patches with a `margin` on a `width` × `height` image: `patches` are (x, y, side) of the
-    /// supervised squares, the top-left corner in [−side + 1, size − 1] (clamped there); the
-    /// first `n_random_patches` are the random ones; `extra` rows sit between the supervised
-    /// and the margin rows.
-    pub fn new(width: usize, height: usize, margin: usize, patches: &[(i64, i64, usize)], n_random_patches: usize, extra: usize) -> Self {
+    /// supervised squares, the top-left corner in [−side + 1, size − 1] (clamped there); `extra`
+    /// rows sit between the supervised and the margin rows.
+    pub fn new(width: usize, height: usize, margin: usize, patches: &[(i64, i64, usize)], extra: usize) -> Self {
         let (w, h) = (width as i64, height as i64);
         let m = margin.max(1) as i64;
         let placed: Vec<Placed> = patches
@@ -85,7 +84,6 @@ impl PatchLayout {
         let taps = taps(m as usize);
         let mut layout = PatchLayout {
             supervised: Vec::with_capacity(n_sup),
-            n_random: 0,
             margin_pixels: Vec::new(),
             extra,
             margin: m as usize,
@@ -93,7 +91,7 @@ impl PatchLayout {
             src: Vec::new(),
             valid: Vec::new(),
         };
-        for (n, pl) in placed.iter().enumerate() {
+        for pl in &placed {
             let (x0, x1, y0, y1) = pl.rendered;
             let (sx0, sx1, sy0, sy1) = pl.sup;
             let inner = |x: i64, y: i64| (sx0..sx1).contains(&x) && (sy0..sy1).contains(&y);
@@ -122,12 +120,6 @@ impl PatchLayout {
                     layout.valid.push(if inside { 1.0 } else { 0.0 });
                 }
             }
-            if n + 1 == n_random_patches {
-                layout.n_random = layout.supervised.len();
-            }
-        }
-        if n_random_patches >= patches.len() {
-            layout.n_random = layout.supervised.len();
         }
         layout
     }
@@ -198,7 +190,7 @@ mod tests {
         let rgb: Vec<f32> = (0..w * h * 3).map(|i| ((i * 37) % 101) as f32 / 100.0).collect();
         let radius: Vec<f32> = (0..w * h).map(|i| ((i * 13) % 7) as f32 * 0.45).collect();
         let patches: Vec<(i64, i64, usize)> = (0..3).flat_map(|j| (0..3).map(move |i| (i * 4, j * 4 - 1, inner))).collect();
-        let layout = PatchLayout::new(w, h, margin, &patches, 9, 2);
+        let layout = PatchLayout::new(w, h, margin, &patches, 2);
         let mut seen = layout.supervised.clone();
         seen.sort();
         assert_eq!(seen, (0..(w * h) as u32).collect::<Vec<_>>(), "each pixel supervised exactly once");
@@ -222,7 +214,7 @@ mod tests {
     fn patch_blur_identity_constancy_and_radius_gradient() {
         let dev = Device::Cpu;
         let (w, h) = (10usize, 10usize);
-        let layout = PatchLayout::new(w, h, 4, &[(-2, 5, 6), (3, 0, 3)], 1, 0);
+        let layout = PatchLayout::new(w, h, 4, &[(-2, 5, 6), (3, 0, 3)], 0);
         let rows = layout.rows(&[]);
         let r = rows.len();
         let idx = Tensor::from_vec(rows, r, &dev).unwrap();
@@ -235,7 +227,7 @@ mod tests {
         let big = Tensor::full(3.2f32, (r, 1), &dev).unwrap();
         let v: Vec<f32> = layout.blur(&flat, &big).unwrap().flatten_all().unwrap().to_vec1().unwrap();
         assert!(v.iter().all(|x| (x - 0.3).abs() < 1e-6));
-        assert_eq!(layout.n_random, 4 * 5, "the first patch hangs 2 columns over the left edge and 1 row over the bottom");
+        assert_eq!(layout.supervised.len(), 4 * 5 + 3 * 3, "the first patch hangs 2 columns over the left edge and 1 row over the bottom");
         let radius = Var::from_tensor(&Tensor::full(1.3f32, (r, 1), &dev).unwrap()).unwrap();
         let loss = layout.blur(&rgb, radius.as_tensor()).unwrap().sqr().unwrap().sum_all().unwrap();
         let g = loss.backward().unwrap().get(radius.as_tensor()).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();

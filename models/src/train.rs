@@ -151,10 +151,11 @@ struct Batch {
     flow_fwd: Option<(Vec<f32>, Vec<f32>)>, // (R·2 target pixel positions, R mask)
     flow_bwd: Option<(Vec<f32>, Vec<f32>)>,
     /// Patches blurred on the pixel grid (`kernel.aperture = "dense"`): the rows above are the
-    /// supervised pixels and random ones; the margin pixels (`margin_pix`, centres) are rendered
-    /// for the blur only.
+    /// supervised pixels, `n_hard` hard-mined pixels (compared unblurred) and random ones (for
+    /// the depth term); the margin pixels (`margin_pix`, centres) are rendered for the blur only.
     patches: Option<PatchLayout>,
     margin_pix: Vec<f32>,
+    n_hard: usize,
     /// The rows the scale-shift-invariant depth term sees: its median and spread need pixels
     /// spread over the frame, so a batch of patches appends random pixels for it.
     depth_rows: std::ops::Range<usize>,
@@ -247,22 +248,18 @@ impl<'a> Trainer<'a> {
         // Hard mining from the motion masks until `decay_iter`, with or without the kernel.
         let n_hard = if pf.motion_pixels.is_empty() || step >= cfg.decay_iter { 0 } else { cfg.hard_rays };
         let (idx, patches) = if cfg.dense_blur(step) {
-            // As many `patch`² squares as the random ray count asks for (at least one), one
-            // square of about `hard_rays` pixels centred on a moving pixel, and `rays / 2`
-            // random pixels for the depth term.
+            // As many `patch`² squares as the random ray count asks for (at least one); then the
+            // hard-mined pixels, scattered over the mover as without patches (they matter: with
+            // one hard pixel the depth and flow terms stall — README "Measured"); then `rays / 2`
+            // random pixels, which the depth term needs spread over the frame.
             let p = cfg.kernel.patch;
-            let n_rand = ((n_rand as f64 / (p * p) as f64).round() as usize).max(1);
+            let n_patches = ((n_rand as f64 / (p * p) as f64).round() as usize).max(1);
             let pi = p as i64;
-            let mut patches: Vec<(i64, i64, usize)> = (0..n_rand).map(|_| (rng.gen_range(1 - pi..w as i64), rng.gen_range(1 - pi..h as i64), p)).collect();
-            if n_hard > 0 {
-                let side = ((n_hard as f64).sqrt().round() as usize).clamp(1, p);
-                let j = pf.motion_pixels[rng.gen_range(0..pf.motion_pixels.len())] as i64;
-                let half = (side / 2) as i64;
-                patches.push((j % w as i64 - half, j / w as i64 - half, side));
-            }
-            let extra: Vec<u32> = (0..(cfg.rays / 2).max(2)).map(|_| rng.gen_range(0..w * h) as u32).collect();
-            let layout = PatchLayout::new(w, h, cfg.kernel.margin(w), &patches, n_rand, extra.len());
-            (layout.supervised.iter().chain(&extra).map(|&j| j as usize).collect(), Some(layout))
+            let patches: Vec<(i64, i64, usize)> = (0..n_patches).map(|_| (rng.gen_range(1 - pi..w as i64), rng.gen_range(1 - pi..h as i64), p)).collect();
+            let mut extra: Vec<u32> = (0..n_hard).map(|_| pf.motion_pixels[rng.gen_range(0..pf.motion_pixels.len())]).collect();
+            extra.extend((0..(cfg.rays / 2).max(2)).map(|_| rng.gen_range(0..w * h) as u32));
+            let layout = PatchLayout::new(w, h, cfg.kernel.margin(w), &patches, extra.len());
+            (layout.supervised.iter().chain(&extra).map(|&j| j as usize).collect(), Some((layout, n_hard)))
         } else {
             let mut idx: Vec<usize> = (0..n_rand).map(|_| rng.gen_range(0..w * h)).collect();
             for _ in 0..n_hard {
@@ -295,11 +292,16 @@ impl<'a> Trainer<'a> {
             })
         };
         let n = self.data.frames.len();
-        let depth_rows = patches.as_ref().map_or(0, |l| l.supervised.len())..idx.len();
+        let depth_rows = patches.as_ref().map_or(0, |(l, _)| l.supervised.len())..idx.len();
         let centre = |j: u32| [(j as usize % w) as f32 + 0.5, (j as usize / w) as f32 + 0.5];
-        let margin_pix = patches.as_ref().map_or(Vec::new(), |l| l.margin_pixels.iter().flat_map(|&j| centre(j)).collect());
+        let margin_pix = patches.as_ref().map_or(Vec::new(), |(l, _)| l.margin_pixels.iter().flat_map(|&j| centre(j)).collect());
+        let (patches, n_hard) = match patches {
+            Some((l, n)) => (Some(l), n),
+            None => (None, 0),
+        };
         Batch {
             margin_pix,
+            n_hard,
             depth_rows,
             frame,
             n_rand,
@@ -388,8 +390,8 @@ impl<'a> Trainer<'a> {
         let cross = cfg.ablation.uses_cross_time();
         let (gt_ph, w_dd_ph, full_ph, dyn_ph, n_rand) = match &b.patches {
             Some(l) => {
-                let at = |x: &Tensor| x.narrow(0, 0, l.supervised.len());
-                (at(&gt)?, at(&w_dd)?, at(&full_c)?, at(&dyn_c.rgb)?, l.n_random)
+                let at = |x: &Tensor| x.narrow(0, 0, l.supervised.len() + b.n_hard);
+                (at(&gt)?, at(&w_dd)?, at(&full_c)?, at(&dyn_c.rgb)?, l.supervised.len())
             }
             None => (gt.clone(), w_dd.clone(), full_c.clone(), dyn_c.rgb.clone(), b.n_rand.min(r)),
         };
@@ -403,11 +405,14 @@ impl<'a> Trainer<'a> {
                 let mev = self.model.evaluate(&mrays, pf.t, self.noise(rng, nm * s)?.as_ref())?;
                 let mdyn = volume_render(&mev.alpha_dy, &mev.rgb_dy)?;
                 let (m_full, m_wfull, _, _) = full_render(&mev, &mdyn)?;
-                // The CoC of each pixel's expected depth; the blur does not move the geometry.
+                // The CoC of each pixel's expected depth (the blur does not move the geometry);
+                // the hard-mined rows follow the supervised ones unblurred.
+                let n = layout.supervised.len();
                 let blur = |rgb: (&Tensor, &Tensor), w: (&Tensor, &Tensor)| -> Result<Tensor> {
                     let disp = Tensor::cat(&[self.disparity(w.0, &centre.z)?, self.disparity(w.1, &mz)?], 0)?;
                     let radius = lens.coc_radius(b.frame, &disp.detach())?;
-                    layout.blur(&Tensor::cat(&[rgb.0, rgb.1], 0)?, &radius)
+                    let blurred = layout.blur(&Tensor::cat(&[rgb.0, rgb.1], 0)?, &radius)?;
+                    Ok(Tensor::cat(&[&blurred, &rgb.0.narrow(0, n, b.n_hard)?], 0)?)
                 };
                 let full = blur((&full_c, &m_full), (&w_full, &m_wfull))?;
                 let dy = blur((&dyn_c.rgb, &mdyn.rgb), (&dyn_c.weights, &mdyn.weights))?;
