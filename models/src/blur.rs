@@ -169,7 +169,7 @@ mod tests {
         let (mut num, mut den) = ([0f32; 3], 0f32);
         for sy in 0..h {
             for sx in 0..w {
-                let d = (((sx as f32 - x as f32).powi(2) + (sy as f32 - y as f32).powi(2)) as f32).sqrt();
+                let d = ((sx as f32 - x as f32).powi(2) + (sy as f32 - y as f32).powi(2)).sqrt();
                 let q = sy * w + sx;
                 let wt = disk(radius[q], d) / norm(radius[q]);
                 for c in 0..3 {

@@ -27,7 +27,7 @@ use crate::config::{Ablation, TrainConfig};
 use crate::data::Dataset;
 use crate::error::{io_err, Error, Result};
 use crate::blur::PatchLayout;
-use crate::kernel::{BlurKernel, KernelGeometry};
+use crate::kernel::{BlurKernel, KernelGeometry, ThinLensKernel};
 use crate::loss::{blend_entropy, masked_mae, masked_mse, psnr, ssi_depth_loss, Render};
 use crate::optim::Adam;
 use crate::render::{
@@ -397,25 +397,7 @@ impl<'a> Trainer<'a> {
         };
         let (rgb_full, rgb_dy, rgb_post, rgb_prev, align) = match (&b.patches, &self.model.kernel) {
             (Some(layout), Some(BlurKernel::ThinLens(lens))) => {
-                // The margin pixels, for their colour and depth.
-                let nm = b.margin_pix.len() / 2;
-                let mpix = Tensor::from_vec(b.margin_pix.clone(), (nm, 2), dev)?;
-                let mz = sample_depths(nm, s, near, far, Some(&uniform(rng, nm * s)), dev)?;
-                let mrays = ray_set(&mpix, None, self.intr, &pf.c2w, &self.norm, &mz)?;
-                let mev = self.model.evaluate(&mrays, pf.t, self.noise(rng, nm * s)?.as_ref())?;
-                let mdyn = volume_render(&mev.alpha_dy, &mev.rgb_dy)?;
-                let (m_full, m_wfull, _, _) = full_render(&mev, &mdyn)?;
-                // The CoC of each pixel's expected depth (the blur does not move the geometry);
-                // the hard-mined rows follow the supervised ones unblurred.
-                let n = layout.supervised.len();
-                let blur = |rgb: (&Tensor, &Tensor), w: (&Tensor, &Tensor)| -> Result<Tensor> {
-                    let disp = Tensor::cat(&[self.disparity(w.0, &centre.z)?, self.disparity(w.1, &mz)?], 0)?;
-                    let radius = lens.coc_radius(b.frame, &disp.detach())?;
-                    let blurred = layout.blur(&Tensor::cat(&[rgb.0, rgb.1], 0)?, &radius)?;
-                    Ok(Tensor::cat(&[&blurred, &rgb.0.narrow(0, n, b.n_hard)?], 0)?)
-                };
-                let full = blur((&full_c, &m_full), (&w_full, &m_wfull))?;
-                let dy = blur((&dyn_c.rgb, &mdyn.rgb), (&dyn_c.weights, &mdyn.weights))?;
+                let (full, dy) = self.dense_renders(b, layout, lens, &centre, (&full_c, &w_full), &dyn_c, rng)?;
                 (Render::One(full), Render::One(dy), None, None, None)
             }
             _ if kernel_on => self.kernel_renders(b, &pix, &z, rng, cross)?,
@@ -632,6 +614,40 @@ impl<'a> Trainer<'a> {
             (None, None)
         };
         Ok((full, dy, post, prev, Some(kr.align)))
+    }
+
+    /// `kernel.aperture = "dense"`: the supervised pixels' blended and dynamic renders blurred
+    /// with each pixel's CoC over the patches (the margin rays rendered here for colour and
+    /// depth), followed by the hard-mined rows unblurred.
+    #[allow(clippy::too_many_arguments)]
+    fn dense_renders(
+        &self,
+        b: &Batch,
+        layout: &PatchLayout,
+        lens: &ThinLensKernel,
+        centre: &RaySet,
+        (full_c, w_full): (&Tensor, &Tensor),
+        dyn_c: &Composite,
+        rng: &mut StdRng,
+    ) -> Result<(Tensor, Tensor)> {
+        let (dev, s, pf) = (&self.device, self.cfg.samples, &self.frames[b.frame]);
+        let (near, far) = if self.norm.ndc.is_some() { (0.0, 1.0) } else { (self.norm.near, self.norm.far) };
+        let nm = b.margin_pix.len() / 2;
+        let mpix = Tensor::from_vec(b.margin_pix.clone(), (nm, 2), dev)?;
+        let mz = sample_depths(nm, s, near, far, Some(&uniform(rng, nm * s)), dev)?;
+        let mrays = ray_set(&mpix, None, self.intr, &pf.c2w, &self.norm, &mz)?;
+        let mev = self.model.evaluate(&mrays, pf.t, self.noise(rng, nm * s)?.as_ref())?;
+        let mdyn = volume_render(&mev.alpha_dy, &mev.rgb_dy)?;
+        let (m_full, m_wfull, _, _) = full_render(&mev, &mdyn)?;
+        // The CoC of each pixel's expected depth (the blur does not move the geometry).
+        let n = layout.supervised.len();
+        let blur = |rgb: (&Tensor, &Tensor), w: (&Tensor, &Tensor)| -> Result<Tensor> {
+            let disp = Tensor::cat(&[self.disparity(w.0, &centre.z)?, self.disparity(w.1, &mz)?], 0)?;
+            let radius = lens.coc_radius(b.frame, &disp.detach())?;
+            let blurred = layout.blur(&Tensor::cat(&[rgb.0, rgb.1], 0)?, &radius)?;
+            Ok(Tensor::cat(&[&blurred, &rgb.0.narrow(0, n, b.n_hard)?], 0)?)
+        };
+        Ok((blur((full_c, &m_full), (w_full, &m_wfull))?, blur((&dyn_c.rgb, &mdyn.rgb), (&dyn_c.weights, &mdyn.weights))?))
     }
 
     /// Expected disparity near/z of renders with per-sample weights w (R, S) at sample depths z
