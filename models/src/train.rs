@@ -150,20 +150,23 @@ struct Batch {
     disparity: Option<Vec<f32>>,
     flow_fwd: Option<(Vec<f32>, Vec<f32>)>, // (R·2 target pixel positions, R mask)
     flow_bwd: Option<(Vec<f32>, Vec<f32>)>,
+    /// Hard-mined rows: after the `n_rand` random ones, or with patches after the supervised ones.
+    n_hard: usize,
     /// Patches blurred on the pixel grid (`kernel.aperture = "dense"`): the rows above are the
     /// supervised pixels, `n_hard` hard-mined pixels (compared unblurred) and random ones (for
-    /// the depth term); the margin pixels (`margin_pix`, centres) are rendered for the blur only.
+    /// the depth term); the layout's margin pixels are rendered for the blur only.
     patches: Option<PatchLayout>,
-    margin_pix: Vec<f32>,
-    n_hard: usize,
-    /// The rows the scale-shift-invariant depth term sees: its median and spread need pixels
-    /// spread over the frame, so a batch of patches appends random pixels for it.
-    depth_rows: std::ops::Range<usize>,
 }
 
 impl Batch {
     fn len(&self) -> usize {
         self.rgb.len() / 3
+    }
+
+    /// The rows the scale-shift-invariant depth term sees: its median and spread need pixels
+    /// spread over the frame, so with patches only the rows after the supervised ones.
+    fn depth_rows(&self) -> std::ops::Range<usize> {
+        self.patches.as_ref().map_or(0, |l| l.supervised.len())..self.len()
     }
 }
 
@@ -259,7 +262,7 @@ impl<'a> Trainer<'a> {
             let mut extra: Vec<u32> = (0..n_hard).map(|_| pf.motion_pixels[rng.gen_range(0..pf.motion_pixels.len())]).collect();
             extra.extend((0..(cfg.rays / 2).max(2)).map(|_| rng.gen_range(0..w * h) as u32));
             let layout = PatchLayout::new(w, h, cfg.kernel.margin(w), &patches, extra.len());
-            (layout.supervised.iter().chain(&extra).map(|&j| j as usize).collect(), Some((layout, n_hard)))
+            (layout.supervised.iter().chain(&extra).map(|&j| j as usize).collect(), Some(layout))
         } else {
             let mut idx: Vec<usize> = (0..n_rand).map(|_| rng.gen_range(0..w * h)).collect();
             for _ in 0..n_hard {
@@ -271,8 +274,7 @@ impl<'a> Trainer<'a> {
         let mut pix = Vec::with_capacity(idx.len() * 2);
         let mut rgb = Vec::with_capacity(idx.len() * 3);
         for &j in &idx {
-            pix.push((j % w) as f32 + 0.5);
-            pix.push((j / w) as f32 + 0.5);
+            pix.extend(pixel_centre(j, w));
             rgb.extend_from_slice(&f.rgb[j * 3..j * 3 + 3]);
         }
         let disparity = f.disparity.as_ref().map(|d| idx.iter().map(|&j| d[j]).collect());
@@ -292,17 +294,8 @@ impl<'a> Trainer<'a> {
             })
         };
         let n = self.data.frames.len();
-        let depth_rows = patches.as_ref().map_or(0, |(l, _)| l.supervised.len())..idx.len();
-        let centre = |j: u32| [(j as usize % w) as f32 + 0.5, (j as usize / w) as f32 + 0.5];
-        let margin_pix = patches.as_ref().map_or(Vec::new(), |(l, _)| l.margin_pixels.iter().flat_map(|&j| centre(j)).collect());
-        let (patches, n_hard) = match patches {
-            Some((l, n)) => (Some(l), n),
-            None => (None, 0),
-        };
         Batch {
-            margin_pix,
             n_hard,
-            depth_rows,
             frame,
             n_rand,
             flow_fwd: flow(&f.flow_fwd, &f.flow_fwd_mask, frame + 1 < n),
@@ -500,7 +493,7 @@ impl<'a> Trainer<'a> {
         // Data terms, decayed by 10 every decay_iter steps.
         let decay = 10f64.powi((step / cfg.decay_iter) as i32);
         if let Some(d) = &b.disparity {
-            let rows = b.depth_rows.clone();
+            let rows = b.depth_rows();
             let disp = Tensor::from_vec(d[rows.clone()].to_vec(), (rows.len(), 1), dev)?;
             let depth = dyn_c.weights.mul(&centre.z)?.sum_keepdim(1)?.narrow(0, rows.start, rows.len())?;
             let l = ssi_depth_loss(&depth, &disp)?;
@@ -632,8 +625,9 @@ impl<'a> Trainer<'a> {
     ) -> Result<(Tensor, Tensor)> {
         let (dev, s, pf) = (&self.device, self.cfg.samples, &self.frames[b.frame]);
         let (near, far) = if self.norm.ndc.is_some() { (0.0, 1.0) } else { (self.norm.near, self.norm.far) };
-        let nm = b.margin_pix.len() / 2;
-        let mpix = Tensor::from_vec(b.margin_pix.clone(), (nm, 2), dev)?;
+        let nm = layout.margin_pixels.len();
+        let centres = layout.margin_pixels.iter().flat_map(|&j| pixel_centre(j as usize, self.data.width)).collect();
+        let mpix = Tensor::from_vec(centres, (nm, 2), dev)?;
         let mz = sample_depths(nm, s, near, far, Some(&uniform(rng, nm * s)), dev)?;
         let mrays = ray_set(&mpix, None, self.intr, &pf.c2w, &self.norm, &mz)?;
         let mev = self.model.evaluate(&mrays, pf.t, self.noise(rng, nm * s)?.as_ref())?;
@@ -666,6 +660,11 @@ impl<'a> Trainer<'a> {
         let bwd = self.cut_far_flow(&ev.dy.sf_bwd, &pts)?;
         self.model.evaluate_warped_pair(rays, (&(&pts + fwd)?, pf.t_post), (&(&pts + bwd)?, pf.t_prev), noise)
     }
+}
+
+/// The centre of pixel `j` (row-major, `w` wide) in pixel coordinates.
+fn pixel_centre(j: usize, w: usize) -> [f32; 2] {
+    [(j % w) as f32 + 0.5, (j / w) as f32 + 0.5]
 }
 
 /// The blended (or, without a static field, dynamic) render of evaluated rays: colour (R, 3),
