@@ -33,7 +33,6 @@ pub struct PatchLayout {
     pub supervised: Vec<u32>,
     /// Image pixels of the margin rows (they follow `supervised.len() + extra` rows).
     pub margin_pixels: Vec<u32>,
-    extra: usize,
     margin: usize,
     /// Tap distances |d| (taps with |d| < margin).
     tap_dist: Vec<f32>,
@@ -85,7 +84,6 @@ impl PatchLayout {
         let mut layout = PatchLayout {
             supervised: Vec::with_capacity(n_sup),
             margin_pixels: Vec::new(),
-            extra,
             margin: m as usize,
             tap_dist: taps.iter().map(|&(dx, dy)| ((dx * dx + dy * dy) as f32).sqrt()).collect(),
             src: Vec::new(),
@@ -125,8 +123,8 @@ impl PatchLayout {
     }
 
     /// The image pixel of every batch row, given the `extra` rows' pixels.
-    pub fn rows(&self, extra: &[u32]) -> Vec<u32> {
-        assert_eq!(extra.len(), self.extra, "the layout was made for {} extra rows", self.extra);
+    #[cfg(test)]
+    fn rows(&self, extra: &[u32]) -> Vec<u32> {
         [&self.supervised[..], extra, &self.margin_pixels[..]].concat()
     }
 

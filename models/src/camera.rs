@@ -87,6 +87,11 @@ impl SceneNormalization {
         Self { avg_c2w: m, scale: 1.0, ndc, near, far }
     }
 
+    /// The depth range rays are sampled in: NDC depth [0, 1], or [near, far] without NDC.
+    pub fn sample_range(&self) -> (f32, f32) {
+        if self.ndc.is_some() { (0.0, 1.0) } else { (self.near, self.far) }
+    }
+
     /// LLFF normalisation from the training poses and per-camera near bounds (and the global far).
     /// `ndc` is the training camera's NDC space (`near` = 1 as in the paper's code), or `None`.
     pub fn from_poses(poses: &[Mat4], nears: &[f32], far: f32, ndc: Option<NdcSpace>) -> Self {

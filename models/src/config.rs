@@ -254,7 +254,7 @@ impl TrainConfig {
             weights: LossWeights::default(),
             kernel: KernelConfig { hidden: 16, depth: 1, embed_dim: 4, ..KernelConfig::default() },
             chain: true,
-            planes: PlaneConfig { cells_per_pixel: 1.0, depth_resolution: 8, time_resolution: 4, channels: 4, hidden: 16, dir_freqs: 2 },
+            planes: PlaneConfig { cells_per_pixel: 1.0, depth_resolution: 8, time_resolution: 4, channels: 4, hidden: 16, dir_freqs: 2, scales: vec![1.0] },
             static_field: field.clone(),
             dynamic_field: field,
             checkpoint_every: 8,
@@ -296,10 +296,13 @@ impl TrainConfig {
             return bad("kernel.points must be > 0");
         }
         if self.kernel.aperture != ApertureSampling::Fixed && self.kernel.kind != KernelKind::ThinLens {
-            return bad("kernel.aperture random, paired or dense needs kernel.kind thin-lens");
+            return bad("kernel.aperture random, paired, paired-centre or dense needs kernel.kind thin-lens");
         }
         if self.kernel.aperture == ApertureSampling::Paired && (self.kernel.points < 2 || self.kernel.points % 2 == 1) {
             return bad("kernel.aperture paired needs an even number of kernel.points (two estimates of K/2)");
+        }
+        if self.kernel.aperture == ApertureSampling::PairedCentre && (self.kernel.points < 4 || self.kernel.points % 2 == 1) {
+            return bad("kernel.aperture paired-centre needs an even number of kernel.points ≥ 4 (two estimates of the centre and K/2 − 1 points)");
         }
         if self.kernel.aperture == ApertureSampling::Dense && (self.kernel.patch == 0 || !(self.kernel.margin_px > 0.0 && self.kernel.margin_px.is_finite())) {
             return bad("kernel.aperture dense needs kernel.patch > 0 and a positive kernel.margin_px");

@@ -245,7 +245,9 @@ impl DynamicField {
 
 /// A factorised-plane field (K-planes style): features bilinearly interpolated from axis-aligned
 /// 2-D grids — xy, xz, yz, and for time-varying fields also xt, yt, zt — multiplied together,
-/// then decoded by a small MLP. Far fewer FLOPs per point than the paper's MLP on a CPU.
+/// then decoded by a small MLP. Far fewer FLOPs per point than the paper's MLP on a CPU. With
+/// several `scales` the field is K-Planes' multiscale one: a plane set per scale (x, y and depth
+/// resolutions multiplied by the scale, time kept), their features concatenated.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct PlaneConfig {
@@ -262,11 +264,13 @@ pub struct PlaneConfig {
     pub hidden: usize,
     /// Frequencies of the direction encoding.
     pub dir_freqs: usize,
+    /// Resolution scales of the plane sets (1.0: the resolution above; README "Measured").
+    pub scales: Vec<f32>,
 }
 
 impl Default for PlaneConfig {
     fn default() -> Self {
-        Self { cells_per_pixel: 1.0, depth_resolution: 64, time_resolution: 0, channels: 16, hidden: 64, dir_freqs: 2 }
+        Self { cells_per_pixel: 1.0, depth_resolution: 64, time_resolution: 0, channels: 16, hidden: 64, dir_freqs: 2, scales: vec![1.0] }
     }
 }
 
@@ -276,6 +280,12 @@ impl PlaneConfig {
         let along = |px: usize| ((px as f32 * self.cells_per_pixel).round() as usize).max(2);
         let t = if self.time_resolution == 0 { frames } else { self.time_resolution };
         [along(width), along(height), self.depth_resolution.max(2), t.max(2)]
+    }
+
+    /// The x, y, z, t grid points of the plane set at `scale` of the full resolution `res`.
+    fn scaled(res: [usize; 4], scale: f32) -> [usize; 4] {
+        let s = |n: usize| ((n as f32 * scale).round() as usize).max(2);
+        [s(res[0]), s(res[1]), s(res[2]), res[3]]
     }
 }
 
@@ -292,10 +302,9 @@ pub enum Representation {
 
 pub struct PlaneField {
     cfg: PlaneConfig,
-    /// Grid points along x, y, z, t.
-    res: [usize; 4],
-    /// (axis a, axis b, grid (Ra·Rb, C)); axes 0..3 = x, y, z, 3 = t.
-    planes: Vec<(usize, usize, Tensor)>,
+    /// Per scale: its grid points along x, y, z, t and its planes, (axis a, axis b, grid
+    /// (Ra·Rb, C)); axes 0..3 = x, y, z, 3 = t.
+    scales: Vec<([usize; 4], Vec<(usize, usize, Tensor)>)>,
     decode: Linear,
     sigma: Linear,
     aux: Linear,
@@ -310,20 +319,29 @@ impl PlaneField {
         if with_time {
             pairs.extend([(0, 3), (1, 3), (2, 3)]);
         }
-        let mut planes = Vec::new();
-        for (a, b) in pairs {
-            let (ra, rb) = (res[a], res[b]);
-            // Multiplicative combination: start near 1 (K-planes: space U(0.1, 0.5), time 1).
-            let g = pb.get((ra * rb, cfg.channels), &format!("plane_{a}{b}"), crate::params::Init::UniformIn(0.9, 1.1))?;
-            planes.push((a, b, g));
+        if cfg.scales.is_empty() || cfg.scales.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err(crate::error::Error::InvalidConfig(format!("planes.scales must be positive numbers, got {:?}", cfg.scales)));
         }
-        let c = cfg.channels;
+        let mut scales = Vec::new();
+        for (i, &scale) in cfg.scales.iter().enumerate() {
+            let res = PlaneConfig::scaled(res, scale);
+            let mut planes = Vec::new();
+            for &(a, b) in &pairs {
+                let (ra, rb) = (res[a], res[b]);
+                // The first scale keeps the single-scale names (checkpoints stay loadable).
+                let name = if i == 0 { format!("plane_{a}{b}") } else { format!("plane_{a}{b}_s{i}") };
+                // Multiplicative combination: start near 1 (K-planes: space U(0.1, 0.5), time 1).
+                let g = pb.get((ra * rb, cfg.channels), &name, crate::params::Init::UniformIn(0.9, 1.1))?;
+                planes.push((a, b, g));
+            }
+            scales.push((res, planes));
+        }
+        let c = cfg.channels * cfg.scales.len();
         let h = cfg.hidden;
         let dir_dim = encoded_dim(3, cfg.dir_freqs);
         Ok(Self {
             cfg: cfg.clone(),
-            res,
-            planes,
+            scales,
             decode: Linear::new(pb.pp("decode"), c, h)?,
             sigma: Linear::new(pb.pp("sigma"), h, 1)?,
             aux: Linear::new(pb.pp("aux"), h, n_aux)?,
@@ -339,15 +357,19 @@ impl Field for PlaneField {
             Some(t) => Tensor::cat(&[pts, t], 1)?, // (N, 4): x, y, z, t
             None => pts.clone(),
         };
-        let mut feat: Option<Tensor> = None;
-        for (a, b, grid) in &self.planes {
-            let f = crate::grid::lookup(grid, &coords, (*a, self.res[*a]), (*b, self.res[*b]))?;
-            feat = Some(match feat {
-                None => f,
-                Some(p) => (p * f)?,
-            });
+        let mut feats = Vec::with_capacity(self.scales.len());
+        for (res, planes) in &self.scales {
+            let mut feat: Option<Tensor> = None;
+            for (a, b, grid) in planes {
+                let f = crate::grid::lookup(grid, &coords, (*a, res[*a]), (*b, res[*b]))?;
+                feat = Some(match feat {
+                    None => f,
+                    Some(p) => (p * f)?,
+                });
+            }
+            feats.push(feat.expect("at least one plane"));
         }
-        let feat = feat.expect("at least one plane");
+        let feat = if feats.len() == 1 { feats.pop().expect("one scale") } else { Tensor::cat(&feats, 1)? };
         let h = self.decode.forward(&feat)?.relu()?;
         let sigma = self.sigma.forward(&h)?;
         let aux = self.aux.forward(&h)?;
@@ -360,8 +382,8 @@ impl Field for PlaneField {
     /// points along each of its two axes, summed over the planes.
     fn roughness(&self) -> Result<Option<Tensor>> {
         let mut total: Option<Tensor> = None;
-        for (a, b, grid) in &self.planes {
-            let (ra, rb) = (self.res[*a], self.res[*b]);
+        for (res, a, b, grid) in self.scales.iter().flat_map(|(res, planes)| planes.iter().map(move |(a, b, g)| (res, a, b, g))) {
+            let (ra, rb) = (res[*a], res[*b]);
             let g = grid.reshape((ra, rb, self.cfg.channels))?;
             let da = (g.narrow(0, 1, ra - 1)? - g.narrow(0, 0, ra - 1)?)?.sqr()?.mean_all()?;
             let db = (g.narrow(1, 1, rb - 1)? - g.narrow(1, 0, rb - 1)?)?.sqr()?.mean_all()?;
@@ -403,5 +425,30 @@ mod tests {
         assert!(tv(&field).abs() < 1e-9);
         set(true);
         assert!((tv(&field) - 2.0 / 4.0).abs() < 1e-6, "{}", tv(&field));
+    }
+
+    /// A multiscale field holds one plane set per scale (x, y, z scaled, time kept; the first set
+    /// under the single-scale names) and decodes their concatenated features; bad scales are a
+    /// config error.
+    #[test]
+    fn multiscale_planes_have_a_plane_set_per_scale() {
+        let dev = Device::Cpu;
+        let vm = candle_nn::VarMap::new();
+        let cfg = PlaneConfig { channels: 2, hidden: 8, scales: vec![1.0, 0.5], ..PlaneConfig::default() };
+        let field = PlaneField::new(ParamBuilder::new(&vm, 0, &dev), &cfg, [8, 6, 4, 3], true, 1).unwrap();
+        let shapes: std::collections::BTreeMap<String, Vec<usize>> = vm.data().lock().unwrap().iter().map(|(n, v)| (n.clone(), v.dims().to_vec())).collect();
+        assert_eq!(shapes["plane_01"], vec![8 * 6, 2]);
+        assert_eq!(shapes["plane_01_s1"], vec![4 * 3, 2]);
+        assert_eq!(shapes["plane_23_s1"], vec![2 * 3, 2], "depth halved, time kept");
+        assert_eq!(shapes.keys().filter(|n| n.starts_with("plane_")).count(), 12);
+        assert_eq!(shapes["decode.weight"], vec![8, 4], "features of both scales");
+        let pts = Tensor::new(&[[0.1f32, -0.3, 0.5], [0.9, 0.2, -0.7]], &dev).unwrap();
+        let t = Tensor::new(&[[0.2f32], [-0.4]], &dev).unwrap();
+        let out = field.forward(&pts, &pts, Some(&t)).unwrap();
+        assert_eq!(out.rgb.dims(), &[2, 3]);
+        for scales in [vec![], vec![1.0, 0.0]] {
+            let cfg = PlaneConfig { scales, ..cfg.clone() };
+            assert!(PlaneField::new(ParamBuilder::new(&candle_nn::VarMap::new(), 0, &dev), &cfg, [8, 6, 4, 3], true, 1).is_err());
+        }
     }
 }

@@ -62,6 +62,10 @@ pub enum ApertureSampling {
     /// error of the disk's true integral: no variance penalty and no aliasing of a fixed
     /// pattern (K even).
     Paired,
+    /// Two independent `random` estimates of K/2 points each: each the centre ray plus K/2 − 1
+    /// random points in the annulus sectors outside it. The product loss again, and the pinhole
+    /// render the test time uses is supervised as in `fixed` (K even).
+    PairedCentre,
     /// No kernel rays: the batch is patches of pinhole rays and the disk is integrated over the
     /// pixel grid ([`crate::blur`]).
     Dense,
@@ -224,6 +228,8 @@ pub struct ThinLensKernel {
     radius: f32,
     points: usize,
     paired: bool,
+    /// Point 0 of each estimate is the centre ray (all but `paired`).
+    centre: bool,
 }
 
 impl ThinLensKernel {
@@ -234,7 +240,8 @@ impl ThinLensKernel {
             focus: pb.get((frames, 1), "focus", Init::Zeros)?,
             radius: cfg.scaled(width).0,
             points: cfg.points,
-            paired: cfg.aperture == ApertureSampling::Paired,
+            paired: matches!(cfg.aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre),
+            centre: cfg.aperture != ApertureSampling::Paired,
         })
     }
 
@@ -269,21 +276,23 @@ impl ThinLensKernel {
             None => Tensor::from_vec([0.5f32, 0.5].repeat(r * k), (r, k, 2), dev)?,
         };
         let column = |v: Vec<f32>| Tensor::from_vec(v, (1, k, 1), dev);
-        // Per point: its sector index, the number of sectors, and the inner radius² of its strata.
-        let (sector, sectors, inner) = if self.paired {
-            // Two sets of m = K/2 sectors over the whole disk.
-            let m = (k / 2).max(1);
-            (column((0..k).map(|j| (j % m) as f32).collect())?, m, 0.0)
-        } else {
-            // Point 0 is the centre ray (it stands for the inner disk of area 1/K, so the pinhole
-            // render the test time uses is itself supervised); point j ≥ 1 lies in sector j of
+        // Each estimate has m points (two estimates when paired); point j is point j mod m of
+        // its estimate. Per point: its sector index, the number of sectors, and the inner radius²
+        // of its strata.
+        let m = if self.paired { (k / 2).max(1) } else { k };
+        let (sector, sectors, inner) = if self.centre {
+            // Point 0 is the centre ray (it stands for the inner disk of area 1/m, so the pinhole
+            // render the test time uses is itself supervised); point i ≥ 1 lies in sector i of
             // the annulus outside it.
-            (column((0..k).map(|j| j as f32 - 1.0).collect())?, (k - 1).max(1), 1.0 / k as f64)
+            (column((0..k).map(|j| (j % m) as f32 - 1.0).collect())?, (m - 1).max(1), 1.0 / m as f64)
+        } else {
+            // m sectors over the whole disk.
+            (column((0..k).map(|j| (j % m) as f32).collect())?, m, 0.0)
         };
         // Angle 2π(sector + u₀)/sectors, radius area-uniform between inner and 1.
         let theta = u.narrow(2, 0, 1)?.broadcast_add(&sector)?.affine(2.0 * std::f64::consts::PI / sectors as f64, 0.0)?;
         let rho = u.narrow(2, 1, 1)?.affine(1.0 - inner, inner)?.sqrt()?;
-        let rho = if self.paired { rho } else { rho.broadcast_mul(&column((0..k).map(|j| if j == 0 { 0.0 } else { 1.0 }).collect())?)? };
+        let rho = if self.centre { rho.broadcast_mul(&column((0..k).map(|j| if j % m == 0 { 0.0 } else { 1.0 }).collect())?)? } else { rho };
         let (ux, uy) = ((theta.cos()? * &rho)?, (theta.sin()? * &rho)?); // (R, K, 1) each
         let (c, delta) = self.lens_tensors(frame)?;
         let lever = c.broadcast_mul(&delta.affine(-1.0, geom.near as f64)?)?; // c·(near − δ)
@@ -430,5 +439,34 @@ mod tests {
             assert!((mx / m).abs() < 0.02 && (my / m).abs() < 0.02, "mean offset ({}, {})", mx / m, my / m);
             assert!((r2 / m - 0.5).abs() < 0.02, "mean squared radius {}", r2 / m);
         }
+    }
+
+    /// Paired with the centre: each set of K/2 is the centre ray (offset 0) and K/2 − 1 random
+    /// points in its annulus sectors (radius² between 2/K and 1 of the CoC²), the two sets
+    /// drawn independently.
+    #[test]
+    fn paired_centre_sets_hold_the_centre_and_annulus_points() {
+        use rand::SeedableRng;
+        let dev = Device::Cpu;
+        let cfg = KernelConfig { kind: KernelKind::ThinLens, points: 6, aperture: ApertureSampling::PairedCentre, ..KernelConfig::default() };
+        let kernel = BlurKernel::ThinLens(ThinLensKernel::new(ParamBuilder::new(&VarMap::new(), 0, &dev), &cfg, 2, 940).unwrap());
+        assert!(kernel.paired());
+        let geom = KernelGeometry { width: 940, height: 360, fx: 500.0, fy: 500.0, near: 0.8 };
+        let BlurKernel::ThinLens(lens) = &kernel else { unreachable!() };
+        let (c, delta) = lens.lens(0).unwrap();
+        let coc = c * (geom.near - delta);
+        let n = 500;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let noise = kernel.training_noise(&mut rng, n, &cfg, 940, &dev).unwrap().expect("random points");
+        let kr = kernel.forward(0, &Tensor::zeros((n, 2), candle_core::DType::F32, &dev).unwrap(), &geom, Some(&noise)).unwrap();
+        let off: Vec<Vec<Vec<f32>>> = kr.offsets.to_vec3().unwrap();
+        let r2 = |p: &[f32]| ((p[0] / coc).powi(2) + (p[1] / coc).powi(2)) as f64;
+        for o in &off {
+            assert!(r2(&o[0]) < 1e-10 && r2(&o[3]) < 1e-10, "the centre ray heads each set");
+            for p in [&o[1], &o[2], &o[4], &o[5]] {
+                assert!((1.0 / 3.0 - 1e-4..=1.0 + 1e-4).contains(&r2(p)), "an annulus point at radius² {}", r2(p));
+            }
+        }
+        assert!(off.iter().any(|o| (o[1][0] - o[4][0]).abs() > 1e-3), "the two sets are drawn independently");
     }
 }

@@ -9,7 +9,7 @@ use crate::error::Result;
 use crate::field::{DynamicField, DynamicSample, Representation, StaticField};
 use crate::kernel::{BlurKernel, DiskKernel, KernelKind, SparseKernel, ThinLensKernel};
 use crate::params::ParamBuilder;
-use crate::render::alpha_from_density;
+use crate::render::{alpha_from_density, volume_render_blended, Composite};
 
 /// All trainable parts of D²RF.
 pub struct SceneModel {
@@ -120,6 +120,31 @@ pub struct Evaluated {
     pub rgb_dy: Tensor,         // (M, S, 3)
     pub alpha_dy: Tensor,       // (M, S)
     pub dy: DynamicSample,      // flat (M·S, …)
+}
+
+/// The render both fields make together (the blend, eq. 13–15), or the dynamic field's alone
+/// where there is no static one.
+#[derive(Debug, Clone)]
+pub struct Blended {
+    pub rgb: Tensor,           // (M, 3)
+    pub weights: Tensor,       // (M, S) compositing weights of both fields
+    pub dynamic_share: Tensor, // (M, 1) Σ of the dynamic field's weights (detached)
+    pub acc: Tensor,           // (M, 1) Σ weights
+}
+
+impl Evaluated {
+    /// The blended render; `dy` is the dynamic field's own (`volume_render` of `alpha_dy`, `rgb_dy`).
+    pub fn blended(&self, dy: &Composite) -> Result<Blended> {
+        Ok(match (&self.alpha_st, &self.rgb_st) {
+            (Some(a_st), Some(c_st)) => {
+                let bl = volume_render_blended(&self.alpha_dy, &self.rgb_dy, a_st, c_st, &self.blend)?;
+                let w_dy = bl.w_dy.sum_keepdim(1)?;
+                let acc = (&w_dy + bl.w_st.sum_keepdim(1)?)?;
+                Blended { rgb: bl.rgb, weights: (&bl.w_dy + &bl.w_st)?, dynamic_share: w_dy.detach(), acc }
+            }
+            _ => Blended { rgb: dy.rgb.clone(), weights: dy.weights.clone(), dynamic_share: dy.acc.detach(), acc: dy.acc.clone() },
+        })
+    }
 }
 
 /// Dynamic outputs at warped points, per ray.

@@ -31,9 +31,9 @@ use crate::kernel::{BlurKernel, KernelGeometry, ThinLensKernel};
 use crate::loss::{blend_entropy, masked_mae, masked_mse, psnr, ssi_depth_loss, Render};
 use crate::optim::Adam;
 use crate::render::{
-    kernel_weighted_renders, kernel_weighted_renders_blended, layered_dof, layered_dof_blended, volume_render, volume_render_blended, weighted_sum, Composite,
+    kernel_weighted_renders, kernel_weighted_renders_blended, layered_dof, layered_dof_blended, volume_render, weighted_sum, Composite,
 };
-use crate::scene::{ray_set, to_world, Evaluated, RaySet, SceneModel, Warped};
+use crate::scene::{ray_set, to_world, Blended, Evaluated, RaySet, SceneModel, Warped};
 
 pub const LOG_FILE: &str = "train_log.jsonl";
 pub const CHECKPOINT_DIR: &str = "checkpoints";
@@ -353,7 +353,7 @@ impl<'a> Trainer<'a> {
         let pf = &self.frames[b.frame];
         let gt = Tensor::from_vec(b.rgb.clone(), (r, 3), dev)?;
         let pix = Tensor::from_vec(b.pix.clone(), (r, 2), dev)?;
-        let (near, far) = if self.norm.ndc.is_some() { (0.0, 1.0) } else { (self.norm.near, self.norm.far) };
+        let (near, far) = self.norm.sample_range();
         let jitter = uniform(rng, r * s);
         let z = sample_depths(r, s, near, far, Some(&jitter), dev)?;
         let mut terms: Terms = Vec::new();
@@ -368,7 +368,7 @@ impl<'a> Trainer<'a> {
         let (post, prev) = self.model.evaluate_warped_pair(&centre, (&(&pts + &sf_fwd)?, pf.t_post), (&(&pts + &sf_bwd)?, pf.t_prev), noise.as_ref())?;
 
         let dyn_c = volume_render(&ev.alpha_dy, &ev.rgb_dy)?;
-        let (full_c, w_full, w_dd, acc) = full_render(&ev, &dyn_c)?;
+        let Blended { rgb: full_c, weights: w_full, dynamic_share: w_dd, acc } = ev.blended(&dyn_c)?;
         let post_c = volume_render(&post.alpha, &post.rgb)?;
         let prev_c = volume_render(&prev.alpha, &prev.rgb)?;
         let prob_fwd = ev.dy.prob_fwd.reshape((r, s))?;
@@ -624,7 +624,7 @@ impl<'a> Trainer<'a> {
         rng: &mut StdRng,
     ) -> Result<(Tensor, Tensor)> {
         let (dev, s, pf) = (&self.device, self.cfg.samples, &self.frames[b.frame]);
-        let (near, far) = if self.norm.ndc.is_some() { (0.0, 1.0) } else { (self.norm.near, self.norm.far) };
+        let (near, far) = self.norm.sample_range();
         let nm = layout.margin_pixels.len();
         let centres = layout.margin_pixels.iter().flat_map(|&j| pixel_centre(j as usize, self.data.width)).collect();
         let mpix = Tensor::from_vec(centres, (nm, 2), dev)?;
@@ -632,7 +632,7 @@ impl<'a> Trainer<'a> {
         let mrays = ray_set(&mpix, None, self.intr, &pf.c2w, &self.norm, &mz)?;
         let mev = self.model.evaluate(&mrays, pf.t, self.noise(rng, nm * s)?.as_ref())?;
         let mdyn = volume_render(&mev.alpha_dy, &mev.rgb_dy)?;
-        let (m_full, m_wfull, _, _) = full_render(&mev, &mdyn)?;
+        let Blended { rgb: m_full, weights: m_wfull, .. } = mev.blended(&mdyn)?;
         // The CoC of each pixel's expected depth (the blur does not move the geometry).
         let n = layout.supervised.len();
         let blur = |rgb: (&Tensor, &Tensor), w: (&Tensor, &Tensor)| -> Result<Tensor> {
@@ -669,18 +669,6 @@ fn pixel_centre(j: usize, w: usize) -> [f32; 2] {
 
 /// The blended (or, without a static field, dynamic) render of evaluated rays: colour (R, 3),
 /// per-sample weights (R, S), the dynamic share (R, 1, detached) and the opacity (R, 1).
-fn full_render(ev: &Evaluated, dyn_c: &Composite) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
-    Ok(match (&ev.alpha_st, &ev.rgb_st) {
-        (Some(a_st), Some(c_st)) => {
-            let bl = volume_render_blended(&ev.alpha_dy, &ev.rgb_dy, a_st, c_st, &ev.blend)?;
-            let w_dy = bl.w_dy.sum_keepdim(1)?;
-            let acc = (&w_dy + bl.w_st.sum_keepdim(1)?)?;
-            (bl.rgb, (&bl.w_dy + &bl.w_st)?, w_dy.detach(), acc)
-        }
-        _ => (dyn_c.rgb.clone(), dyn_c.weights.clone(), dyn_c.acc.detach(), dyn_c.acc.clone()),
-    })
-}
-
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
     {

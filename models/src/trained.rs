@@ -8,8 +8,8 @@ use candle_core::{Device, Tensor};
 use crate::camera::{mat4_tensor, sample_depths, Camera, Intrinsics};
 use crate::error::{io_err, Error, Result};
 use crate::kernel::{BlurKernel, KernelGeometry};
-use crate::render::{volume_render, volume_render_blended, weighted_sum};
-use crate::scene::{ray_set, to_world, SceneModel};
+use crate::render::{volume_render, weighted_sum};
+use crate::scene::{ray_set, to_world, Blended, SceneModel};
 use crate::train::{invert_rigid, ModelMeta, FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
 
 /// Rendered images, row-major, pixel (x, y) at index y·W + x.
@@ -92,7 +92,7 @@ impl TrainedModel {
         let w2c = mat4_tensor(&invert_rigid(&c2w_n), &self.device)?;
         let intr = Intrinsics { fx: camera.fx, fy: camera.fy, cx: camera.cx, cy: camera.cy };
         let s = self.meta.config.samples;
-        let (near, far) = if norm.ndc.is_some() { (0.0, 1.0) } else { (norm.near, norm.far) };
+        let (near, far) = norm.sample_range();
         let t = 2.0 * time.clamp(0.0, 1.0) - 1.0;
         let mut out = RenderOutput {
             width: w,
@@ -116,14 +116,10 @@ impl TrainedModel {
             let rays = ray_set(&pix, None, intr, &c2w, norm, &z)?;
             let ev = self.model.evaluate(&rays, t, None)?;
             let dy = volume_render(&ev.alpha_dy, &ev.rgb_dy)?;
-            let (rgb, weights, rgb_st, wdy) = match (&ev.alpha_st, &ev.rgb_st) {
-                (Some(a), Some(c)) => {
-                    let bl = volume_render_blended(&ev.alpha_dy, &ev.rgb_dy, a, c, &ev.blend)?;
-                    let st = volume_render(a, c)?;
-                    let wdy = bl.w_dy.sum_keepdim(1)?;
-                    (bl.rgb, (bl.w_dy + bl.w_st)?, st.rgb, wdy)
-                }
-                _ => (dy.rgb.clone(), dy.weights.clone(), dy.rgb.zeros_like()?, dy.acc.clone()),
+            let Blended { rgb, weights, dynamic_share: wdy, .. } = ev.blended(&dy)?;
+            let rgb_st = match (&ev.alpha_st, &ev.rgb_st) {
+                (Some(a), Some(c)) => volume_render(a, c)?.rgb,
+                _ => dy.rgb.zeros_like()?,
             };
             // Depth: the expected sample point, back to the world, along the camera's −z axis.
             let acc = weights.sum_keepdim(1)?.affine(1.0, 1e-10)?;

@@ -52,6 +52,9 @@ fn every_trainable_variable_receives_a_gradient() {
     let mut planes = TrainConfig { representation: d2rf_models::Representation::Planes, kernel_cross_time: true, ..smoke() };
     planes.weights.tv = 1e-3;
     check_all_vars_get_gradient(&planes, 2 * planes.decay_iter, None);
+    // Multiscale planes: the coarse plane sets learn too.
+    planes.planes.scales = vec![1.0, 0.5];
+    check_all_vars_get_gradient(&planes, 2 * planes.decay_iter, None);
     // The thin-lens kernel from step 0 with the opacity term (its aperture and focus learn).
     let mut lens = TrainConfig { kernel_start: Some(0), ..smoke() };
     lens.kernel.kind = d2rf_models::KernelKind::ThinLens;
@@ -61,6 +64,8 @@ fn every_trainable_variable_receives_a_gradient() {
     lens.kernel.aperture = d2rf_models::kernel::ApertureSampling::Paired;
     lens.kernel.points = 4;
     lens.kernel_cross_time = true;
+    check_all_vars_get_gradient(&lens, 0, None);
+    lens.kernel.aperture = d2rf_models::kernel::ApertureSampling::PairedCentre;
     check_all_vars_get_gradient(&lens, 0, None);
     // The disk integrated over the pixel grid on patches (aperture and focus learn through the
     // CoC radii), also with the dynamic pixels compared unblurred, after the hard mining stops.
