@@ -300,11 +300,16 @@ pub enum Representation {
     Planes,
 }
 
+/// The planes of one scale: its grid points along x, y, z, t and, per plane, (axis a, axis b,
+/// grid (Ra·Rb, C)); axes 0..3 = x, y, z, 3 = t.
+struct PlaneSet {
+    res: [usize; 4],
+    planes: Vec<(usize, usize, Tensor)>,
+}
+
 pub struct PlaneField {
     cfg: PlaneConfig,
-    /// Per scale: its grid points along x, y, z, t and its planes, (axis a, axis b, grid
-    /// (Ra·Rb, C)); axes 0..3 = x, y, z, 3 = t.
-    scales: Vec<([usize; 4], Vec<(usize, usize, Tensor)>)>,
+    scales: Vec<PlaneSet>,
     decode: Linear,
     sigma: Linear,
     aux: Linear,
@@ -334,7 +339,7 @@ impl PlaneField {
                 let g = pb.get((ra * rb, cfg.channels), &name, crate::params::Init::UniformIn(0.9, 1.1))?;
                 planes.push((a, b, g));
             }
-            scales.push((res, planes));
+            scales.push(PlaneSet { res, planes });
         }
         let c = cfg.channels * cfg.scales.len();
         let h = cfg.hidden;
@@ -358,7 +363,7 @@ impl Field for PlaneField {
             None => pts.clone(),
         };
         let mut feats = Vec::with_capacity(self.scales.len());
-        for (res, planes) in &self.scales {
+        for PlaneSet { res, planes } in &self.scales {
             let mut feat: Option<Tensor> = None;
             for (a, b, grid) in planes {
                 let f = crate::grid::lookup(grid, &coords, (*a, res[*a]), (*b, res[*b]))?;
@@ -382,7 +387,7 @@ impl Field for PlaneField {
     /// points along each of its two axes, summed over the planes.
     fn roughness(&self) -> Result<Option<Tensor>> {
         let mut total: Option<Tensor> = None;
-        for (res, a, b, grid) in self.scales.iter().flat_map(|(res, planes)| planes.iter().map(move |(a, b, g)| (res, a, b, g))) {
+        for (res, a, b, grid) in self.scales.iter().flat_map(|set| set.planes.iter().map(move |(a, b, g)| (&set.res, a, b, g))) {
             let (ra, rb) = (res[*a], res[*b]);
             let g = grid.reshape((ra, rb, self.cfg.channels))?;
             let da = (g.narrow(0, 1, ra - 1)? - g.narrow(0, 0, ra - 1)?)?.sqr()?.mean_all()?;
