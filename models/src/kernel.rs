@@ -45,6 +45,16 @@ pub struct KernelConfig {
     /// Photometric terms see the blurred render also where the dynamic field renders (the blend's
     /// dynamic share); off compares those pixels with the pinhole render (README "Measured").
     pub dynamic_blur: bool,
+    /// Thin lens: a known lens, held fixed instead of learned (None: learned).
+    pub lens: Option<FixedLens>,
+}
+
+/// A thin lens given, not learned: the CoC scale c in pixels of the training images and the focus
+/// disparity δ_t = near/z_focus ∈ (0, 1) of every frame (see [`ThinLensKernel`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FixedLens {
+    pub coc_px: f32,
+    pub focus: Vec<f32>,
 }
 
 /// Where the thin lens's K aperture points lie in training (at test the kernel is off).
@@ -92,7 +102,7 @@ pub struct KernelGeometry {
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, aperture: ApertureSampling::Fixed, patch: 8, margin_px: 28.0, dynamic_blur: true }
+        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, aperture: ApertureSampling::Fixed, patch: 8, margin_px: 28.0, dynamic_blur: true, lens: None }
     }
 }
 
@@ -234,11 +244,24 @@ pub struct ThinLensKernel {
 
 impl ThinLensKernel {
     pub fn new(pb: ParamBuilder, cfg: &KernelConfig, frames: usize, width: usize) -> Result<Self> {
-        // Zeros: focus mid-range and a blur of `radius` pixels at the near bound.
+        let radius = cfg.scaled(width).0;
+        let (coc, focus) = match &cfg.lens {
+            // Zeros: focus mid-range and a blur of `radius` pixels at the near bound.
+            None => (pb.get((1, 1), "coc", Init::Zeros)?, pb.get((frames, 1), "focus", Init::Zeros)?),
+            // Constants in the same parametrisation (no variables: nothing learns them).
+            Some(lens) => {
+                if lens.focus.len() != frames {
+                    return Err(crate::error::Error::InvalidConfig(format!("kernel.lens.focus has {} values for {frames} frames", lens.focus.len())));
+                }
+                let dev = pb.device();
+                let logit: Vec<f32> = lens.focus.iter().map(|&d| (d / (1.0 - d)).ln()).collect();
+                (Tensor::new(&[[(lens.coc_px / (2.0 * radius)).ln()]], dev)?, Tensor::from_vec(logit, (frames, 1), dev)?)
+            }
+        };
         Ok(Self {
-            coc: pb.get((1, 1), "coc", Init::Zeros)?,
-            focus: pb.get((frames, 1), "focus", Init::Zeros)?,
-            radius: cfg.scaled(width).0,
+            coc,
+            focus,
+            radius,
             points: cfg.points,
             paired: matches!(cfg.aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre),
             centre: cfg.aperture != ApertureSampling::Paired,
@@ -468,5 +491,22 @@ mod tests {
             }
         }
         assert!(off.iter().any(|o| (o[1][0] - o[4][0]).abs() > 1e-3), "the two sets are drawn independently");
+    }
+
+    /// A given lens is used as given (c and every δ_t) and creates no variables; a focus list of
+    /// the wrong length is an error.
+    #[test]
+    fn a_fixed_lens_is_not_learned() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let lens = FixedLens { coc_px: 8.5, focus: vec![0.8, 0.35] };
+        let cfg = KernelConfig { kind: KernelKind::ThinLens, lens: Some(lens.clone()), ..KernelConfig::default() };
+        let kernel = ThinLensKernel::new(ParamBuilder::new(&vm, 0, &dev), &cfg, 2, 192).unwrap();
+        assert!(vm.all_vars().is_empty());
+        for (t, want) in [0.8f32, 0.35].into_iter().enumerate() {
+            let (c, delta) = kernel.lens(t).unwrap();
+            assert!((c - 8.5).abs() < 1e-4 && (delta - want).abs() < 1e-5, "frame {t}: {c} {delta}");
+        }
+        assert!(ThinLensKernel::new(ParamBuilder::new(&VarMap::new(), 0, &dev), &cfg, 3, 192).is_err());
     }
 }
