@@ -64,7 +64,12 @@ impl Stage for Train {
             ctx.progress.set_position(p.step as u64);
             ctx.progress.set_message(format!("{} loss {:.4} psnr {:.2}", p.stage, p.loss, p.psnr));
         };
-        let summary = d2rf_models::train(&dataset, &cfg, ctx.scratch_dir, &device, &mut on_progress).map_err(|e| StageError::Internal(format!("training: {e}")))?;
+        let summary = d2rf_models::train(&dataset, &cfg, ctx.scratch_dir, &device, &mut on_progress).map_err(|e| match e {
+            // A config the model rejects once it knows the data (e.g. a `kernel.lens` focus list
+            // for another frame count) is the user's parameter, not an internal failure.
+            d2rf_models::Error::InvalidConfig(m) => StageError::Params(format!("train: {m}")),
+            e => StageError::Internal(format!("training: {e}")),
+        })?;
         if !summary.completed {
             return Err(StageError::Internal(format!("training stopped at step {} of {} (it resumes from its checkpoint on the next run)", summary.step, summary.iterations)));
         }
