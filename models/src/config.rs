@@ -301,6 +301,9 @@ impl TrainConfig {
         if self.kernel.aperture == ApertureSampling::Paired && (self.kernel.points < 2 || self.kernel.points % 2 == 1) {
             return bad("kernel.aperture paired needs an even number of kernel.points (two estimates of K/2)");
         }
+        if self.kernel.aperture == ApertureSampling::PairedCentre && (self.kernel.points < 4 || self.kernel.points % 2 == 1) {
+            return bad("kernel.aperture paired-centre needs an even number of kernel.points ≥ 4 (two estimates of the centre and K/2 − 1 points)");
+        }
         if let Some(lens) = &self.kernel.lens {
             if self.kernel.kind != KernelKind::ThinLens {
                 return bad("kernel.lens needs kernel.kind thin-lens");
@@ -308,9 +311,6 @@ impl TrainConfig {
             if !(lens.coc_px.is_finite() && lens.coc_px > 0.0) || lens.focus.iter().any(|d| !(*d > 0.0 && *d < 1.0)) {
                 return bad("kernel.lens: coc_px must be > 0 and every focus in (0, 1)");
             }
-        }
-        if self.kernel.aperture == ApertureSampling::PairedCentre && (self.kernel.points < 4 || self.kernel.points % 2 == 1) {
-            return bad("kernel.aperture paired-centre needs an even number of kernel.points ≥ 4 (two estimates of the centre and K/2 − 1 points)");
         }
         if self.kernel.aperture == ApertureSampling::Dense && (self.kernel.patch == 0 || !(self.kernel.margin_px > 0.0 && self.kernel.margin_px.is_finite())) {
             return bad("kernel.aperture dense needs kernel.patch > 0 and a positive kernel.margin_px");

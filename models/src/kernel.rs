@@ -427,26 +427,29 @@ mod tests {
         assert!(w[0].iter().all(|&x| (x - 0.2).abs() < 1e-6));
     }
 
-    /// Paired aperture points: two sets of K/2 stratified points, each set on its own a uniform
-    /// sample of the whole disk (mean offset 0, mean squared radius ½ of the CoC²), none outside it.
-    #[test]
-    fn paired_aperture_points_sample_the_whole_disk_twice() {
+    /// The training-time kernel offsets (n pixels × 6 points × 2) of a thin lens with a paired
+    /// `aperture`, drawn from `seed`, and the CoC radius at the near bound (the disk they fill).
+    fn paired_offsets(aperture: ApertureSampling, n: usize, seed: u64) -> (Vec<Vec<Vec<f32>>>, f32) {
         use rand::SeedableRng;
         let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let cfg = KernelConfig { kind: KernelKind::ThinLens, points: 6, aperture: ApertureSampling::Paired, ..KernelConfig::default() };
-        let kernel = BlurKernel::ThinLens(ThinLensKernel::new(ParamBuilder::new(&vm, 0, &dev), &cfg, 2, 940).unwrap());
+        let cfg = KernelConfig { kind: KernelKind::ThinLens, points: 6, aperture, ..KernelConfig::default() };
+        let kernel = BlurKernel::ThinLens(ThinLensKernel::new(ParamBuilder::new(&VarMap::new(), 0, &dev), &cfg, 2, 940).unwrap());
         assert!(kernel.paired());
         let geom = KernelGeometry { width: 940, height: 360, fx: 500.0, fy: 500.0, near: 0.8 };
         let BlurKernel::ThinLens(lens) = &kernel else { unreachable!() };
         let (c, delta) = lens.lens(0).unwrap();
-        let coc = c * (geom.near - delta);
-        let n = 4000;
-        let pix = Tensor::zeros((n, 2), candle_core::DType::F32, &dev).unwrap();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let noise = kernel.training_noise(&mut rng, n, &cfg, 940, &dev).unwrap().expect("random points");
-        let kr = kernel.forward(0, &pix, &geom, Some(&noise)).unwrap();
-        let off: Vec<Vec<Vec<f32>>> = kr.offsets.to_vec3().unwrap();
+        let kr = kernel.forward(0, &Tensor::zeros((n, 2), candle_core::DType::F32, &dev).unwrap(), &geom, Some(&noise)).unwrap();
+        (kr.offsets.to_vec3().unwrap(), c * (geom.near - delta))
+    }
+
+    /// Paired aperture points: two sets of K/2 stratified points, each set on its own a uniform
+    /// sample of the whole disk (mean offset 0, mean squared radius ½ of the CoC²), none outside it.
+    #[test]
+    fn paired_aperture_points_sample_the_whole_disk_twice() {
+        let n = 4000;
+        let (off, coc) = paired_offsets(ApertureSampling::Paired, n, 3);
         for set in [0..3, 3..6] {
             let (mut mx, mut my, mut r2) = (0f64, 0f64, 0f64);
             for o in &off {
@@ -469,20 +472,7 @@ mod tests {
     /// drawn independently.
     #[test]
     fn paired_centre_sets_hold_the_centre_and_annulus_points() {
-        use rand::SeedableRng;
-        let dev = Device::Cpu;
-        let cfg = KernelConfig { kind: KernelKind::ThinLens, points: 6, aperture: ApertureSampling::PairedCentre, ..KernelConfig::default() };
-        let kernel = BlurKernel::ThinLens(ThinLensKernel::new(ParamBuilder::new(&VarMap::new(), 0, &dev), &cfg, 2, 940).unwrap());
-        assert!(kernel.paired());
-        let geom = KernelGeometry { width: 940, height: 360, fx: 500.0, fy: 500.0, near: 0.8 };
-        let BlurKernel::ThinLens(lens) = &kernel else { unreachable!() };
-        let (c, delta) = lens.lens(0).unwrap();
-        let coc = c * (geom.near - delta);
-        let n = 500;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-        let noise = kernel.training_noise(&mut rng, n, &cfg, 940, &dev).unwrap().expect("random points");
-        let kr = kernel.forward(0, &Tensor::zeros((n, 2), candle_core::DType::F32, &dev).unwrap(), &geom, Some(&noise)).unwrap();
-        let off: Vec<Vec<Vec<f32>>> = kr.offsets.to_vec3().unwrap();
+        let (off, coc) = paired_offsets(ApertureSampling::PairedCentre, 500, 5);
         let r2 = |p: &[f32]| ((p[0] / coc).powi(2) + (p[1] / coc).powi(2)) as f64;
         for o in &off {
             assert!(r2(&o[0]) < 1e-10 && r2(&o[3]) < 1e-10, "the centre ray heads each set");

@@ -663,12 +663,10 @@ impl<'a> Trainer<'a> {
 }
 
 /// The centre of pixel `j` (row-major, `w` wide) in pixel coordinates.
-fn pixel_centre(j: usize, w: usize) -> [f32; 2] {
+pub(crate) fn pixel_centre(j: usize, w: usize) -> [f32; 2] {
     [(j % w) as f32 + 0.5, (j / w) as f32 + 0.5]
 }
 
-/// The blended (or, without a static field, dynamic) render of evaluated rays: colour (R, 3),
-/// per-sample weights (R, S), the dynamic share (R, 1, detached) and the opacity (R, 1).
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let tmp = path.with_extension("tmp");
     {

@@ -10,7 +10,7 @@ use crate::error::{io_err, Error, Result};
 use crate::kernel::{BlurKernel, KernelGeometry};
 use crate::render::{volume_render, weighted_sum};
 use crate::scene::{ray_set, to_world, Blended, SceneModel};
-use crate::train::{invert_rigid, ModelMeta, FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
+use crate::train::{invert_rigid, pixel_centre, ModelMeta, FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
 
 /// Rendered images, row-major, pixel (x, y) at index y·W + x.
 #[derive(Debug, Clone)]
@@ -108,8 +108,7 @@ impl TrainedModel {
             let m = chunk.min(n - start);
             let mut pix = Vec::with_capacity(m * 2);
             for j in start..start + m {
-                pix.push((j % w) as f32 + 0.5);
-                pix.push((j / w) as f32 + 0.5);
+                pix.extend(pixel_centre(j, w));
             }
             let pix = Tensor::from_vec(pix, (m, 2), &self.device)?;
             let z = sample_depths(m, s, near, far, None, &self.device)?;
