@@ -61,11 +61,16 @@ pub struct LossWeights {
     pub opacity: f64,
     /// Total variation of the fields' planes (`Field::roughness`; MLPs have none). Not in the paper.
     pub tv: f64,
+    /// The blend's dynamic share at the batch's pixels outside the frame's motion mask (the
+    /// masks stage's output), kept towards 0: the static scene is the static field's. Not in the
+    /// paper (its masks only pick the hard-mined rays); it keeps an expressive dynamic field
+    /// (`planes.frame_volume`) from explaining static pixels frame by frame.
+    pub still: f64,
 }
 
 impl Default for LossWeights {
     fn default() -> Self {
-        Self { depth: 0.02, flow: 0.01, smooth: 0.1, sf_reg: 0.1, cycle: 1.0, prob_reg: 0.1, entropy: 1e-3, align: 0.1, align_end: 0.8, opacity: 0.0, tv: 0.0 }
+        Self { depth: 0.02, flow: 0.01, smooth: 0.1, sf_reg: 0.1, cycle: 1.0, prob_reg: 0.1, entropy: 1e-3, align: 0.1, align_end: 0.8, opacity: 0.0, tv: 0.0, still: 0.0 }
     }
 }
 
@@ -254,7 +259,7 @@ impl TrainConfig {
             weights: LossWeights::default(),
             kernel: KernelConfig { hidden: 16, depth: 1, embed_dim: 4, ..KernelConfig::default() },
             chain: true,
-            planes: PlaneConfig { cells_per_pixel: 1.0, depth_resolution: 8, time_resolution: 4, channels: 4, hidden: 16, dir_freqs: 2, scales: vec![1.0] },
+            planes: PlaneConfig { cells_per_pixel: 1.0, depth_resolution: 8, time_resolution: 4, channels: 4, hidden: 16, dir_freqs: 2, ..PlaneConfig::default() },
             static_field: field.clone(),
             dynamic_field: field,
             checkpoint_every: 8,
@@ -310,6 +315,14 @@ impl TrainConfig {
             }
             if !(lens.coc_px.is_finite() && lens.coc_px > 0.0) || lens.focus.iter().any(|d| !(*d > 0.0 && *d < 1.0)) {
                 return bad("kernel.lens: coc_px must be > 0 and every focus in (0, 1)");
+            }
+        }
+        if self.kernel.lens_pixels > 0 {
+            if self.kernel.kind != KernelKind::ThinLens || self.kernel.lens.is_some() || self.kernel.aperture == ApertureSampling::Dense {
+                return bad("kernel.lens_pixels needs a learned thin lens (kernel.kind thin-lens, no kernel.lens) with kernel rays (not aperture dense)");
+            }
+            if self.kernel.lens_points < 4 || self.kernel.lens_points % 2 == 1 {
+                return bad("kernel.lens_points must be even and ≥ 4 (two estimates of the centre and K/2 − 1 points)");
             }
         }
         if self.kernel.aperture == ApertureSampling::Dense && (self.kernel.patch == 0 || !(self.kernel.margin_px > 0.0 && self.kernel.margin_px.is_finite())) {

@@ -266,11 +266,15 @@ pub struct PlaneConfig {
     pub dir_freqs: usize,
     /// Resolution scales of the plane sets (1.0: the resolution above; README "Measured").
     pub scales: Vec<f32>,
+    /// The time-varying field's xy, xt and yt planes replaced by one x·y·t volume — a feature
+    /// image per time step — so a moving texture is not forced into products of xt and yt (which
+    /// streak it); the volume holds x·y·t·channels values (README "Measured").
+    pub frame_volume: bool,
 }
 
 impl Default for PlaneConfig {
     fn default() -> Self {
-        Self { cells_per_pixel: 1.0, depth_resolution: 64, time_resolution: 0, channels: 16, hidden: 64, dir_freqs: 2, scales: vec![1.0] }
+        Self { cells_per_pixel: 1.0, depth_resolution: 64, time_resolution: 0, channels: 16, hidden: 64, dir_freqs: 2, scales: vec![1.0], frame_volume: false }
     }
 }
 
@@ -300,11 +304,11 @@ pub enum Representation {
     Planes,
 }
 
-/// The planes of one scale: its grid points along x, y, z, t and, per plane, (axis a, axis b,
-/// grid (Ra·Rb, C)); axes 0..3 = x, y, z, 3 = t.
+/// The grids of one scale: its grid points along x, y, z, t and, per grid, its axes (0..3 = x, y,
+/// z, 3 = t; two for a plane, three for a volume) and values (Π R_axis, C), row-major over them.
 struct PlaneSet {
     res: [usize; 4],
-    planes: Vec<(usize, usize, Tensor)>,
+    planes: Vec<(Vec<usize>, Tensor)>,
 }
 
 pub struct PlaneField {
@@ -320,10 +324,11 @@ pub struct PlaneField {
 impl PlaneField {
     /// `res`: grid points along x, y, z, t ([`PlaneConfig::resolution`]).
     pub fn new(pb: ParamBuilder, cfg: &PlaneConfig, res: [usize; 4], with_time: bool, n_aux: usize) -> Result<Self> {
-        let mut pairs = vec![(0, 1), (0, 2), (1, 2)];
-        if with_time {
-            pairs.extend([(0, 3), (1, 3), (2, 3)]);
-        }
+        let grids: Vec<Vec<usize>> = match (with_time, cfg.frame_volume) {
+            (false, _) => vec![vec![0, 1], vec![0, 2], vec![1, 2]],
+            (true, false) => vec![vec![0, 1], vec![0, 2], vec![1, 2], vec![0, 3], vec![1, 3], vec![2, 3]],
+            (true, true) => vec![vec![0, 1, 3], vec![0, 2], vec![1, 2], vec![2, 3]],
+        };
         if cfg.scales.is_empty() || cfg.scales.iter().any(|s| !(s.is_finite() && *s > 0.0)) {
             return Err(crate::error::Error::InvalidConfig(format!("planes.scales must be positive numbers, got {:?}", cfg.scales)));
         }
@@ -331,13 +336,15 @@ impl PlaneField {
         for (i, &scale) in cfg.scales.iter().enumerate() {
             let res = PlaneConfig::scaled(res, scale);
             let mut planes = Vec::new();
-            for &(a, b) in &pairs {
-                let (ra, rb) = (res[a], res[b]);
+            for axes in &grids {
+                let cells: usize = axes.iter().map(|&a| res[a]).product();
+                let kind = if axes.len() == 2 { "plane" } else { "volume" };
+                let tag: String = axes.iter().map(|a| a.to_string()).collect();
                 // The first scale keeps the single-scale names (checkpoints stay loadable).
-                let name = if i == 0 { format!("plane_{a}{b}") } else { format!("plane_{a}{b}_s{i}") };
+                let name = if i == 0 { format!("{kind}_{tag}") } else { format!("{kind}_{tag}_s{i}") };
                 // Multiplicative combination: start near 1 (K-planes: space U(0.1, 0.5), time 1).
-                let g = pb.get((ra * rb, cfg.channels), &name, crate::params::Init::UniformIn(0.9, 1.1))?;
-                planes.push((a, b, g));
+                let g = pb.get((cells, cfg.channels), &name, crate::params::Init::UniformIn(0.9, 1.1))?;
+                planes.push((axes.clone(), g));
             }
             scales.push(PlaneSet { res, planes });
         }
@@ -365,8 +372,9 @@ impl Field for PlaneField {
         let mut feats = Vec::with_capacity(self.scales.len());
         for PlaneSet { res, planes } in &self.scales {
             let mut feat: Option<Tensor> = None;
-            for (a, b, grid) in planes {
-                let f = crate::grid::lookup(grid, &coords, (*a, res[*a]), (*b, res[*b]))?;
+            for (axes, grid) in planes {
+                let axes: Vec<(usize, usize)> = axes.iter().map(|&a| (a, res[a])).collect();
+                let f = crate::grid::lookup(grid, &coords, &axes)?;
                 feat = Some(match feat {
                     None => f,
                     Some(p) => (p * f)?,
@@ -383,20 +391,22 @@ impl Field for PlaneField {
         Ok(FieldRaw { rgb: self.rgb_out.forward(&h2)?, sigma, aux })
     }
 
-    /// K-Planes' total variation: per plane, the mean squared difference of neighbouring grid
-    /// points along each of its two axes, summed over the planes.
+    /// K-Planes' total variation: per grid, the mean squared difference of neighbouring grid
+    /// points along each of its axes, summed over the grids.
     fn roughness(&self) -> Result<Option<Tensor>> {
         let mut total: Option<Tensor> = None;
-        for (res, a, b, grid) in self.scales.iter().flat_map(|set| set.planes.iter().map(move |(a, b, g)| (&set.res, a, b, g))) {
-            let (ra, rb) = (res[*a], res[*b]);
-            let g = grid.reshape((ra, rb, self.cfg.channels))?;
-            let da = (g.narrow(0, 1, ra - 1)? - g.narrow(0, 0, ra - 1)?)?.sqr()?.mean_all()?;
-            let db = (g.narrow(1, 1, rb - 1)? - g.narrow(1, 0, rb - 1)?)?.sqr()?.mean_all()?;
-            let l = (da + db)?;
-            total = Some(match total {
-                None => l,
-                Some(t) => (t + l)?,
-            });
+        for (res, axes, grid) in self.scales.iter().flat_map(|set| set.planes.iter().map(move |(a, g)| (&set.res, a, g))) {
+            let mut dims: Vec<usize> = axes.iter().map(|&a| res[a]).collect();
+            dims.push(self.cfg.channels);
+            let g = grid.reshape(dims.as_slice())?;
+            for (k, &a) in axes.iter().enumerate() {
+                let r = res[a];
+                let l = (g.narrow(k, 1, r - 1)? - g.narrow(k, 0, r - 1)?)?.sqr()?.mean_all()?;
+                total = Some(match total {
+                    None => l,
+                    Some(t) => (t + l)?,
+                });
+            }
         }
         Ok(total)
     }
@@ -430,6 +440,42 @@ mod tests {
         assert!(tv(&field).abs() < 1e-9);
         set(true);
         assert!((tv(&field) - 2.0 / 4.0).abs() < 1e-6, "{}", tv(&field));
+    }
+
+    /// With `frame_volume` the time-varying field holds one x·y·t volume instead of the xy, xt and
+    /// yt planes (the static field keeps its planes), each time step's layer is its own picture,
+    /// and the volume's total variation runs along all three axes.
+    #[test]
+    fn a_frame_volume_gives_each_time_step_its_own_picture() {
+        let dev = Device::Cpu;
+        let cfg = PlaneConfig { channels: 2, hidden: 8, frame_volume: true, ..PlaneConfig::default() };
+        let res = [8, 6, 4, 3];
+        let vm = candle_nn::VarMap::new();
+        let field = PlaneField::new(ParamBuilder::new(&vm, 0, &dev), &cfg, res, true, 1).unwrap();
+        let shapes: std::collections::BTreeMap<String, Vec<usize>> = vm.data().lock().unwrap().iter().map(|(n, v)| (n.clone(), v.dims().to_vec())).collect();
+        let grids: Vec<&str> = shapes.keys().filter(|n| n.starts_with("plane_") || n.starts_with("volume_")).map(|s| s.as_str()).collect();
+        assert_eq!(grids, ["plane_02", "plane_12", "plane_23", "volume_013"]);
+        assert_eq!(shapes["volume_013"], vec![8 * 6 * 3, 2]);
+        let statics = candle_nn::VarMap::new();
+        PlaneField::new(ParamBuilder::new(&statics, 0, &dev), &cfg, res, false, 1).unwrap();
+        assert!(statics.data().lock().unwrap().contains_key("plane_01"), "the static field keeps its planes");
+
+        // Layer 2 (t = 1) raised from 1 to 3: the field changes at t = 1, not at t = −1 (layer 0).
+        let pts = Tensor::new(&[[0.1f32, -0.3, 0.5]], &dev).unwrap();
+        let at = |t: f32| field.forward(&pts, &pts, Some(&Tensor::new(&[[t]], &dev).unwrap())).unwrap().rgb.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let volume = vm.data().lock().unwrap()["volume_013"].clone();
+        let n = 8 * 6 * 3;
+        let layer2 = |v: f32| Tensor::from_vec((0..n * 2).map(|i| if (i / 2) % 3 == 2 { v } else { 1.0 }).collect::<Vec<f32>>(), (n, 2), &dev).unwrap();
+        volume.set(&layer2(1.0)).unwrap();
+        let (flat0, flat2) = (at(-1.0), at(1.0));
+        let tv = |f: &PlaneField| f.roughness().unwrap().unwrap().to_scalar::<f32>().unwrap();
+        let tv_flat = tv(&field);
+        volume.set(&layer2(3.0)).unwrap();
+        let moved = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert_eq!(moved(&flat0, &at(-1.0)), 0.0, "time step 0 does not see layer 2");
+        assert!(moved(&flat2, &at(1.0)) > 1e-4, "time step 2 reads its own layer");
+        // Along t, one of the two neighbour pairs now differs by 2 in every cell: +4/2.
+        assert!((tv(&field) - tv_flat - 2.0).abs() < 1e-4, "{} {}", tv(&field), tv_flat);
     }
 
     /// A multiscale field holds one plane set per scale (x, y, z scaled, time kept; the first set

@@ -1,16 +1,20 @@
-//! Bilinear lookups into 2-D feature grids, the inner loop of the plane field.
+//! Multilinear lookups into 2-D and 3-D feature grids, the inner loop of the plane field.
 //!
-//! [`lookup`] reads a grid `(Ra·Rb, C)` at two columns `a`, `b` of a coordinate tensor `(N, D)`
-//! whose values lie in [−1, 1] (clamped at the border, where the coordinate gradient is zero). On
-//! the CPU it is one fused candle op with a hand-written backward (gradients for the grid and for
-//! the coordinates, so scene flow learns through warped lookups); elsewhere it is composed from
+//! [`lookup`] reads a grid `(R_0·R_1[·R_2], C)` (row-major over its axes) at two or three columns
+//! of a coordinate tensor `(N, D)` whose values lie in [−1, 1] (clamped at the border, where the
+//! coordinate gradient is zero): bilinearly for a plane, trilinearly for a volume. On the CPU it
+//! is one fused candle op with a hand-written backward (gradients for the grid and for the
+//! coordinates, so scene flow learns through warped lookups); elsewhere it is composed from
 //! generic tensor ops ([`lookup_generic`], also the reference the fused op is tested against).
 //! Composed, a lookup costs about fifteen tensor ops and a grid-sized zero fill per call; fused,
 //! one pass over the points each way.
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 
-use crate::error::Result;
+use crate::error::{Error, Result};
+
+/// The most axes a grid may have (a volume).
+const MAX_AXES: usize = 3;
 
 /// Cell index and fraction of coordinate `u` ∈ [−1, 1] on `r` grid points, and whether `u` was
 /// inside the grid (the gradient passes only there, as through a clamp).
@@ -24,44 +28,77 @@ fn cell(u: f32, r: usize) -> (usize, f32, bool) {
     (i as usize, g - i, inside)
 }
 
-/// The cell of one point: its first corner's row, the fractions along a and b, and whether the
-/// point lies inside the grid along each.
+/// The cell of one point: its first corner's row and, per axis, the fraction and whether the point
+/// lies inside the grid along it.
 #[derive(Clone, Copy)]
 struct Corners {
     base: usize,
-    fa: f32,
-    fb: f32,
-    inside_a: bool,
-    inside_b: bool,
+    frac: [f32; MAX_AXES],
+    inside: [bool; MAX_AXES],
 }
 
-impl Corners {
-    /// The four corner rows of the grid, (a0,b0), (a0,b1), (a1,b0), (a1,b1), with their bilinear
-    /// weights; `rb` is the grid's size along b.
-    fn weighted_rows(&self, rb: usize) -> [(usize, f32); 4] {
-        let (fa, fb) = (self.fa, self.fb);
-        [
-            (self.base, (1.0 - fa) * (1.0 - fb)),
-            (self.base + 1, (1.0 - fa) * fb),
-            (self.base + rb, fa * (1.0 - fb)),
-            (self.base + rb + 1, fa * fb),
-        ]
-    }
-}
-
+/// Which coordinate columns a lookup reads and the grid's size along each: axis `k` of the grid is
+/// column `cols[k]` with `res[k]` points, for the first `n` axes.
 #[derive(Clone, Copy)]
 struct Lookup {
-    a: usize,
-    b: usize,
-    ra: usize,
-    rb: usize,
+    cols: [usize; MAX_AXES],
+    res: [usize; MAX_AXES],
+    /// Row stride of each axis (row-major: the last axis is contiguous).
+    strides: [usize; MAX_AXES],
+    n: usize,
 }
 
 impl Lookup {
-    fn corners(&self, coords: &[f32], d: usize, n: usize) -> Corners {
-        let (ia, fa, inside_a) = cell(coords[n * d + self.a], self.ra);
-        let (ib, fb, inside_b) = cell(coords[n * d + self.b], self.rb);
-        Corners { base: ia * self.rb + ib, fa, fb, inside_a, inside_b }
+    fn new(axes: &[(usize, usize)]) -> Result<Self> {
+        if !(2..=MAX_AXES).contains(&axes.len()) || axes.iter().any(|&(_, r)| r < 2) {
+            return Err(Error::InvalidConfig(format!("grid lookup: 2 or 3 axes of at least 2 points, got {axes:?}")));
+        }
+        let (mut cols, mut res) = ([0; MAX_AXES], [2; MAX_AXES]);
+        for (k, &(c, r)) in axes.iter().enumerate() {
+            (cols[k], res[k]) = (c, r);
+        }
+        let n = axes.len();
+        let mut strides = [0; MAX_AXES];
+        for k in 0..n {
+            strides[k] = res[k + 1..n].iter().product();
+        }
+        Ok(Self { cols, res, strides, n })
+    }
+
+    fn cells(&self) -> usize {
+        self.res[..self.n].iter().product()
+    }
+
+    fn corners(&self, coords: &[f32], d: usize, p: usize) -> Corners {
+        let mut k = Corners { base: 0, frac: [0.0; MAX_AXES], inside: [false; MAX_AXES] };
+        for a in 0..self.n {
+            let (i, f, inside) = cell(coords[p * d + self.cols[a]], self.res[a]);
+            k.base += i * self.strides[a];
+            (k.frac[a], k.inside[a]) = (f, inside);
+        }
+        k
+    }
+
+    /// The 2^n corner rows of a cell with their multilinear weights; corner `m` takes the upper
+    /// point along axis `a` where bit `n − 1 − a` of `m` is set.
+    fn weighted_rows(&self, k: &Corners) -> impl Iterator<Item = (usize, f32)> + '_ {
+        let k = *k;
+        (0..1usize << self.n).map(move |m| {
+            let (mut row, mut w) = (k.base, 1.0);
+            for a in 0..self.n {
+                if self.upper(m, a) {
+                    row += self.strides[a];
+                    w *= k.frac[a];
+                } else {
+                    w *= 1.0 - k.frac[a];
+                }
+            }
+            (row, w)
+        })
+    }
+
+    fn upper(&self, m: usize, a: usize) -> bool {
+        m >> (self.n - 1 - a) & 1 == 1
     }
 }
 
@@ -86,7 +123,7 @@ impl CustomOp2 for Lookup {
         let (n, d) = dims2(cl, "the coordinates")?;
         let mut out = vec![0f32; n * c];
         for (p, o) in out.chunks_exact_mut(c).enumerate() {
-            for (row, wk) in self.corners(coords, d, p).weighted_rows(self.rb) {
+            for (row, wk) in self.weighted_rows(&self.corners(coords, d, p)) {
                 let row = &grid[row * c..(row + 1) * c];
                 for (o, g) in o.iter_mut().zip(row) {
                     *o += wk * g;
@@ -97,19 +134,17 @@ impl CustomOp2 for Lookup {
     }
 
     fn bwd(&self, grid: &Tensor, coords: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let (cells, _) = grid.dims2()?;
         let grad = grad.contiguous()?;
         let coords = coords.contiguous()?;
-        let g_grid = coords.apply_op2_no_bwd(&grad, &GridGrad { op: *self, cells })?;
+        let g_grid = coords.apply_op2_no_bwd(&grad, &GridGrad { op: *self })?;
         let g_coords = grid.contiguous()?.apply_op3_no_bwd(&coords, &grad, &CoordGrad { op: *self })?;
         Ok((Some(g_grid), Some(g_coords)))
     }
 }
 
-/// d loss / d grid: the output gradient scattered back to the four corners.
+/// d loss / d grid: the output gradient scattered back to the corners.
 struct GridGrad {
     op: Lookup,
-    cells: usize,
 }
 
 impl CustomOp2 for GridGrad {
@@ -122,21 +157,22 @@ impl CustomOp2 for GridGrad {
         let grad = contiguous(gs, gl, "the gradient")?;
         let (n, d) = dims2(cl, "the coordinates")?;
         let (_, c) = dims2(gl, "the gradient")?;
-        let mut out = vec![0f32; self.cells * c];
+        let cells = self.op.cells();
+        let mut out = vec![0f32; cells * c];
         for p in 0..n {
             let g = &grad[p * c..(p + 1) * c];
-            for (row, wk) in self.op.corners(coords, d, p).weighted_rows(self.op.rb) {
+            for (row, wk) in self.op.weighted_rows(&self.op.corners(coords, d, p)) {
                 let row = &mut out[row * c..(row + 1) * c];
                 for (o, g) in row.iter_mut().zip(g) {
                     *o += wk * g;
                 }
             }
         }
-        Ok((CpuStorage::F32(out), Shape::from((self.cells, c))))
+        Ok((CpuStorage::F32(out), Shape::from((cells, c))))
     }
 }
 
-/// d loss / d coordinates: through the bilinear fractions, zero outside the grid and in the
+/// d loss / d coordinates: through the multilinear fractions, zero outside the grid and in the
 /// columns the lookup does not read.
 struct CoordGrad {
     op: Lookup,
@@ -153,62 +189,96 @@ impl CustomOp3 for CoordGrad {
         let grad = contiguous(s3, l3, "the gradient")?;
         let (_, c) = dims2(l1, "the grid")?;
         let (n, d) = dims2(l2, "the coordinates")?;
-        let Lookup { a, b, ra, rb } = self.op;
-        let (sa, sb) = (0.5 * (ra - 1) as f32, 0.5 * (rb - 1) as f32);
+        let op = &self.op;
         let mut out = vec![0f32; n * d];
         for p in 0..n {
-            let k = self.op.corners(coords, d, p);
-            let row = |off: usize| &grid[(k.base + off) * c..(k.base + off + 1) * c];
-            let (v00, v01, v10, v11) = (row(0), row(1), row(rb), row(rb + 1));
+            let k = op.corners(coords, d, p);
             let g = &grad[p * c..(p + 1) * c];
-            let (mut da, mut db) = (0f32, 0f32);
-            for j in 0..c {
-                da += g[j] * ((1.0 - k.fb) * (v10[j] - v00[j]) + k.fb * (v11[j] - v01[j]));
-                db += g[j] * ((1.0 - k.fa) * (v01[j] - v00[j]) + k.fa * (v11[j] - v10[j]));
+            // d output / d fraction_a = Σ_corners ±(the other axes' weights) · corner value.
+            let mut dfrac = [0f32; MAX_AXES];
+            for m in 0..1usize << op.n {
+                let mut row = k.base;
+                for a in 0..op.n {
+                    if op.upper(m, a) {
+                        row += op.strides[a];
+                    }
+                }
+                let v = &grid[row * c..(row + 1) * c];
+                let gv: f32 = g.iter().zip(v).map(|(g, v)| g * v).sum();
+                for (a, df) in dfrac.iter_mut().enumerate().take(op.n) {
+                    let mut w = if op.upper(m, a) { 1.0 } else { -1.0 };
+                    for b in (0..op.n).filter(|&b| b != a) {
+                        w *= if op.upper(m, b) { k.frac[b] } else { 1.0 - k.frac[b] };
+                    }
+                    *df += w * gv;
+                }
             }
-            if k.inside_a {
-                out[p * d + a] += da * sa;
-            }
-            if k.inside_b {
-                out[p * d + b] += db * sb;
+            for a in 0..op.n {
+                if k.inside[a] {
+                    out[p * d + op.cols[a]] += dfrac[a] * 0.5 * (op.res[a] - 1) as f32;
+                }
             }
         }
         Ok((CpuStorage::F32(out), Shape::from((n, d))))
     }
 }
 
-/// Bilinear lookup of `grid` (Ra·Rb, C) at columns `a`, `b` of `coords` (N, D) ∈ [−1, 1]: (N, C).
-pub fn lookup(grid: &Tensor, coords: &Tensor, (a, ra): (usize, usize), (b, rb): (usize, usize)) -> Result<Tensor> {
+/// Multilinear lookup of `grid` (R_0·R_1[·R_2], C) at the coordinate columns `axes` = [(column,
+/// points along it), …] (two for a plane, three for a volume) of `coords` (N, D) ∈ [−1, 1]: (N, C).
+pub fn lookup(grid: &Tensor, coords: &Tensor, axes: &[(usize, usize)]) -> Result<Tensor> {
+    let op = Lookup::new(axes)?;
     if grid.device().is_cpu() && grid.dtype() == DType::F32 && coords.dtype() == DType::F32 {
-        Ok(grid.apply_op2(&coords.contiguous()?, Lookup { a, b, ra, rb })?)
+        Ok(grid.apply_op2(&coords.contiguous()?, op)?)
     } else {
-        lookup_generic(grid, coords, (a, ra), (b, rb))
+        lookup_generic(grid, coords, axes)
     }
 }
 
 /// [`lookup`] composed from generic tensor ops (any device; the fused op's reference).
-pub fn lookup_generic(grid: &Tensor, coords: &Tensor, (a, ra): (usize, usize), (b, rb): (usize, usize)) -> Result<Tensor> {
-    let (ua, ub) = (coords.narrow(1, a, 1)?, coords.narrow(1, b, 1)?);
-    let n = ua.dim(0)?;
-    let cell = |u: &Tensor, r: usize| -> Result<(Tensor, Tensor)> {
-        // Grid coordinate in [0, r−1]; the cell index is a constant, the fraction carries the
-        // gradient to the coordinate.
+pub fn lookup_generic(grid: &Tensor, coords: &Tensor, axes: &[(usize, usize)]) -> Result<Tensor> {
+    let op = Lookup::new(axes)?;
+    let n = coords.dim(0)?;
+    // Per axis: the cell index (a constant) and the fraction, which carries the gradient to the
+    // coordinate.
+    let mut cells = Vec::new();
+    for a in 0..op.n {
+        let r = op.res[a];
+        let u = coords.narrow(1, op.cols[a], 1)?;
         let g = u.affine(0.5 * (r - 1) as f64, 0.5 * (r - 1) as f64)?.clamp(0f32, (r - 1) as f32 - 1e-4)?;
         let i0 = g.detach().floor()?;
-        let frac = (g - &i0)?;
-        Ok((i0, frac))
-    };
-    let (ia, fa) = cell(&ua, ra)?;
-    let (ib, fb) = cell(&ub, rb)?;
-    let base = (ia.affine(rb as f64, 0.0)? + ib)?; // (N, 1)
-    let offs = Tensor::from_vec(vec![0f32, 1.0, rb as f32, rb as f32 + 1.0], (1, 4), ua.device())?;
-    let idx = base.broadcast_add(&offs)?.flatten_all()?.to_dtype(DType::U32)?; // (N·4)
+        cells.push(((&g - &i0)?, i0));
+    }
+    let mut base = cells[0].1.affine(op.strides[0] as f64, 0.0)?;
+    for (a, (_, i0)) in cells.iter().enumerate().skip(1) {
+        base = (base + i0.affine(op.strides[a] as f64, 0.0)?)?;
+    }
+    let corners = 1usize << op.n;
+    let mut offs = Vec::with_capacity(corners);
+    let mut weights = Vec::with_capacity(corners);
+    for m in 0..corners {
+        let mut off = 0;
+        let mut w: Option<Tensor> = None;
+        for (a, (f, _)) in cells.iter().enumerate() {
+            let wa = if op.upper(m, a) {
+                off += op.strides[a];
+                f.clone()
+            } else {
+                f.neg()?.affine(1.0, 1.0)?
+            };
+            w = Some(match w {
+                None => wa,
+                Some(w) => (w * wa)?,
+            });
+        }
+        offs.push(off as f32);
+        weights.push(w.expect("at least two axes"));
+    }
+    let offs = Tensor::from_vec(offs, (1, corners), coords.device())?;
+    let idx = base.broadcast_add(&offs)?.flatten_all()?.to_dtype(DType::U32)?; // (N·2^n)
     let c = grid.dim(1)?;
-    let corners = grid.index_select(&idx, 0)?.reshape((n, 4, c))?;
-    let one = |f: &Tensor| -> Result<Tensor> { Ok(f.neg()?.affine(1.0, 1.0)?) };
-    // Corner weights in the order (a0,b0), (a0,b1), (a1,b0), (a1,b1).
-    let w = Tensor::cat(&[(one(&fa)? * one(&fb)?)?, (one(&fa)? * &fb)?, (&fa * one(&fb)?)?, (&fa * &fb)?], 1)?; // (N, 4)
-    Ok(corners.broadcast_mul(&w.unsqueeze(2)?)?.sum(1)?)
+    let values = grid.index_select(&idx, 0)?.reshape((n, corners, c))?;
+    let w = Tensor::cat(&weights, 1)?; // (N, 2^n)
+    Ok(values.broadcast_mul(&w.unsqueeze(2)?)?.sum(1)?)
 }
 
 #[cfg(test)]
@@ -216,33 +286,54 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    /// The fused op and the composed reference agree on values and on both gradients, including
-    /// points outside the grid (clamped, no coordinate gradient) and a column the lookup skips.
+    /// The fused op and the composed reference agree on values and on both gradients, for a plane
+    /// and a volume, including points outside the grid (clamped, no coordinate gradient) and a
+    /// column the lookup skips.
     #[test]
     fn fused_lookup_matches_the_composed_reference() {
         let dev = Device::Cpu;
-        let (ra, rb, c, n) = (7, 5, 3, 64);
-        let grid = Var::from_tensor(&Tensor::randn(0f32, 1.0, (ra * rb, c), &dev).unwrap()).unwrap();
-        let mut cv: Vec<f32> = Tensor::rand(-1.2f32, 1.2, (n, 3), &dev).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        cv[0] = 1.0; // exactly on the far border (clamped; ties at −1 split the gradient in candle)
-        cv[3] = -0.9999; // just inside the near border
-        let coords = Var::from_tensor(&Tensor::from_vec(cv, (n, 3), &dev).unwrap()).unwrap();
-        let upstream = Tensor::randn(0f32, 1.0, (n, c), &dev).unwrap();
-        type LookupFn = fn(&Tensor, &Tensor, (usize, usize), (usize, usize)) -> Result<Tensor>;
-        let run = |f: LookupFn| {
-            let out = f(grid.as_tensor(), coords.as_tensor(), (0, ra), (2, rb)).unwrap();
-            let loss = (&out * &upstream).unwrap().sum_all().unwrap();
-            let g = loss.backward().unwrap();
-            let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            (flat(&out), flat(g.get(grid.as_tensor()).unwrap()), flat(g.get(coords.as_tensor()).unwrap()))
-        };
-        let (o1, gg1, gc1) = run(lookup);
-        let (o2, gg2, gc2) = run(lookup_generic);
-        for (name, x, y) in [("values", o1, o2), ("grid gradient", gg1, gg2), ("coordinate gradient", gc1, gc2)] {
-            let err = x.iter().zip(&y).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-            let bad: Vec<usize> = (0..x.len()).filter(|&i| (x[i] - y[i]).abs() > 1e-4).collect();
-            assert!(err < 1e-4, "{name}: max difference {err} at {bad:?}");
-            assert!(x.iter().any(|v| *v != 0.0), "{name}: all zero");
+        let (c, n) = (3, 64);
+        for axes in [vec![(0, 7), (2, 5)], vec![(2, 4), (0, 7), (3, 3)]] {
+            let cells: usize = axes.iter().map(|a| a.1).product();
+            let grid = Var::from_tensor(&Tensor::randn(0f32, 1.0, (cells, c), &dev).unwrap()).unwrap();
+            let mut cv: Vec<f32> = Tensor::rand(-1.2f32, 1.2, (n, 4), &dev).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            cv[0] = 1.0; // exactly on the far border (clamped; ties at −1 split the gradient in candle)
+            cv[4] = -0.9999; // just inside the near border
+            let coords = Var::from_tensor(&Tensor::from_vec(cv, (n, 4), &dev).unwrap()).unwrap();
+            let upstream = Tensor::randn(0f32, 1.0, (n, c), &dev).unwrap();
+            type LookupFn = fn(&Tensor, &Tensor, &[(usize, usize)]) -> Result<Tensor>;
+            let run = |f: LookupFn| {
+                let out = f(grid.as_tensor(), coords.as_tensor(), &axes).unwrap();
+                let loss = (&out * &upstream).unwrap().sum_all().unwrap();
+                let g = loss.backward().unwrap();
+                let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                (flat(&out), flat(g.get(grid.as_tensor()).unwrap()), flat(g.get(coords.as_tensor()).unwrap()))
+            };
+            let (o1, gg1, gc1) = run(lookup);
+            let (o2, gg2, gc2) = run(lookup_generic);
+            for (name, x, y) in [("values", o1, o2), ("grid gradient", gg1, gg2), ("coordinate gradient", gc1, gc2)] {
+                let err = x.iter().zip(&y).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                let bad: Vec<usize> = (0..x.len()).filter(|&i| (x[i] - y[i]).abs() > 1e-4).collect();
+                assert!(err < 1e-4, "{axes:?} {name}: max difference {err} at {bad:?}");
+                assert!(x.iter().any(|v| *v != 0.0), "{axes:?} {name}: all zero");
+            }
         }
+    }
+
+    /// A volume lookup at a grid point returns that point's row (row-major over the axes), and
+    /// halfway between two time layers their mean.
+    #[test]
+    fn volume_lookup_reads_row_major_cells() {
+        let dev = Device::Cpu;
+        let res = [3, 2, 4];
+        let cells = res.iter().product::<usize>();
+        let grid = Tensor::arange(0f32, cells as f32, &dev).unwrap().reshape((cells, 1)).unwrap();
+        let at = |i: usize, r: usize| 2.0 * i as f32 / (r - 1) as f32 - 1.0;
+        // x index 2, y index 1, t index 1 → row (2·2 + 1)·4 + 1 = 21; t halfway 1 → 2: 21.5.
+        let coords = Tensor::new(&[[at(2, 3), at(1, 2), at(1, 4)], [at(2, 3), at(1, 2), 0.5 * (at(1, 4) + at(2, 4))]], &dev).unwrap();
+        let out: Vec<f32> = lookup(&grid, &coords, &[(0, 3), (1, 2), (2, 4)]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        // (x and y sit on the far border, clamped 1e-4 of a cell inside it.)
+        assert!((out[0] - 21.0).abs() < 1e-2 && (out[1] - 21.5).abs() < 1e-2, "{out:?}");
+        assert!(lookup(&grid, &coords, &[(0, 3)]).is_err(), "one axis is not a grid");
     }
 }

@@ -47,6 +47,13 @@ pub struct KernelConfig {
     pub dynamic_blur: bool,
     /// Thin lens: a known lens, held fixed instead of learned (None: learned).
     pub lens: Option<FixedLens>,
+    /// Thin lens, learned: 0 trains the lens and the fields by one loss; n > 0 splits the two
+    /// jobs — the photometric terms through `aperture` train the fields with the lens held, and
+    /// a `paired-centre` estimate of `lens_points` points on n of the batch's random pixels
+    /// trains the lens alone (README "Measured").
+    pub lens_pixels: usize,
+    /// The points of that lens estimate (even, ≥ 4).
+    pub lens_points: usize,
 }
 
 /// A thin lens given, not learned: the CoC scale c in pixels of the training images and the focus
@@ -102,7 +109,7 @@ pub struct KernelGeometry {
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, aperture: ApertureSampling::Fixed, patch: 8, margin_px: 28.0, dynamic_blur: true, lens: None }
+        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, aperture: ApertureSampling::Fixed, patch: 8, margin_px: 28.0, dynamic_blur: true, lens: None, lens_pixels: 0, lens_points: 6 }
     }
 }
 
@@ -266,6 +273,23 @@ impl ThinLensKernel {
             paired: matches!(cfg.aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre),
             centre: cfg.aperture != ApertureSampling::Paired,
         })
+    }
+
+    /// The same lens sampled with `points` aperture points placed by `aperture`.
+    pub fn with_aperture(&self, points: usize, aperture: ApertureSampling) -> Self {
+        Self {
+            coc: self.coc.clone(),
+            focus: self.focus.clone(),
+            radius: self.radius,
+            points,
+            paired: matches!(aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre),
+            centre: aperture != ApertureSampling::Paired,
+        }
+    }
+
+    /// The lens's parameters: the CoC scale and the per-frame focus logits.
+    pub fn params(&self) -> [&Tensor; 2] {
+        [&self.coc, &self.focus]
     }
 
     /// The CoC scale c (pixels) and the focus δ_t of `frame`, as (1, 1, 1) tensors.

@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
+use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Tensor, Var};
 
 use crate::error::Result;
 
@@ -18,6 +18,8 @@ pub struct Adam {
     pub beta1: f64,
     pub beta2: f64,
     pub eps: f64,
+    /// The in-place CPU update (off: the composed one every device has; tests compare them).
+    fused: bool,
 }
 
 impl Adam {
@@ -27,7 +29,7 @@ impl Adam {
         let m = vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<candle_core::Result<Vec<_>>>()?;
         let v = vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<candle_core::Result<Vec<_>>>()?;
         let (names, vars) = vars.into_iter().unzip();
-        Ok(Self { names, vars, m, v, t: 0, beta1: 0.9, beta2: 0.999, eps: 1e-8 })
+        Ok(Self { names, vars, m, v, t: 0, beta1: 0.9, beta2: 0.999, eps: 1e-8, fused: true })
     }
 
     pub fn vars(&self) -> impl Iterator<Item = (&str, &Var)> {
@@ -49,13 +51,25 @@ impl Adam {
         Ok(total.sqrt())
     }
 
-    /// One Adam update with learning rate `lr`, gradients scaled by `scale` (clipping).
+    /// One Adam update with learning rate `lr`, gradients scaled by `scale` (clipping). On the CPU
+    /// the moments and the parameters are updated in place, one pass each ([`Moment`],
+    /// [`Update`]): the composed update allocates about ten temporaries per variable, which for
+    /// a frame volume of millions of values costs more than the step's backward pass.
     pub fn step(&mut self, grads: &GradStore, lr: f64, scale: f64) -> Result<()> {
         self.t += 1;
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
         let bc2 = 1.0 - self.beta2.powi(self.t as i32);
         for i in 0..self.vars.len() {
             let Some(g) = grads.get(self.vars[i].as_tensor()) else { continue };
+            let p = self.vars[i].as_tensor();
+            let fused = self.fused && [p, &self.m[i], &self.v[i], g].iter().all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32) && [p, &self.m[i], &self.v[i]].iter().all(|t| t.is_contiguous());
+            if fused {
+                let g = g.contiguous()?;
+                self.m[i].inplace_op2(&g, &Moment { beta: self.beta1 as f32, scale: scale as f32, square: false })?;
+                self.v[i].inplace_op2(&g, &Moment { beta: self.beta2 as f32, scale: scale as f32, square: true })?;
+                p.inplace_op3(&self.m[i], &self.v[i], &Update { lr: (lr / bc1) as f32, bc2: bc2 as f32, eps: self.eps as f32 })?;
+                continue;
+            }
             let g = if scale != 1.0 { (g * scale)? } else { g.clone() };
             let m = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
             let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
@@ -126,10 +140,118 @@ impl Adam {
     }
 }
 
+fn f32_slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a mut [f32]> {
+    let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg(format!("adam: {what} must be contiguous")))?;
+    match s {
+        CpuStorage::F32(v) => Ok(&mut v[start..end]),
+        _ => candle_core::bail!("adam: {what} must be f32"),
+    }
+}
+
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg(format!("adam: {what} must be contiguous")))?;
+    Ok(&s.as_slice::<f32>()?[start..end])
+}
+
+/// In place: m ← β·m + (1 − β)·(s·g), or with `square` v ← β·v + (1 − β)·(s·g)².
+struct Moment {
+    beta: f32,
+    scale: f32,
+    square: bool,
+}
+
+impl InplaceOp2 for Moment {
+    fn name(&self) -> &'static str {
+        "adam-moment"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
+        let m = f32_slice_mut(s1, l1, "the moment")?;
+        let g = f32_slice(s2, l2, "the gradient")?;
+        if m.len() != g.len() {
+            candle_core::bail!("adam: moment of {} values, gradient of {}", m.len(), g.len());
+        }
+        let (b, s) = (self.beta, self.scale);
+        for (m, g) in m.iter_mut().zip(g) {
+            let g = s * g;
+            *m = b * *m + (1.0 - b) * if self.square { g * g } else { g };
+        }
+        Ok(())
+    }
+}
+
+/// In place: p ← p − lr·m / (√(v / bc2) + eps), `lr` already divided by the first bias correction.
+struct Update {
+    lr: f32,
+    bc2: f32,
+    eps: f32,
+}
+
+impl InplaceOp3 for Update {
+    fn name(&self) -> &'static str {
+        "adam-update"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<()> {
+        let p = f32_slice_mut(s1, l1, "the parameter")?;
+        let (m, v) = (f32_slice(s2, l2, "the first moment")?, f32_slice(s3, l3, "the second moment")?);
+        if m.len() != p.len() || v.len() != p.len() {
+            candle_core::bail!("adam: parameter of {} values, moments of {} and {}", p.len(), m.len(), v.len());
+        }
+        for ((p, m), v) in p.iter_mut().zip(m).zip(v) {
+            *p -= self.lr * m / ((v / self.bc2).sqrt() + self.eps);
+        }
+        Ok(())
+    }
+}
+
 /// Parameters and optimizer moments at some step.
 pub struct Snapshot {
     params: Vec<Tensor>,
     m: Vec<Tensor>,
     v: Vec<Tensor>,
     t: usize,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The in-place update and the composed one take the same steps (with clipping, from zero
+    /// moments and after restoring a snapshot).
+    #[test]
+    fn the_fused_update_matches_the_composed_one() {
+        let dev = Device::Cpu;
+        let init = Tensor::randn(0f32, 1.0, (37, 5), &dev).unwrap();
+        let make = |fused: bool| {
+            let var = Var::from_tensor(&init.copy().unwrap()).unwrap();
+            let mut adam = Adam::new(vec![("w".to_string(), var.clone())]).unwrap();
+            adam.fused = fused;
+            (var, adam)
+        };
+        let ((va, mut a), (vb, mut b)) = (make(true), make(false));
+        let snap = (a.snapshot().unwrap(), b.snapshot().unwrap());
+        for round in 0..2 {
+            for step in 0..4 {
+                let target = Tensor::randn(0f32, 1.0, (37, 5), &dev).unwrap();
+                let mut grads = Vec::new();
+                for v in [&va, &vb] {
+                    let loss = (v.as_tensor() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
+                    grads.push(loss.backward().unwrap());
+                }
+                let scale = if step % 2 == 0 { 1.0 } else { 0.3 };
+                a.step(&grads[0], 0.05, scale).unwrap();
+                b.step(&grads[1], 0.05, scale).unwrap();
+                let d = (va.as_tensor() - vb.as_tensor()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(d < 1e-5, "round {round} step {step}: parameters differ by {d}");
+                let moved = (va.as_tensor() - &init).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+                assert!(moved > 1e-3, "the update moved nothing");
+            }
+            a.restore(&snap.0).unwrap();
+            b.restore(&snap.1).unwrap();
+            let back = (va.as_tensor() - &init).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert_eq!(back, 0.0, "restore after in-place updates");
+        }
+    }
 }

@@ -128,7 +128,7 @@ pub struct Evaluated {
 pub struct Blended {
     pub rgb: Tensor,           // (M, 3)
     pub weights: Tensor,       // (M, S) compositing weights of both fields
-    pub dynamic_share: Tensor, // (M, 1) Σ of the dynamic field's weights (detached)
+    pub dynamic_share: Tensor, // (M, 1) Σ of the dynamic field's weights
     pub acc: Tensor,           // (M, 1) Σ weights
 }
 
@@ -140,9 +140,9 @@ impl Evaluated {
                 let bl = volume_render_blended(&self.alpha_dy, &self.rgb_dy, a_st, c_st, &self.blend)?;
                 let w_dy = bl.w_dy.sum_keepdim(1)?;
                 let acc = (&w_dy + bl.w_st.sum_keepdim(1)?)?;
-                Blended { rgb: bl.rgb, weights: (&bl.w_dy + &bl.w_st)?, dynamic_share: w_dy.detach(), acc }
+                Blended { rgb: bl.rgb, weights: (&bl.w_dy + &bl.w_st)?, dynamic_share: w_dy, acc }
             }
-            _ => Blended { rgb: dy.rgb.clone(), weights: dy.weights.clone(), dynamic_share: dy.acc.detach(), acc: dy.acc.clone() },
+            _ => Blended { rgb: dy.rgb.clone(), weights: dy.weights.clone(), dynamic_share: dy.acc.clone(), acc: dy.acc.clone() },
         })
     }
 }

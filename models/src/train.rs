@@ -16,6 +16,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -27,8 +28,8 @@ use crate::config::{Ablation, TrainConfig};
 use crate::data::Dataset;
 use crate::error::{io_err, Error, Result};
 use crate::blur::PatchLayout;
-use crate::kernel::{BlurKernel, KernelGeometry, ThinLensKernel};
-use crate::loss::{blend_entropy, masked_mae, masked_mse, psnr, ssi_depth_loss, Render};
+use crate::kernel::{ApertureSampling, BlurKernel, KernelConfig, KernelGeometry, ThinLensKernel};
+use crate::loss::{blend_entropy, masked_mae, masked_mean, masked_mse, psnr, ssi_depth_loss, Render};
 use crate::optim::Adam;
 use crate::render::{
     kernel_weighted_renders, kernel_weighted_renders_blended, layered_dof, layered_dof_blended, volume_render, weighted_sum, Composite,
@@ -152,6 +153,8 @@ struct Batch {
     flow_bwd: Option<(Vec<f32>, Vec<f32>)>,
     /// Hard-mined rows: after the `n_rand` random ones, or with patches after the supervised ones.
     n_hard: usize,
+    /// 1 for the rows outside the frame's motion mask, 0 inside (None: the frame has no mask).
+    still: Option<Vec<f32>>,
     /// Patches blurred on the pixel grid (`kernel.aperture = "dense"`): the rows above are the
     /// supervised pixels, `n_hard` hard-mined pixels (compared unblurred) and random ones (for
     /// the depth term); the layout's margin pixels are rendered for the blur only.
@@ -181,6 +184,15 @@ struct Trainer<'a> {
     frames: Vec<PreparedFrame>,
     model: SceneModel,
     device: Device,
+}
+
+/// A step's loss: the total, its named terms, the reconstruction MSE reported as PSNR and, with
+/// `kernel.lens_pixels`, the lens's own loss (its gradient reaches the lens alone).
+struct StepLoss {
+    total: Tensor,
+    terms: Terms,
+    mse: Tensor,
+    lens: Option<Tensor>,
 }
 
 fn step_rng(seed: u64, step: usize) -> StdRng {
@@ -278,6 +290,7 @@ impl<'a> Trainer<'a> {
             rgb.extend_from_slice(&f.rgb[j * 3..j * 3 + 3]);
         }
         let disparity = f.disparity.as_ref().map(|d| idx.iter().map(|&j| d[j]).collect());
+        let still = f.motion_mask.as_ref().map(|m| idx.iter().map(|&j| if m[j] { 0.0 } else { 1.0 }).collect());
         let flow = |flow: &Option<Vec<f32>>, mask: &Option<Vec<f32>>, exists: bool| {
             if !exists {
                 return None;
@@ -303,6 +316,7 @@ impl<'a> Trainer<'a> {
             pix,
             rgb,
             disparity,
+            still,
             patches,
         }
     }
@@ -345,7 +359,7 @@ impl<'a> Trainer<'a> {
     }
 
     /// The total loss of one step and its named terms.
-    fn losses(&self, b: &Batch, step: usize, rng: &mut StdRng) -> Result<(Tensor, Terms, Tensor)> {
+    fn losses(&self, b: &Batch, step: usize, rng: &mut StdRng) -> Result<StepLoss> {
         let cfg = self.cfg;
         let dev = &self.device;
         let r = b.len();
@@ -368,7 +382,9 @@ impl<'a> Trainer<'a> {
         let (post, prev) = self.model.evaluate_warped_pair(&centre, (&(&pts + &sf_fwd)?, pf.t_post), (&(&pts + &sf_bwd)?, pf.t_prev), noise.as_ref())?;
 
         let dyn_c = volume_render(&ev.alpha_dy, &ev.rgb_dy)?;
-        let Blended { rgb: full_c, weights: w_full, dynamic_share: w_dd, acc } = ev.blended(&dyn_c)?;
+        let Blended { rgb: full_c, weights: w_full, dynamic_share, acc } = ev.blended(&dyn_c)?;
+        // The photometric masks and mixes take the dynamic share as a constant.
+        let w_dd = dynamic_share.detach();
         let post_c = volume_render(&post.alpha, &post.rgb)?;
         let prev_c = volume_render(&prev.alpha, &prev.rgb)?;
         let prob_fwd = ev.dy.prob_fwd.reshape((r, s))?;
@@ -381,6 +397,14 @@ impl<'a> Trainer<'a> {
         // supervised pixels only (the first `n_rand` from random pixels, the rest hard-mined).
         let kernel_on = cfg.kernel_active(step) && self.model.kernel.is_some();
         let cross = cfg.ablation.uses_cross_time();
+        // `kernel.lens_pixels`: the lens's own estimate (paired-centre points), kept apart.
+        let lens_fit = match &self.model.kernel {
+            Some(BlurKernel::ThinLens(lens)) if kernel_on && cfg.kernel.lens_pixels > 0 && b.patches.is_none() => {
+                let kcfg = KernelConfig { points: cfg.kernel.lens_points, aperture: ApertureSampling::PairedCentre, ..cfg.kernel.clone() };
+                Some((BlurKernel::ThinLens(lens.with_aperture(kcfg.points, kcfg.aperture)), kcfg))
+            }
+            _ => None,
+        };
         let (gt_ph, w_dd_ph, full_ph, dyn_ph, n_rand) = match &b.patches {
             Some(l) => {
                 let at = |x: &Tensor| x.narrow(0, 0, l.supervised.len() + b.n_hard);
@@ -393,7 +417,7 @@ impl<'a> Trainer<'a> {
                 let (full, dy) = self.dense_renders(b, layout, lens, &centre, (&full_c, &w_full), &dyn_c, rng)?;
                 (Render::One(full), Render::One(dy), None, None, None)
             }
-            _ if kernel_on => self.kernel_renders(b, &pix, &z, rng, cross)?,
+            (_, Some(kernel)) if kernel_on => self.kernel_renders((kernel, &cfg.kernel, lens_fit.is_some()), b.frame, &pix, &z, rng, cross)?,
             _ => (Render::One(full_c.clone()), Render::One(dyn_c.rgb.clone()), None, None, None),
         };
         let (rgb_full, rgb_dy) = if kernel_on && !cfg.kernel.dynamic_blur {
@@ -479,6 +503,15 @@ impl<'a> Trainer<'a> {
             terms.push(("entropy", l.clone()));
             total = (total + (l * w.entropy)?)?;
         }
+        // The dynamic share outside the motion masks: logged whenever there are masks.
+        if let (Some(still), true) = (&b.still, self.model.statics.is_some()) {
+            let m = Tensor::from_vec(still.clone(), (r, 1), dev)?;
+            let l = masked_mean(&dynamic_share, Some(&m))?;
+            terms.push(("still", l.clone()));
+            if w.still > 0.0 {
+                total = (total + (l * w.still)?)?;
+            }
+        }
         if w.opacity > 0.0 {
             let l = acc.neg()?.affine(1.0, 1.0)?.sqr()?.mean_all()?;
             terms.push(("opacity", l.clone()));
@@ -520,31 +553,61 @@ impl<'a> Trainer<'a> {
                 total = (total + (a * w.align)?)?;
             }
         }
-        Ok((total, terms, mse_report))
+        let lens = match &lens_fit {
+            Some((kernel, kcfg)) => {
+                let n = cfg.kernel.lens_pixels.min(n_rand);
+                let (full, ..) = self.kernel_renders((kernel, kcfg, false), b.frame, &pix.narrow(0, 0, n)?, &z.narrow(0, 0, n)?, rng, false)?;
+                let l = full.loss(&gt.narrow(0, 0, n)?, None)?;
+                terms.push(("lens", l.detach()));
+                Some(l)
+            }
+            None => None,
+        };
+        Ok(StepLoss { total, terms, mse: mse_report, lens })
+    }
+
+    /// The gradients of a step: of `total`, except the lens's, which come from its own estimate
+    /// when it has one (`kernel.lens_pixels`).
+    fn gradients(&self, l: &StepLoss) -> Result<GradStore> {
+        let mut g = l.total.backward()?;
+        if let (Some(lens_loss), Some(BlurKernel::ThinLens(lens))) = (&l.lens, &self.model.kernel) {
+            let gl = lens_loss.backward()?;
+            for p in lens.params() {
+                g.remove(p);
+                if let Some(x) = gl.get(p) {
+                    g.insert(p, x.clone());
+                }
+            }
+        }
+        Ok(g)
     }
 
     /// Kernel-ray renders (layered DoF, or post-hoc for `no-layered`): full, dynamic and — with
     /// `kernel_cross_time` — warped; plus the alignment loss.
     #[allow(clippy::type_complexity)]
+    /// `kernel` sampled as `kcfg` says; `hold` detaches the kernel rays' geometry (the lens
+    /// trained by its own estimate, `kernel.lens_pixels`).
+    #[allow(clippy::too_many_arguments)]
     fn kernel_renders(
         &self,
-        b: &Batch,
+        (kernel, kcfg, hold): (&BlurKernel, &KernelConfig, bool),
+        frame: usize,
         pix: &Tensor,
         z: &Tensor,
         rng: &mut StdRng,
         cross: bool,
     ) -> Result<(Render, Render, Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let cfg = self.cfg;
-        let kernel = self.model.kernel.as_ref().expect("kernel on");
-        let pf = &self.frames[b.frame];
+        let pf = &self.frames[frame];
         let r = pix.dim(0)?;
         let s = cfg.samples;
         let k = kernel.points();
-        let noise = kernel.training_noise(rng, r, &cfg.kernel, self.data.width, &self.device)?;
+        let noise = kernel.training_noise(rng, r, kcfg, self.data.width, &self.device)?;
         let geom = KernelGeometry { width: self.data.width, height: self.data.height, fx: self.data.fx, fy: self.data.fy, near: self.norm.near };
-        let kr = kernel.forward(b.frame, pix, &geom, noise.as_ref())?;
-        let kpix = pix.unsqueeze(1)?.broadcast_add(&kr.offsets)?.reshape((r * k, 2))?;
-        let shift = kr.shift.reshape((r * k, 2))?;
+        let kr = kernel.forward(frame, pix, &geom, noise.as_ref())?;
+        let (offsets, shift) = if hold { (kr.offsets.detach(), kr.shift.detach()) } else { (kr.offsets.clone(), kr.shift.clone()) };
+        let kpix = pix.unsqueeze(1)?.broadcast_add(&offsets)?.reshape((r * k, 2))?;
+        let shift = shift.reshape((r * k, 2))?;
         // All kernel rays of a pixel share its strata: the same sample index is the same layer.
         let kz = z.unsqueeze(1)?.broadcast_as((r, k, s))?.reshape((r * k, s))?;
         let rays = ray_set(&kpix, Some(&shift), self.intr, &pf.c2w, &self.norm, &kz)?;
@@ -823,8 +886,8 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         let mut rng = step_rng(cfg.seed, step);
         let batch = trainer.sample_batch(step, &mut rng);
         let t_fwd = Instant::now();
-        let (loss, terms, mse) = trainer.losses(&batch, step, &mut rng)?;
-        let loss_v = loss.to_scalar::<f32>()?;
+        let losses = trainer.losses(&batch, step, &mut rng)?;
+        let loss_v = losses.total.to_scalar::<f32>()? + losses.lens.as_ref().map_or(Ok(0.0), |l| l.to_scalar::<f32>())?;
         let t_fwd = t_fwd.elapsed().as_secs_f64();
         let t_bwd = Instant::now();
         let mut bad: Option<String> = None;
@@ -832,7 +895,7 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         if !loss_v.is_finite() {
             bad = Some(format!("loss {loss_v}"));
         } else {
-            let g = loss.backward()?;
+            let g = trainer.gradients(&losses)?;
             let norm = adam.grad_norm(&g)?;
             if !norm.is_finite() {
                 bad = Some(format!("gradient norm {norm}"));
@@ -848,7 +911,7 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
                 let scale = if cfg.grad_clip > 0.0 && norm > cfg.grad_clip { cfg.grad_clip / norm } else { 1.0 };
                 adam.step(&g, lr, scale)?;
                 last_loss = loss_v;
-                last_psnr = psnr(mse.to_scalar::<f32>()?);
+                last_psnr = psnr(losses.mse.to_scalar::<f32>()?);
             }
             _ => {
                 let what = bad.unwrap_or_default();
@@ -880,7 +943,7 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
                 "step": st.step, "loss": last_loss, "psnr": last_psnr, "lr": lr,
                 "stage": stage_name(cfg, step), "elapsed_s": start.elapsed().as_secs_f64(),
             });
-            for (name, t) in &terms {
+            for (name, t) in &losses.terms {
                 rec[*name] = serde_json::json!(t.to_scalar::<f32>().unwrap_or(f32::NAN));
             }
             log.write(rec);
@@ -989,8 +1052,7 @@ pub fn gradient_norms(dataset: &Dataset, cfg: &TrainConfig, step: usize, device:
     let trainer = Trainer::new(dataset, cfg, device)?;
     let mut rng = step_rng(cfg.seed, step);
     let batch = trainer.sample_batch(step, &mut rng);
-    let (loss, _, _) = trainer.losses(&batch, step, &mut rng)?;
-    let grads = loss.backward()?;
+    let grads = trainer.gradients(&trainer.losses(&batch, step, &mut rng)?)?;
     let mut out = Vec::new();
     for (name, var) in trainer.model.named_vars() {
         let n = match grads.get(var.as_tensor()) {

@@ -55,6 +55,9 @@ fn every_trainable_variable_receives_a_gradient() {
     // Multiscale planes: the coarse plane sets learn too.
     planes.planes.scales = vec![1.0, 0.5];
     check_all_vars_get_gradient(&planes, 2 * planes.decay_iter, None);
+    // The dynamic field's frame volume (time layers and scene flow through the trilinear lookup).
+    planes.planes.frame_volume = true;
+    check_all_vars_get_gradient(&planes, 2 * planes.decay_iter, None);
     // The thin-lens kernel from step 0 with the opacity term (its aperture and focus learn).
     let mut lens = TrainConfig { kernel_start: Some(0), ..smoke() };
     lens.kernel.kind = d2rf_models::KernelKind::ThinLens;
@@ -67,6 +70,12 @@ fn every_trainable_variable_receives_a_gradient() {
     check_all_vars_get_gradient(&lens, 0, None);
     lens.kernel.aperture = d2rf_models::kernel::ApertureSampling::PairedCentre;
     check_all_vars_get_gradient(&lens, 0, None);
+    // The lens fitted apart from the fields (its own paired-centre estimate).
+    let mut still = lens.clone();
+    still.weights.still = 1.0;
+    check_all_vars_get_gradient(&still, 0, None);
+    let split = TrainConfig { kernel: d2rf_models::kernel::KernelConfig { aperture: d2rf_models::kernel::ApertureSampling::Fixed, points: 5, lens_pixels: 8, ..lens.kernel.clone() }, ..lens.clone() };
+    check_all_vars_get_gradient(&split, 0, None);
     // The disk integrated over the pixel grid on patches (aperture and focus learn through the
     // CoC radii), also with the dynamic pixels compared unblurred, after the hard mining stops.
     lens.kernel.aperture = d2rf_models::kernel::ApertureSampling::Dense;
@@ -80,6 +89,57 @@ fn every_trainable_variable_receives_a_gradient() {
         let cfg = TrainConfig { ablation: ab, ..smoke() };
         check_all_vars_get_gradient(&cfg, cfg.decay_iter, None);
     }
+}
+
+/// `kernel.lens_pixels` splits the two jobs of the thin lens's loss: the fields' gradients are
+/// those of the same lens held fixed (`kernel.lens`) — its own estimate reaches none of them, so
+/// they do not depend on how many pixels it uses — and the lens's gradients come from that
+/// estimate (they do).
+#[test]
+fn a_split_lens_fit_trains_the_fields_with_the_lens_held() {
+    let data = common::scene(4, 16, 12);
+    let mut split = TrainConfig { kernel_start: Some(0), ..smoke() };
+    split.kernel.kind = d2rf_models::KernelKind::ThinLens;
+    split.weights.opacity = 0.1;
+    split.kernel.lens_pixels = 8;
+    // The learned lens's initial value: c = 2 × the scaled radius, δ_t = ½.
+    let c = 2.0 * split.kernel.scaled(16).0;
+    let mut held = split.clone();
+    held.kernel.lens_pixels = 0;
+    held.kernel.lens = Some(d2rf_models::kernel::FixedLens { coc_px: c, focus: vec![0.5; 4] });
+    let fewer = TrainConfig { kernel: d2rf_models::kernel::KernelConfig { lens_pixels: 3, ..split.kernel.clone() }, ..split.clone() };
+    let norms = |cfg: &TrainConfig| -> std::collections::BTreeMap<String, f64> { gradient_norms(&data, cfg, 0, &Device::Cpu).unwrap().into_iter().collect() };
+    let (a, b, f) = (norms(&split), norms(&held), norms(&fewer));
+    let lens_vars = ["kernel.coc", "kernel.focus"];
+    for (name, g) in &a {
+        if lens_vars.contains(&name.as_str()) {
+            assert!(*g > 0.0 && !b.contains_key(name), "{name}: learned under the split, absent when held");
+            assert!((g - f[name]).abs() > 1e-6 * g, "{name}: the lens's gradient comes from its estimate ({g} vs {})", f[name]);
+        } else {
+            assert!((g - b[name]).abs() <= 1e-4 * g.max(1e-12), "{name}: {g} with the split, {} with the lens held", b[name]);
+            assert_eq!(*g, f[name], "{name}: the lens estimate reaches the fields");
+        }
+    }
+    assert_eq!(a.len(), b.len() + 2);
+}
+
+/// `weights.still` keeps the blend's dynamic share down outside the motion masks: trained with
+/// it, the share there (the logged `still` term) ends lower than without it.
+#[test]
+fn the_still_prior_leaves_the_static_pixels_to_the_static_field() {
+    let data = common::scene(4, 16, 12);
+    let share = |w: f64| {
+        let mut cfg = TrainConfig { iterations: 40, lr: 5e-3, log_every: 1, checkpoint_every: 40, ..smoke() };
+        cfg.weights.still = w;
+        let dir = tempfile::tempdir().unwrap();
+        train(&data, &cfg, dir.path(), &Device::Cpu, &mut quiet()).unwrap();
+        let log = std::fs::read_to_string(dir.path().join(d2rf_models::LOG_FILE)).unwrap();
+        let v: Vec<f64> = log.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["still"].as_f64()).collect();
+        assert_eq!(v.len(), 40, "the term is logged every step, whatever its weight");
+        v[v.len() - 5..].iter().sum::<f64>() / 5.0
+    };
+    let (free, kept) = (share(0.0), share(10.0));
+    assert!(kept < 0.5 * free, "dynamic share outside the masks: {kept} with the prior, {free} without");
 }
 
 fn weights(dir: &Path) -> Vec<(String, Vec<f32>)> {
