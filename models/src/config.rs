@@ -66,11 +66,14 @@ pub struct LossWeights {
     /// paper (its masks only pick the hard-mined rays); it keeps an expressive dynamic field
     /// (`planes.frame_volume`) from explaining static pixels frame by frame.
     pub still: f64,
+    /// Its counterpart inside the masks: 1 − the dynamic share, kept towards 0 (the movers are
+    /// the dynamic field's). Not in the paper.
+    pub moving: f64,
 }
 
 impl Default for LossWeights {
     fn default() -> Self {
-        Self { depth: 0.02, flow: 0.01, smooth: 0.1, sf_reg: 0.1, cycle: 1.0, prob_reg: 0.1, entropy: 1e-3, align: 0.1, align_end: 0.8, opacity: 0.0, tv: 0.0, still: 0.0 }
+        Self { depth: 0.02, flow: 0.01, smooth: 0.1, sf_reg: 0.1, cycle: 1.0, prob_reg: 0.1, entropy: 1e-3, align: 0.1, align_end: 0.8, opacity: 0.0, tv: 0.0, still: 0.0, moving: 0.0 }
     }
 }
 

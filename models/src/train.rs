@@ -503,13 +503,19 @@ impl<'a> Trainer<'a> {
             terms.push(("entropy", l.clone()));
             total = (total + (l * w.entropy)?)?;
         }
-        // The dynamic share outside the motion masks: logged whenever there are masks.
+        // The dynamic share outside the motion masks and the static share inside: logged
+        // whenever there are masks.
         if let (Some(still), true) = (&b.still, self.model.statics.is_some()) {
             let m = Tensor::from_vec(still.clone(), (r, 1), dev)?;
             let l = masked_mean(&dynamic_share, Some(&m))?;
             terms.push(("still", l.clone()));
             if w.still > 0.0 {
                 total = (total + (l * w.still)?)?;
+            }
+            let l = masked_mean(&dynamic_share.neg()?.affine(1.0, 1.0)?, Some(&m.neg()?.affine(1.0, 1.0)?))?;
+            terms.push(("moving", l.clone()));
+            if w.moving > 0.0 {
+                total = (total + (l * w.moving)?)?;
             }
         }
         if w.opacity > 0.0 {

@@ -38,7 +38,7 @@ fn sweep() {
     let data = common::scene(4, 16, 12);
     let base = TrainConfig { iterations: 300, log_every: 1, checkpoint_every: 1000, ablation: Ablation::NoDefocus, ..TrainConfig::preset("smoke").unwrap() };
     // No regulariser at all (the photometric terms only).
-    let bare = d2rf_models::LossWeights { depth: 0.0, flow: 0.0, smooth: 0.0, sf_reg: 0.0, cycle: 0.0, prob_reg: 0.0, entropy: 0.0, align: 0.0, align_end: 0.8, opacity: 0.0, tv: 0.0, still: 0.0 };
+    let bare = d2rf_models::LossWeights { depth: 0.0, flow: 0.0, smooth: 0.0, sf_reg: 0.0, cycle: 0.0, prob_reg: 0.0, entropy: 0.0, align: 0.0, align_end: 0.8, opacity: 0.0, tv: 0.0, still: 0.0, moving: 0.0 };
     let runs: Vec<(&str, TrainConfig)> = vec![
         ("bare", TrainConfig { raw_noise_std: 0.0, lr: 5e-3, weights: bare.clone(), ..base.clone() }),
         ("bare nostatic", TrainConfig { raw_noise_std: 0.0, lr: 5e-3, ablation: Ablation::NoStatic, weights: bare.clone(), ..base.clone() }),

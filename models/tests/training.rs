@@ -123,23 +123,28 @@ fn a_split_lens_fit_trains_the_fields_with_the_lens_held() {
     assert_eq!(a.len(), b.len() + 2);
 }
 
-/// `weights.still` keeps the blend's dynamic share down outside the motion masks: trained with
-/// it, the share there (the logged `still` term) ends lower than without it.
+/// `weights.still` keeps the blend's dynamic share down outside the motion masks and
+/// `weights.moving` keeps it up inside them: trained with each, its logged term (the share
+/// outside, one minus the share inside) ends lower than without it.
 #[test]
-fn the_still_prior_leaves_the_static_pixels_to_the_static_field() {
+fn the_mask_priors_give_static_pixels_to_the_static_field_and_movers_to_the_dynamic() {
     let data = common::scene(4, 16, 12);
-    let share = |w: f64| {
+    let terms = |still: f64, moving: f64| {
         let mut cfg = TrainConfig { iterations: 40, lr: 5e-3, log_every: 1, checkpoint_every: 40, ..smoke() };
-        cfg.weights.still = w;
+        (cfg.weights.still, cfg.weights.moving) = (still, moving);
         let dir = tempfile::tempdir().unwrap();
         train(&data, &cfg, dir.path(), &Device::Cpu, &mut quiet()).unwrap();
         let log = std::fs::read_to_string(dir.path().join(d2rf_models::LOG_FILE)).unwrap();
-        let v: Vec<f64> = log.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["still"].as_f64()).collect();
-        assert_eq!(v.len(), 40, "the term is logged every step, whatever its weight");
-        v[v.len() - 5..].iter().sum::<f64>() / 5.0
+        let last = |name: &str| {
+            let v: Vec<f64> = log.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?[name].as_f64()).collect();
+            assert_eq!(v.len(), 40, "{name} is logged every step, whatever its weight");
+            v[v.len() - 5..].iter().sum::<f64>() / 5.0
+        };
+        (last("still"), last("moving"))
     };
-    let (free, kept) = (share(0.0), share(10.0));
-    assert!(kept < 0.5 * free, "dynamic share outside the masks: {kept} with the prior, {free} without");
+    let (free, still, moving) = (terms(0.0, 0.0), terms(10.0, 0.0), terms(0.0, 10.0));
+    assert!(still.0 < 0.5 * free.0, "dynamic share outside the masks: {} with the prior, {} without", still.0, free.0);
+    assert!(moving.1 < 0.5 * free.1, "static share inside the masks: {} with the prior, {} without", moving.1, free.1);
 }
 
 fn weights(dir: &Path) -> Vec<(String, Vec<f32>)> {
