@@ -589,11 +589,10 @@ impl<'a> Trainer<'a> {
     }
 
     /// Kernel-ray renders (layered DoF, or post-hoc for `no-layered`): full, dynamic and — with
-    /// `kernel_cross_time` — warped; plus the alignment loss.
+    /// `kernel_cross_time` — warped; plus the alignment loss. `kernel` is sampled as `kcfg` says;
+    /// `hold` detaches the kernel rays' geometry (the lens trained by its own estimate,
+    /// `kernel.lens_pixels`).
     #[allow(clippy::type_complexity)]
-    /// `kernel` sampled as `kcfg` says; `hold` detaches the kernel rays' geometry (the lens
-    /// trained by its own estimate, `kernel.lens_pixels`).
-    #[allow(clippy::too_many_arguments)]
     fn kernel_renders(
         &self,
         (kernel, kcfg, hold): (&BlurKernel, &KernelConfig, bool),
