@@ -309,7 +309,9 @@ impl TrainConfig {
         if self.kernel.aperture == ApertureSampling::Paired && (self.kernel.points < 2 || self.kernel.points % 2 == 1) {
             return bad("kernel.aperture paired needs an even number of kernel.points (two estimates of K/2)");
         }
-        if self.kernel.aperture == ApertureSampling::PairedCentre && (self.kernel.points < 4 || self.kernel.points % 2 == 1) {
+        // Two estimates, each the centre ray and K/2 − 1 more points.
+        let paired_centre_points = |k: usize| !(k < 4 || k % 2 == 1);
+        if self.kernel.aperture == ApertureSampling::PairedCentre && !paired_centre_points(self.kernel.points) {
             return bad("kernel.aperture paired-centre needs an even number of kernel.points ≥ 4 (two estimates of the centre and K/2 − 1 points)");
         }
         if let Some(lens) = &self.kernel.lens {
@@ -324,7 +326,7 @@ impl TrainConfig {
             if self.kernel.kind != KernelKind::ThinLens || self.kernel.lens.is_some() || self.kernel.aperture == ApertureSampling::Dense {
                 return bad("kernel.lens_pixels needs a learned thin lens (kernel.kind thin-lens, no kernel.lens) with kernel rays (not aperture dense)");
             }
-            if self.kernel.lens_points < 4 || self.kernel.lens_points % 2 == 1 {
+            if !paired_centre_points(self.kernel.lens_points) {
                 return bad("kernel.lens_points must be even and ≥ 4 (two estimates of the centre and K/2 − 1 points)");
             }
         }

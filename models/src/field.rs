@@ -304,16 +304,17 @@ pub enum Representation {
     Planes,
 }
 
-/// The grids of one scale: its grid points along x, y, z, t and, per grid, its axes (0..3 = x, y,
-/// z, 3 = t; two for a plane, three for a volume) and values (Π R_axis, C), row-major over them.
-struct PlaneSet {
-    res: [usize; 4],
-    planes: Vec<(Vec<usize>, Tensor)>,
+/// One feature grid: its axes as (coordinate column 0..3 = x, y, z, t, grid points along it) —
+/// two for a plane, three for a volume — and its values (Π points, C), row-major over the axes.
+struct Grid {
+    axes: Vec<(usize, usize)>,
+    values: Tensor,
 }
 
 pub struct PlaneField {
     cfg: PlaneConfig,
-    scales: Vec<PlaneSet>,
+    /// The grids of each scale (their features multiplied within a scale).
+    scales: Vec<Vec<Grid>>,
     decode: Linear,
     sigma: Linear,
     aux: Linear,
@@ -335,18 +336,19 @@ impl PlaneField {
         let mut scales = Vec::new();
         for (i, &scale) in cfg.scales.iter().enumerate() {
             let res = PlaneConfig::scaled(res, scale);
-            let mut planes = Vec::new();
+            let mut set = Vec::new();
             for axes in &grids {
-                let cells: usize = axes.iter().map(|&a| res[a]).product();
+                let axes: Vec<(usize, usize)> = axes.iter().map(|&a| (a, res[a])).collect();
+                let cells: usize = axes.iter().map(|&(_, r)| r).product();
                 let kind = if axes.len() == 2 { "plane" } else { "volume" };
-                let tag: String = axes.iter().map(|a| a.to_string()).collect();
+                let tag: String = axes.iter().map(|(a, _)| a.to_string()).collect();
                 // The first scale keeps the single-scale names (checkpoints stay loadable).
                 let name = if i == 0 { format!("{kind}_{tag}") } else { format!("{kind}_{tag}_s{i}") };
                 // Multiplicative combination: start near 1 (K-planes: space U(0.1, 0.5), time 1).
-                let g = pb.get((cells, cfg.channels), &name, crate::params::Init::UniformIn(0.9, 1.1))?;
-                planes.push((axes.clone(), g));
+                let values = pb.get((cells, cfg.channels), &name, crate::params::Init::UniformIn(0.9, 1.1))?;
+                set.push(Grid { axes, values });
             }
-            scales.push(PlaneSet { res, planes });
+            scales.push(set);
         }
         let c = cfg.channels * cfg.scales.len();
         let h = cfg.hidden;
@@ -370,11 +372,10 @@ impl Field for PlaneField {
             None => pts.clone(),
         };
         let mut feats = Vec::with_capacity(self.scales.len());
-        for PlaneSet { res, planes } in &self.scales {
+        for set in &self.scales {
             let mut feat: Option<Tensor> = None;
-            for (axes, grid) in planes {
-                let axes: Vec<(usize, usize)> = axes.iter().map(|&a| (a, res[a])).collect();
-                let f = crate::grid::lookup(grid, &coords, &axes)?;
+            for grid in set {
+                let f = crate::grid::lookup(&grid.values, &coords, &grid.axes)?;
                 feat = Some(match feat {
                     None => f,
                     Some(p) => (p * f)?,
@@ -395,12 +396,11 @@ impl Field for PlaneField {
     /// points along each of its axes, summed over the grids.
     fn roughness(&self) -> Result<Option<Tensor>> {
         let mut total: Option<Tensor> = None;
-        for (res, axes, grid) in self.scales.iter().flat_map(|set| set.planes.iter().map(move |(a, g)| (&set.res, a, g))) {
-            let mut dims: Vec<usize> = axes.iter().map(|&a| res[a]).collect();
+        for grid in self.scales.iter().flatten() {
+            let mut dims: Vec<usize> = grid.axes.iter().map(|&(_, r)| r).collect();
             dims.push(self.cfg.channels);
-            let g = grid.reshape(dims.as_slice())?;
-            for (k, &a) in axes.iter().enumerate() {
-                let r = res[a];
+            let g = grid.values.reshape(dims.as_slice())?;
+            for (k, &(_, r)) in grid.axes.iter().enumerate() {
                 let l = (g.narrow(k, 1, r - 1)? - g.narrow(k, 0, r - 1)?)?.sqr()?.mean_all()?;
                 total = Some(match total {
                     None => l,

@@ -97,13 +97,23 @@ impl Lookup {
         })
     }
 
+    /// The derivative of corner `m`'s weight by the fraction along axis `d`.
+    fn weight_slope(&self, k: &Corners, m: usize, d: usize) -> f32 {
+        let mut w = if self.upper(m, d) { 1.0 } else { -1.0 };
+        for a in (0..self.n).filter(|&a| a != d) {
+            w *= if self.upper(m, a) { k.frac[a] } else { 1.0 - k.frac[a] };
+        }
+        w
+    }
+
     fn upper(&self, m: usize, a: usize) -> bool {
         m >> (self.n - 1 - a) & 1 == 1
     }
 }
 
-fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg(format!("grid lookup: {what} must be contiguous")))?;
+/// The f32 values of a contiguous CPU tensor (`what` names it in the error).
+pub(crate) fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
+    let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg(format!("{what} must be contiguous")))?;
     Ok(&s.as_slice::<f32>()?[start..end])
 }
 
@@ -117,8 +127,8 @@ impl CustomOp2 for Lookup {
     }
 
     fn cpu_fwd(&self, gs: &CpuStorage, gl: &Layout, cs: &CpuStorage, cl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let grid = contiguous(gs, gl, "the grid")?;
-        let coords = contiguous(cs, cl, "the coordinates")?;
+        let grid = contiguous(gs, gl, "grid lookup: the grid")?;
+        let coords = contiguous(cs, cl, "grid lookup: the coordinates")?;
         let (_, c) = dims2(gl, "the grid")?;
         let (n, d) = dims2(cl, "the coordinates")?;
         let mut out = vec![0f32; n * c];
@@ -153,8 +163,8 @@ impl CustomOp2 for GridGrad {
     }
 
     fn cpu_fwd(&self, cs: &CpuStorage, cl: &Layout, gs: &CpuStorage, gl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let coords = contiguous(cs, cl, "the coordinates")?;
-        let grad = contiguous(gs, gl, "the gradient")?;
+        let coords = contiguous(cs, cl, "grid lookup: the coordinates")?;
+        let grad = contiguous(gs, gl, "grid lookup: the gradient")?;
         let (n, d) = dims2(cl, "the coordinates")?;
         let (_, c) = dims2(gl, "the gradient")?;
         let cells = self.op.cells();
@@ -184,9 +194,9 @@ impl CustomOp3 for CoordGrad {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let grid = contiguous(s1, l1, "the grid")?;
-        let coords = contiguous(s2, l2, "the coordinates")?;
-        let grad = contiguous(s3, l3, "the gradient")?;
+        let grid = contiguous(s1, l1, "grid lookup: the grid")?;
+        let coords = contiguous(s2, l2, "grid lookup: the coordinates")?;
+        let grad = contiguous(s3, l3, "grid lookup: the gradient")?;
         let (_, c) = dims2(l1, "the grid")?;
         let (n, d) = dims2(l2, "the coordinates")?;
         let op = &self.op;
@@ -196,21 +206,11 @@ impl CustomOp3 for CoordGrad {
             let g = &grad[p * c..(p + 1) * c];
             // d output / d fraction_a = Σ_corners ±(the other axes' weights) · corner value.
             let mut dfrac = [0f32; MAX_AXES];
-            for m in 0..1usize << op.n {
-                let mut row = k.base;
-                for a in 0..op.n {
-                    if op.upper(m, a) {
-                        row += op.strides[a];
-                    }
-                }
+            for (m, (row, _)) in op.weighted_rows(&k).enumerate() {
                 let v = &grid[row * c..(row + 1) * c];
                 let gv: f32 = g.iter().zip(v).map(|(g, v)| g * v).sum();
                 for (a, df) in dfrac.iter_mut().enumerate().take(op.n) {
-                    let mut w = if op.upper(m, a) { 1.0 } else { -1.0 };
-                    for b in (0..op.n).filter(|&b| b != a) {
-                        w *= if op.upper(m, b) { k.frac[b] } else { 1.0 - k.frac[b] };
-                    }
-                    *df += w * gv;
+                    *df += op.weight_slope(&k, m, a) * gv;
                 }
             }
             for a in 0..op.n {

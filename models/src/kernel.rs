@@ -265,26 +265,19 @@ impl ThinLensKernel {
                 (Tensor::new(&[[(lens.coc_px / (2.0 * radius)).ln()]], dev)?, Tensor::from_vec(logit, (frames, 1), dev)?)
             }
         };
-        Ok(Self {
-            coc,
-            focus,
-            radius,
-            points: cfg.points,
-            paired: matches!(cfg.aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre),
-            centre: cfg.aperture != ApertureSampling::Paired,
-        })
+        let (paired, centre) = Self::sampling(cfg.aperture);
+        Ok(Self { coc, focus, radius, points: cfg.points, paired, centre })
     }
 
     /// The same lens sampled with `points` aperture points placed by `aperture`.
     pub fn with_aperture(&self, points: usize, aperture: ApertureSampling) -> Self {
-        Self {
-            coc: self.coc.clone(),
-            focus: self.focus.clone(),
-            radius: self.radius,
-            points,
-            paired: matches!(aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre),
-            centre: aperture != ApertureSampling::Paired,
-        }
+        let (paired, centre) = Self::sampling(aperture);
+        Self { coc: self.coc.clone(), focus: self.focus.clone(), radius: self.radius, points, paired, centre }
+    }
+
+    /// Whether `aperture` draws two estimates, and whether point 0 of each is the centre ray.
+    fn sampling(aperture: ApertureSampling) -> (bool, bool) {
+        (matches!(aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre), aperture != ApertureSampling::Paired)
     }
 
     /// The lens's parameters: the CoC scale and the per-frame focus logits.

@@ -7,6 +7,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Tensor, Var};
 
 use crate::error::Result;
+use crate::grid::contiguous;
 
 pub struct Adam {
     names: Vec<String>,
@@ -148,11 +149,6 @@ fn f32_slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> candle_co
     }
 }
 
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a [f32]> {
-    let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg(format!("adam: {what} must be contiguous")))?;
-    Ok(&s.as_slice::<f32>()?[start..end])
-}
-
 /// In place: m ← β·m + (1 − β)·(s·g), or with `square` v ← β·v + (1 − β)·(s·g)².
 struct Moment {
     beta: f32,
@@ -167,7 +163,7 @@ impl InplaceOp2 for Moment {
 
     fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
         let m = f32_slice_mut(s1, l1, "the moment")?;
-        let g = f32_slice(s2, l2, "the gradient")?;
+        let g = contiguous(s2, l2, "adam: the gradient")?;
         if m.len() != g.len() {
             candle_core::bail!("adam: moment of {} values, gradient of {}", m.len(), g.len());
         }
@@ -194,7 +190,7 @@ impl InplaceOp3 for Update {
 
     fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<()> {
         let p = f32_slice_mut(s1, l1, "the parameter")?;
-        let (m, v) = (f32_slice(s2, l2, "the first moment")?, f32_slice(s3, l3, "the second moment")?);
+        let (m, v) = (contiguous(s2, l2, "adam: the first moment")?, contiguous(s3, l3, "adam: the second moment")?);
         if m.len() != p.len() || v.len() != p.len() {
             candle_core::bail!("adam: parameter of {} values, moments of {} and {}", p.len(), m.len(), v.len());
         }
