@@ -322,12 +322,12 @@ impl TrainConfig {
                 return bad("kernel.lens: coc_px must be > 0 and every focus in (0, 1)");
             }
         }
-        if self.kernel.lens_pixels > 0 {
-            if self.kernel.kind != KernelKind::ThinLens || self.kernel.lens.is_some() || self.kernel.aperture == ApertureSampling::Dense {
-                return bad("kernel.lens_pixels needs a learned thin lens (kernel.kind thin-lens, no kernel.lens) with kernel rays (not aperture dense)");
+        if self.kernel.lens_fit.steps > 0 {
+            if !paired_centre_points(self.kernel.lens_fit.points) {
+                return bad("kernel.lens_fit.points must be even and ≥ 4 (two estimates of the centre and K/2 − 1 points)");
             }
-            if !paired_centre_points(self.kernel.lens_points) {
-                return bad("kernel.lens_points must be even and ≥ 4 (two estimates of the centre and K/2 − 1 points)");
+            if !(self.kernel.lens_fit.radius_px > 0.0 && self.kernel.lens_fit.radius_px.is_finite()) || !(self.kernel.lens_fit.tv >= 0.0 && self.kernel.lens_fit.tv.is_finite()) {
+                return bad("kernel.lens_fit: radius_px must be > 0 and tv ≥ 0");
             }
         }
         if self.kernel.aperture == ApertureSampling::Dense && (self.kernel.patch == 0 || !(self.kernel.margin_px > 0.0 && self.kernel.margin_px.is_finite())) {
@@ -337,6 +337,29 @@ impl TrainConfig {
             return bad("field depth must be > 0");
         }
         Ok(())
+    }
+
+    /// The config of the thin lens's own run (`kernel.lens_fit`), or None where this run fits no
+    /// lens first: no steps asked, a lens given, or no learned thin lens in the model (the
+    /// `no-defocus` and `no-kernel-opt` ablations, the sparse kernel). The fit keeps the
+    /// ablation, the schedule's shape and the seed; its learning rate decays over its own steps.
+    pub fn lens_fit_run(&self) -> Option<TrainConfig> {
+        let fit = &self.kernel.lens_fit;
+        let learns_lens = self.kernel.kind == KernelKind::ThinLens && self.kernel.lens.is_none() && self.ablation.uses_kernel() && self.ablation != Ablation::NoKernelOpt;
+        if fit.steps == 0 || !learns_lens {
+            return None;
+        }
+        let mut c = self.clone();
+        c.iterations = fit.steps;
+        c.lr_decay_steps = 0;
+        c.stop_after = None;
+        c.kernel.aperture = ApertureSampling::PairedCentre;
+        c.kernel.points = fit.points;
+        c.kernel.radius_px = fit.radius_px;
+        c.kernel.lens_fit.steps = 0;
+        c.weights.tv = fit.tv;
+        c.planes.frame_volume = false;
+        Some(c)
     }
 
     /// The learning rate at `step` (before any rollback factor).

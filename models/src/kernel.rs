@@ -47,13 +47,32 @@ pub struct KernelConfig {
     pub dynamic_blur: bool,
     /// Thin lens: a known lens, held fixed instead of learned (None: learned).
     pub lens: Option<FixedLens>,
-    /// Thin lens, learned: 0 trains the lens and the fields by one loss; n > 0 splits the two
-    /// jobs — the photometric terms through `aperture` train the fields with the lens held, and
-    /// a `paired-centre` estimate of `lens_points` points on n of the batch's random pixels
-    /// trains the lens alone (README "Measured").
-    pub lens_pixels: usize,
-    /// The points of that lens estimate (even, ≥ 4).
-    pub lens_points: usize,
+    /// Thin lens, learned: fitted first by a run of its own, then held fixed (as `lens`) in the
+    /// run that trains the fields (README "Measured").
+    pub lens_fit: LensFit,
+}
+
+/// The thin lens's own run: the config it trains is the main one with the `paired-centre`
+/// aperture of `points` points starting at `radius_px`, total variation `tv` on the planes and
+/// no frame volume (the volume takes part of the per-frame defocus and the lens comes out too
+/// small); only its lens is kept.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LensFit {
+    /// Steps of that run (0: no run of its own; the lens is learned with the fields).
+    pub steps: usize,
+    /// Its aperture points (even, ≥ 4: two estimates of the centre and K/2 − 1 points).
+    pub points: usize,
+    /// Its starting CoC radius, pixels at `reference_width` (its aperture's prior scale).
+    pub radius_px: f32,
+    /// Its total-variation weight (`weights.tv`).
+    pub tv: f64,
+}
+
+impl Default for LensFit {
+    fn default() -> Self {
+        Self { steps: 0, points: 6, radius_px: 30.0, tv: 0.001 }
+    }
 }
 
 /// A thin lens given, not learned: the CoC scale c in pixels of the training images and the focus
@@ -109,7 +128,7 @@ pub struct KernelGeometry {
 
 impl Default for KernelConfig {
     fn default() -> Self {
-        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, aperture: ApertureSampling::Fixed, patch: 8, margin_px: 28.0, dynamic_blur: true, lens: None, lens_pixels: 0, lens_points: 6 }
+        Self { points: 5, radius_px: 10.0, reference_width: 940.0, jitter_px: 0.15, hidden: 64, depth: 4, embed_dim: 32, kind: KernelKind::Sparse, aperture: ApertureSampling::Fixed, patch: 8, margin_px: 28.0, dynamic_blur: true, lens: None, lens_fit: LensFit::default() }
     }
 }
 
@@ -265,24 +284,10 @@ impl ThinLensKernel {
                 (Tensor::new(&[[(lens.coc_px / (2.0 * radius)).ln()]], dev)?, Tensor::from_vec(logit, (frames, 1), dev)?)
             }
         };
-        let (paired, centre) = Self::sampling(cfg.aperture);
+        // Two estimates or one; point 0 of each the centre ray (all but `paired`).
+        let paired = matches!(cfg.aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre);
+        let centre = cfg.aperture != ApertureSampling::Paired;
         Ok(Self { coc, focus, radius, points: cfg.points, paired, centre })
-    }
-
-    /// The same lens sampled with `points` aperture points placed by `aperture`.
-    pub fn with_aperture(&self, points: usize, aperture: ApertureSampling) -> Self {
-        let (paired, centre) = Self::sampling(aperture);
-        Self { coc: self.coc.clone(), focus: self.focus.clone(), radius: self.radius, points, paired, centre }
-    }
-
-    /// Whether `aperture` draws two estimates, and whether point 0 of each is the centre ray.
-    fn sampling(aperture: ApertureSampling) -> (bool, bool) {
-        (matches!(aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre), aperture != ApertureSampling::Paired)
-    }
-
-    /// The lens's parameters: the CoC scale and the per-frame focus logits.
-    pub fn params(&self) -> [&Tensor; 2] {
-        [&self.coc, &self.focus]
     }
 
     /// The CoC scale c (pixels) and the focus δ_t of `frame`, as (1, 1, 1) tensors.

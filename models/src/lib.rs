@@ -51,7 +51,7 @@ pub use config::{Ablation, LossWeights, TrainConfig};
 pub use data::{Dataset, Frame};
 pub use error::{Error, Result};
 pub use field::{DensityActivation, Field, MlpConfig, PlaneConfig, Representation};
-pub use kernel::{KernelConfig, KernelKind};
+pub use kernel::{FixedLens, KernelConfig, KernelKind, LensFit};
 pub use train::{export, latest_checkpoint, scene_normalization, train, ModelMeta, TrainProgress, TrainSummary, LOG_FILE, MODEL_DIR};
 pub use trained::{RenderOutput, TrainedModel};
 

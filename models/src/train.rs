@@ -16,7 +16,6 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -28,7 +27,7 @@ use crate::config::{Ablation, TrainConfig};
 use crate::data::Dataset;
 use crate::error::{io_err, Error, Result};
 use crate::blur::PatchLayout;
-use crate::kernel::{ApertureSampling, BlurKernel, KernelConfig, KernelGeometry, ThinLensKernel};
+use crate::kernel::{BlurKernel, FixedLens, KernelGeometry, ThinLensKernel};
 use crate::loss::{blend_entropy, masked_mae, masked_mean, masked_mse, psnr, ssi_depth_loss, Render};
 use crate::optim::Adam;
 use crate::render::{
@@ -39,6 +38,8 @@ use crate::scene::{ray_set, to_world, Blended, Evaluated, RaySet, SceneModel, Wa
 pub const LOG_FILE: &str = "train_log.jsonl";
 pub const CHECKPOINT_DIR: &str = "checkpoints";
 pub const MODEL_DIR: &str = "model";
+/// Where `kernel.lens_fit`'s own run lives inside a run directory.
+pub const LENS_FIT_DIR: &str = "lens-fit";
 pub const MODEL_WEIGHTS: &str = "model.safetensors";
 pub const MODEL_META: &str = "model.json";
 /// Bumped when the checkpoint or model format changes.
@@ -75,6 +76,10 @@ pub struct TrainSummary {
     pub nonfinite_events: usize,
     /// Where the final model was written (when completed).
     pub model_dir: Option<PathBuf>,
+    /// The thin lens the run learned (None for other kernels and a lens held fixed).
+    pub lens: Option<FixedLens>,
+    /// Seconds of the lens's own run (`kernel.lens_fit`; included in `seconds`), 0 without one.
+    pub lens_fit_seconds: f64,
 }
 
 /// What the model directory's `model.json` holds.
@@ -186,13 +191,11 @@ struct Trainer<'a> {
     device: Device,
 }
 
-/// A step's loss: the total, its named terms, the reconstruction MSE reported as PSNR and, with
-/// `kernel.lens_pixels`, the lens's own loss (its gradient reaches the lens alone).
+/// A step's loss: the total, its named terms and the reconstruction MSE reported as PSNR.
 struct StepLoss {
     total: Tensor,
     terms: Terms,
     mse: Tensor,
-    lens: Option<Tensor>,
 }
 
 fn step_rng(seed: u64, step: usize) -> StdRng {
@@ -245,6 +248,18 @@ impl<'a> Trainer<'a> {
         let model = SceneModel::new(cfg, n, (data.width, data.height), device)?;
         let intr = Intrinsics { fx: data.fx, fy: data.fy, cx: data.cx, cy: data.cy };
         Ok(Self { cfg, data, norm, intr, frames, model, device: device.clone() })
+    }
+
+    /// The thin lens being learned: its CoC scale and every frame's focus (None for other
+    /// kernels and a lens held fixed).
+    fn learned_lens(&self) -> Result<Option<FixedLens>> {
+        match &self.model.kernel {
+            Some(BlurKernel::ThinLens(k)) if self.cfg.kernel.lens.is_none() => {
+                let per_frame = (0..self.frames.len()).map(|f| k.lens(f)).collect::<Result<Vec<_>>>()?;
+                Ok(Some(FixedLens { coc_px: per_frame.first().map_or(0.0, |l| l.0), focus: per_frame.iter().map(|l| l.1).collect() }))
+            }
+            _ => Ok(None),
+        }
     }
 
     fn sample_batch(&self, step: usize, rng: &mut StdRng) -> Batch {
@@ -397,14 +412,6 @@ impl<'a> Trainer<'a> {
         // supervised pixels only (the first `n_rand` from random pixels, the rest hard-mined).
         let kernel_on = cfg.kernel_active(step) && self.model.kernel.is_some();
         let cross = cfg.ablation.uses_cross_time();
-        // `kernel.lens_pixels`: the lens's own estimate (paired-centre points), kept apart.
-        let lens_fit = match &self.model.kernel {
-            Some(BlurKernel::ThinLens(lens)) if kernel_on && cfg.kernel.lens_pixels > 0 && b.patches.is_none() => {
-                let kcfg = KernelConfig { points: cfg.kernel.lens_points, aperture: ApertureSampling::PairedCentre, ..cfg.kernel.clone() };
-                Some((BlurKernel::ThinLens(lens.with_aperture(kcfg.points, kcfg.aperture)), kcfg))
-            }
-            _ => None,
-        };
         let (gt_ph, w_dd_ph, full_ph, dyn_ph, n_rand) = match &b.patches {
             Some(l) => {
                 let at = |x: &Tensor| x.narrow(0, 0, l.supervised.len() + b.n_hard);
@@ -417,7 +424,7 @@ impl<'a> Trainer<'a> {
                 let (full, dy) = self.dense_renders(b, layout, lens, &centre, (&full_c, &w_full), &dyn_c, rng)?;
                 (Render::One(full), Render::One(dy), None, None, None)
             }
-            (_, Some(kernel)) if kernel_on => self.kernel_renders((kernel, &cfg.kernel, lens_fit.is_some()), b.frame, &pix, &z, rng, cross)?,
+            (_, Some(kernel)) if kernel_on => self.kernel_renders(kernel, b.frame, &pix, &z, rng, cross)?,
             _ => (Render::One(full_c.clone()), Render::One(dyn_c.rgb.clone()), None, None, None),
         };
         let (rgb_full, rgb_dy) = if kernel_on && !cfg.kernel.dynamic_blur {
@@ -559,43 +566,15 @@ impl<'a> Trainer<'a> {
                 total = (total + (a * w.align)?)?;
             }
         }
-        let lens = match &lens_fit {
-            Some((kernel, kcfg)) => {
-                let n = cfg.kernel.lens_pixels.min(n_rand);
-                let (full, ..) = self.kernel_renders((kernel, kcfg, false), b.frame, &pix.narrow(0, 0, n)?, &z.narrow(0, 0, n)?, rng, false)?;
-                let l = full.loss(&gt.narrow(0, 0, n)?, None)?;
-                terms.push(("lens", l.detach()));
-                Some(l)
-            }
-            None => None,
-        };
-        Ok(StepLoss { total, terms, mse: mse_report, lens })
-    }
-
-    /// The gradients of a step: of `total`, except the lens's, which come from its own estimate
-    /// when it has one (`kernel.lens_pixels`).
-    fn gradients(&self, l: &StepLoss) -> Result<GradStore> {
-        let mut g = l.total.backward()?;
-        if let (Some(lens_loss), Some(BlurKernel::ThinLens(lens))) = (&l.lens, &self.model.kernel) {
-            let gl = lens_loss.backward()?;
-            for p in lens.params() {
-                g.remove(p);
-                if let Some(x) = gl.get(p) {
-                    g.insert(p, x.clone());
-                }
-            }
-        }
-        Ok(g)
+        Ok(StepLoss { total, terms, mse: mse_report })
     }
 
     /// Kernel-ray renders (layered DoF, or post-hoc for `no-layered`): full, dynamic and — with
-    /// `kernel_cross_time` — warped; plus the alignment loss. `kernel` is sampled as `kcfg` says;
-    /// `hold` detaches the kernel rays' geometry (the lens trained by its own estimate,
-    /// `kernel.lens_pixels`).
+    /// `kernel_cross_time` — warped; plus the alignment loss.
     #[allow(clippy::type_complexity)]
     fn kernel_renders(
         &self,
-        (kernel, kcfg, hold): (&BlurKernel, &KernelConfig, bool),
+        kernel: &BlurKernel,
         frame: usize,
         pix: &Tensor,
         z: &Tensor,
@@ -607,10 +586,10 @@ impl<'a> Trainer<'a> {
         let r = pix.dim(0)?;
         let s = cfg.samples;
         let k = kernel.points();
-        let noise = kernel.training_noise(rng, r, kcfg, self.data.width, &self.device)?;
+        let noise = kernel.training_noise(rng, r, &cfg.kernel, self.data.width, &self.device)?;
         let geom = KernelGeometry { width: self.data.width, height: self.data.height, fx: self.data.fx, fy: self.data.fy, near: self.norm.near };
         let kr = kernel.forward(frame, pix, &geom, noise.as_ref())?;
-        let (offsets, shift) = if hold { (kr.offsets.detach(), kr.shift.detach()) } else { (kr.offsets.clone(), kr.shift.clone()) };
+        let (offsets, shift) = (&kr.offsets, &kr.shift);
         let kpix = pix.unsqueeze(1)?.broadcast_add(&offsets)?.reshape((r * k, 2))?;
         let shift = shift.reshape((r * k, 2))?;
         // All kernel rays of a pixel share its strata: the same sample index is the same layer.
@@ -860,9 +839,41 @@ impl Log {
 
 /// Train D²RF on `dataset` in `run_dir` (resuming from its newest checkpoint) and write the
 /// final model to `run_dir/model/`. `on_progress` is called every `cfg.log_every` steps.
+/// Train `cfg` on `dataset`, checkpointing under `run_dir` (a rerun resumes). With
+/// `kernel.lens_fit`, the thin lens is first fitted by a run of its own (under `run_dir/lens-fit`,
+/// resumable too) and then held fixed while the fields are trained; progress and `stop_after`
+/// count the steps of both runs.
 pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Device, on_progress: &mut dyn FnMut(&TrainProgress)) -> Result<TrainSummary> {
     cfg.validate()?;
     dataset.validate()?;
+    let Some(mut fit_cfg) = cfg.lens_fit_run() else {
+        return train_run(dataset, cfg, run_dir, device, on_progress);
+    };
+    let fit_steps = fit_cfg.iterations;
+    let total = fit_steps + cfg.iterations;
+    let stop = cfg.stop_after.unwrap_or(usize::MAX).min(total);
+    fit_cfg.stop_after = Some(stop.min(fit_steps));
+    let fit = train_run(dataset, &fit_cfg, &run_dir.join(LENS_FIT_DIR), device, &mut |p| on_progress(&TrainProgress { iterations: total, stage: "lens", ..p.clone() }))?;
+    let lens = match (&fit.lens, fit.completed) {
+        (Some(lens), true) => lens.clone(),
+        _ => return Ok(TrainSummary { iterations: total, model_dir: None, lens_fit_seconds: fit.seconds, ..fit }),
+    };
+    let mut main = cfg.clone();
+    main.kernel.lens = Some(lens.clone());
+    main.kernel.lens_fit.steps = 0;
+    main.stop_after = Some(stop - fit_steps);
+    let mut s = train_run(dataset, &main, run_dir, device, &mut |p| on_progress(&TrainProgress { step: p.step + fit_steps, iterations: total, ..p.clone() }))?;
+    s.lens = Some(lens);
+    s.lens_fit_seconds = fit.seconds;
+    s.seconds += fit.seconds;
+    s.steps_run += fit.steps_run;
+    s.seconds_per_step = if s.steps_run > 0 { s.seconds / s.steps_run as f64 } else { 0.0 };
+    s.nonfinite_events += fit.nonfinite_events;
+    Ok(s)
+}
+
+/// One training run of `cfg` (the whole of `train` without `kernel.lens_fit`).
+fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Device, on_progress: &mut dyn FnMut(&TrainProgress)) -> Result<TrainSummary> {
     fs::create_dir_all(run_dir).map_err(io_err(run_dir))?;
     let trainer = Trainer::new(dataset, cfg, device)?;
     let mut adam = Adam::new(trainer.model.named_vars())?;
@@ -892,7 +903,7 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         let batch = trainer.sample_batch(step, &mut rng);
         let t_fwd = Instant::now();
         let losses = trainer.losses(&batch, step, &mut rng)?;
-        let loss_v = losses.total.to_scalar::<f32>()? + losses.lens.as_ref().map_or(Ok(0.0), |l| l.to_scalar::<f32>())?;
+        let loss_v = losses.total.to_scalar::<f32>()?;
         let t_fwd = t_fwd.elapsed().as_secs_f64();
         let t_bwd = Instant::now();
         let mut bad: Option<String> = None;
@@ -900,7 +911,7 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         if !loss_v.is_finite() {
             bad = Some(format!("loss {loss_v}"));
         } else {
-            let g = trainer.gradients(&losses)?;
+            let g = losses.total.backward()?;
             let norm = adam.grad_norm(&g)?;
             if !norm.is_finite() {
                 bad = Some(format!("gradient norm {norm}"));
@@ -951,6 +962,9 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
             for (name, t) in &losses.terms {
                 rec[*name] = serde_json::json!(t.to_scalar::<f32>().unwrap_or(f32::NAN));
             }
+            if let Some(lens) = trainer.learned_lens()? {
+                rec["coc_px"] = serde_json::json!(lens.coc_px);
+            }
             log.write(rec);
             on_progress(&TrainProgress {
                 step: st.step,
@@ -979,9 +993,10 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
     }
     let completed = st.step >= cfg.iterations;
     let model_dir = if completed { Some(write_model(run_dir, &trainer, st.step)?) } else { None };
+    let lens = trainer.learned_lens()?;
     let steps_run = st.step - first_step;
     let seconds = start.elapsed().as_secs_f64();
-    log.write(serde_json::json!({"event": if completed { "done" } else { "stopped" }, "step": st.step, "seconds": seconds}));
+    log.write(serde_json::json!({"event": if completed { "done" } else { "stopped" }, "step": st.step, "seconds": seconds, "lens": lens}));
     Ok(TrainSummary {
         step: st.step,
         iterations: cfg.iterations,
@@ -994,6 +1009,8 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         final_psnr: last_psnr,
         nonfinite_events: events,
         model_dir,
+        lens,
+        lens_fit_seconds: 0.0,
     })
 }
 
@@ -1057,7 +1074,7 @@ pub fn gradient_norms(dataset: &Dataset, cfg: &TrainConfig, step: usize, device:
     let trainer = Trainer::new(dataset, cfg, device)?;
     let mut rng = step_rng(cfg.seed, step);
     let batch = trainer.sample_batch(step, &mut rng);
-    let grads = trainer.gradients(&trainer.losses(&batch, step, &mut rng)?)?;
+    let grads = trainer.losses(&batch, step, &mut rng)?.total.backward()?;
     let mut out = Vec::new();
     for (name, var) in trainer.model.named_vars() {
         let n = match grads.get(var.as_tensor()) {

@@ -70,12 +70,10 @@ fn every_trainable_variable_receives_a_gradient() {
     check_all_vars_get_gradient(&lens, 0, None);
     lens.kernel.aperture = d2rf_models::kernel::ApertureSampling::PairedCentre;
     check_all_vars_get_gradient(&lens, 0, None);
-    // The lens fitted apart from the fields (its own paired-centre estimate).
+    // The blend's mask prior outside the motion masks.
     let mut still = lens.clone();
     still.weights.still = 1.0;
     check_all_vars_get_gradient(&still, 0, None);
-    let split = TrainConfig { kernel: d2rf_models::kernel::KernelConfig { aperture: d2rf_models::kernel::ApertureSampling::Fixed, points: 5, lens_pixels: 8, ..lens.kernel.clone() }, ..lens.clone() };
-    check_all_vars_get_gradient(&split, 0, None);
     // The disk integrated over the pixel grid on patches (aperture and focus learn through the
     // CoC radii), also with the dynamic pixels compared unblurred, after the hard mining stops.
     lens.kernel.aperture = d2rf_models::kernel::ApertureSampling::Dense;
@@ -91,36 +89,41 @@ fn every_trainable_variable_receives_a_gradient() {
     }
 }
 
-/// `kernel.lens_pixels` splits the two jobs of the thin lens's loss: the fields' gradients are
-/// those of the same lens held fixed (`kernel.lens`) — its own estimate reaches none of them, so
-/// they do not depend on how many pixels it uses — and the lens's gradients come from that
-/// estimate (they do).
+/// `kernel.lens_fit`: the lens is fitted by a run of its own (paired-centre, from its own
+/// radius), then held fixed by the run that trains the fields, which stores it in its model;
+/// interrupted inside either run, training resumes to the same weights. Without a learned
+/// thin lens (`no-defocus`) there is no fit.
 #[test]
-fn a_split_lens_fit_trains_the_fields_with_the_lens_held() {
+fn a_lens_fitted_first_is_held_by_the_fields_run_and_resumes_exactly() {
     let data = common::scene(4, 16, 12);
-    let mut split = TrainConfig { kernel_start: Some(0), ..smoke() };
-    split.kernel.kind = d2rf_models::KernelKind::ThinLens;
-    split.weights.opacity = 0.1;
-    split.kernel.lens_pixels = 8;
-    // The learned lens's initial value: c = 2 × the scaled radius, δ_t = ½.
-    let c = 2.0 * split.kernel.scaled(16).0;
-    let mut held = split.clone();
-    held.kernel.lens_pixels = 0;
-    held.kernel.lens = Some(d2rf_models::kernel::FixedLens { coc_px: c, focus: vec![0.5; 4] });
-    let fewer = TrainConfig { kernel: d2rf_models::kernel::KernelConfig { lens_pixels: 3, ..split.kernel.clone() }, ..split.clone() };
-    let norms = |cfg: &TrainConfig| -> std::collections::BTreeMap<String, f64> { gradient_norms(&data, cfg, 0, &Device::Cpu).unwrap().into_iter().collect() };
-    let (a, b, f) = (norms(&split), norms(&held), norms(&fewer));
-    let lens_vars = ["kernel.coc", "kernel.focus"];
-    for (name, g) in &a {
-        if lens_vars.contains(&name.as_str()) {
-            assert!(*g > 0.0 && !b.contains_key(name), "{name}: learned under the split, absent when held");
-            assert!((g - f[name]).abs() > 1e-6 * g, "{name}: the lens's gradient comes from its estimate ({g} vs {})", f[name]);
-        } else {
-            assert!((g - b[name]).abs() <= 1e-4 * g.max(1e-12), "{name}: {g} with the split, {} with the lens held", b[name]);
-            assert_eq!(*g, f[name], "{name}: the lens estimate reaches the fields");
-        }
+    let mut cfg = TrainConfig { kernel_start: Some(0), iterations: 8, checkpoint_every: 4, ..smoke() };
+    cfg.kernel.kind = d2rf_models::KernelKind::ThinLens;
+    cfg.weights.opacity = 0.1;
+    cfg.kernel.lens_fit = d2rf_models::LensFit { steps: 6, ..Default::default() };
+    let a = tempfile::tempdir().unwrap();
+    let sa = train(&data, &cfg, a.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert!(sa.completed && sa.step == 8 && sa.steps_run == 14, "{sa:?}");
+    let lens = sa.lens.clone().expect("the fitted lens");
+    assert_eq!(lens.focus.len(), 4);
+    let start = 2.0 * d2rf_models::KernelConfig { radius_px: cfg.kernel.lens_fit.radius_px, ..cfg.kernel.clone() }.scaled(16).0;
+    assert!(lens.coc_px > 0.0 && (lens.coc_px - start).abs() > 1e-4 && lens.focus.iter().any(|d| (*d - 0.5).abs() > 1e-5), "the fit moved the lens: {lens:?}");
+    assert!(sa.lens_fit_seconds > 0.0 && sa.seconds >= sa.lens_fit_seconds);
+    let model = TrainedModel::load(&a.path().join("model"), &Device::Cpu).unwrap();
+    assert_eq!(model.meta.config.kernel.lens.as_ref(), Some(&lens), "the fields' run holds the fitted lens");
+    let (c2, d2) = model.lens(2).unwrap().expect("a thin lens");
+    assert!((c2 - lens.coc_px).abs() < 1e-4 * lens.coc_px && (d2 - lens.focus[2]).abs() < 1e-5, "{c2} {d2} vs {lens:?}");
+    let b = tempfile::tempdir().unwrap();
+    for stop in [3, 10] {
+        let s = train(&data, &TrainConfig { stop_after: Some(stop), ..cfg.clone() }, b.path(), &Device::Cpu, &mut quiet()).unwrap();
+        assert!(!s.completed && s.model_dir.is_none(), "stopped at {stop}: {s:?}");
     }
-    assert_eq!(a.len(), b.len() + 2);
+    let sb = train(&data, &cfg, b.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert!(sb.completed && sb.resumed_from == Some(4) && sb.steps_run == 4, "{sb:?}");
+    assert_eq!(weights(a.path()), weights(b.path()), "resumed across the fit and the fields' run");
+    let nd = TrainConfig { ablation: Ablation::NoDefocus, ..cfg.clone() };
+    let c = tempfile::tempdir().unwrap();
+    let sc = train(&data, &nd, c.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert!(sc.completed && sc.steps_run == 8 && sc.lens.is_none() && !c.path().join(d2rf_models::train::LENS_FIT_DIR).exists());
 }
 
 /// `weights.still` keeps the blend's dynamic share down outside the motion masks and
