@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::field::{DensityActivation, MlpConfig, PlaneConfig, Representation};
-use crate::kernel::{ApertureSampling, KernelConfig, KernelKind};
+use crate::kernel::{ApertureSampling, KernelConfig, KernelKind, LensFit};
 
 /// The paper's ablations (Table 2) plus the NSFF-like baseline.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -203,11 +203,13 @@ impl TrainConfig {
     }
 
     /// The CPU default: factorised planes at one grid point per pixel (several times faster to fit
-    /// than the paper's MLPs on a CPU: measured in the crate docs), 24 samples, 2000 steps; the
-    /// depth prior is kept strong (0.1) for the first 1000 steps. The blur model is the thin lens
-    /// (aperture + per-frame focus), on from step 0 so the fields never learn the blur themselves,
-    /// with the opacity term that keeps them opaque (README "Measured": the paper's schedule —
-    /// kernel after a warm-up — leaves the blur in the fields).
+    /// than the paper's MLPs on a CPU: measured in the crate docs), the dynamic field's time planes
+    /// as one frame volume, 24 samples, 2000 steps; the depth prior is kept strong (0.1) for the
+    /// first 1000 steps. The blur model is the thin lens (aperture + per-frame focus), fitted first
+    /// by a 2000-step run of its own and then held, on from step 0 so the fields never learn the
+    /// blur themselves, with the opacity term that keeps them opaque (README "Measured": the
+    /// paper's schedule — kernel after a warm-up — leaves the blur in the fields; a lens learned
+    /// with the frame volume comes out too small).
     pub fn fast() -> Self {
         let field = MlpConfig { depth: 4, width: 64, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
         Self {
@@ -225,8 +227,8 @@ impl TrainConfig {
             grad_clip: 10.0,
             raw_noise_std: 1.0,
             representation: Representation::Planes,
-            planes: PlaneConfig::default(),
-            kernel: KernelConfig { hidden: 32, depth: 2, embed_dim: 16, kind: KernelKind::ThinLens, ..KernelConfig::default() },
+            planes: PlaneConfig { frame_volume: true, ..PlaneConfig::default() },
+            kernel: KernelConfig { hidden: 32, depth: 2, embed_dim: 16, kind: KernelKind::ThinLens, lens_fit: LensFit { steps: 2000, ..LensFit::default() }, ..KernelConfig::default() },
             kernel_cross_time: false,
             chain: false,
             static_field: field.clone(),
@@ -359,6 +361,9 @@ impl TrainConfig {
         c.kernel.lens_fit.steps = 0;
         c.weights.tv = fit.tv;
         c.planes.frame_volume = false;
+        // No hard-mined rays: the movers they over-represent sit off the fit's focus wherever
+        // its dynamic geometry is off, and pull the lens towards less blur (README "Measured").
+        c.hard_rays = 0;
         Some(c)
     }
 

@@ -838,8 +838,7 @@ impl Log {
 }
 
 /// Train D²RF on `dataset` in `run_dir` (resuming from its newest checkpoint) and write the
-/// final model to `run_dir/model/`. `on_progress` is called every `cfg.log_every` steps.
-/// Train `cfg` on `dataset`, checkpointing under `run_dir` (a rerun resumes). With
+/// final model to `run_dir/model/`; `on_progress` is called every `cfg.log_every` steps. With
 /// `kernel.lens_fit`, the thin lens is first fitted by a run of its own (under `run_dir/lens-fit`,
 /// resumable too) and then held fixed while the fields are trained; progress and `stop_after`
 /// count the steps of both runs.
