@@ -207,9 +207,10 @@ impl TrainConfig {
     /// as one frame volume, 24 samples, 2000 steps; the depth prior is kept strong (0.1) for the
     /// first 1000 steps. The blur model is the thin lens (aperture + per-frame focus), fitted first
     /// by a 2000-step run of its own and then held, on from step 0 so the fields never learn the
-    /// blur themselves, with the opacity term that keeps them opaque (README "Measured": the
-    /// paper's schedule — kernel after a warm-up — leaves the blur in the fields; a lens learned
-    /// with the frame volume comes out too small).
+    /// blur themselves, with the opacity term that keeps them opaque; the pixels the dynamic field
+    /// renders are compared unblurred (README "Measured": the paper's schedule — kernel after a
+    /// warm-up — leaves the blur in the fields; a lens learned with the frame volume comes out too
+    /// small; the blurred comparison loses the mover to the static field more often).
     pub fn fast() -> Self {
         let field = MlpConfig { depth: 4, width: 64, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
         Self {
@@ -228,7 +229,7 @@ impl TrainConfig {
             raw_noise_std: 1.0,
             representation: Representation::Planes,
             planes: PlaneConfig { frame_volume: true, ..PlaneConfig::default() },
-            kernel: KernelConfig { hidden: 32, depth: 2, embed_dim: 16, kind: KernelKind::ThinLens, lens_fit: LensFit { steps: 2000, ..LensFit::default() }, ..KernelConfig::default() },
+            kernel: KernelConfig { hidden: 32, depth: 2, embed_dim: 16, kind: KernelKind::ThinLens, lens_fit: LensFit { steps: 2000, ..LensFit::default() }, dynamic_blur: false, ..KernelConfig::default() },
             kernel_cross_time: false,
             chain: false,
             static_field: field.clone(),
