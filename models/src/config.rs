@@ -364,7 +364,9 @@ impl TrainConfig {
         c.planes.frame_volume = false;
         // No hard-mined rays: the movers they over-represent sit off the fit's focus wherever
         // its dynamic geometry is off, and pull the lens towards less blur (README "Measured").
+        // Every pixel is compared through the lens, the dynamic field's too.
         c.hard_rays = 0;
+        c.kernel.dynamic_blur = true;
         Some(c)
     }
 
