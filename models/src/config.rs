@@ -206,11 +206,12 @@ impl TrainConfig {
     /// than the paper's MLPs on a CPU: measured in the crate docs), the dynamic field's time planes
     /// as one frame volume, 24 samples, 2000 steps; the depth prior is kept strong (0.1) for the
     /// first 1000 steps. The blur model is the thin lens (aperture + per-frame focus), fitted first
-    /// by a 2000-step run of its own and then held, on from step 0 so the fields never learn the
-    /// blur themselves, with the opacity term that keeps them opaque; the pixels the dynamic field
-    /// renders are compared unblurred (README "Measured": the paper's schedule — kernel after a
-    /// warm-up — leaves the blur in the fields; a lens learned with the frame volume comes out too
-    /// small; the blurred comparison loses the mover to the static field more often).
+    /// by a 2000-step run of its own (kernel on from step 0, so its fields never learn the blur)
+    /// and then held, with the opacity term that keeps the fields opaque; the fields' run compares
+    /// its first 300 steps and the pixels the dynamic field renders unblurred (README "Measured":
+    /// the paper's schedule with a learned kernel leaves the blur in the fields; a lens learned
+    /// with the frame volume comes out too small; without the warm-up and with the dynamic
+    /// pixels blurred the static field takes the mover more often).
     pub fn fast() -> Self {
         let field = MlpConfig { depth: 4, width: 64, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
         Self {
@@ -219,7 +220,9 @@ impl TrainConfig {
             decay_iter: 1000,
             rays: 192,
             hard_rays: 64,
-            kernel_start: Some(0),
+            // The fields' run: 300 pinhole steps first (the lens is held, so they cannot teach the
+            // fields a wrong blur; the mover forms in the dynamic field as without a kernel).
+            kernel_start: Some(300),
             // 192 + 64 hard-mined pixels, as the warm-up of `no-defocus`, each with 5 kernel rays.
             kernel_rays: 192,
             late_rays: 64,
@@ -367,6 +370,7 @@ impl TrainConfig {
         // Every pixel is compared through the lens, the dynamic field's too.
         c.hard_rays = 0;
         c.kernel.dynamic_blur = true;
+        c.kernel_start = Some(0);
         Some(c)
     }
 

@@ -55,8 +55,8 @@ pub struct KernelConfig {
 /// The thin lens's own run: the config it trains is the main one with the `paired-centre`
 /// aperture of `points` points starting at `radius_px`, total variation `tv` on the planes, no
 /// frame volume (the volume takes part of the per-frame defocus and the lens comes out too
-/// small), no hard-mined rays (the movers pull it smaller too) and `dynamic_blur`; only its lens
-/// is kept.
+/// small), no hard-mined rays (the movers pull it smaller too), `dynamic_blur` and the kernel
+/// from step 0; only its lens is kept.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct LensFit {
