@@ -374,6 +374,11 @@ impl TrainConfig {
         Some(c)
     }
 
+    /// Steps `train` runs in all: the lens fit's (`lens_fit_run`) and this run's.
+    pub fn total_steps(&self) -> usize {
+        self.iterations + self.lens_fit_run().map_or(0, |f| f.iterations)
+    }
+
     /// The learning rate at `step` (before any rollback factor).
     pub fn lr_at(&self, step: usize) -> f64 {
         let period = if self.lr_decay_steps == 0 { self.iterations } else { self.lr_decay_steps };

@@ -589,9 +589,8 @@ impl<'a> Trainer<'a> {
         let noise = kernel.training_noise(rng, r, &cfg.kernel, self.data.width, &self.device)?;
         let geom = KernelGeometry { width: self.data.width, height: self.data.height, fx: self.data.fx, fy: self.data.fy, near: self.norm.near };
         let kr = kernel.forward(frame, pix, &geom, noise.as_ref())?;
-        let (offsets, shift) = (&kr.offsets, &kr.shift);
-        let kpix = pix.unsqueeze(1)?.broadcast_add(&offsets)?.reshape((r * k, 2))?;
-        let shift = shift.reshape((r * k, 2))?;
+        let kpix = pix.unsqueeze(1)?.broadcast_add(&kr.offsets)?.reshape((r * k, 2))?;
+        let shift = kr.shift.reshape((r * k, 2))?;
         // All kernel rays of a pixel share its strata: the same sample index is the same layer.
         let kz = z.unsqueeze(1)?.broadcast_as((r, k, s))?.reshape((r * k, s))?;
         let rays = ray_set(&kpix, Some(&shift), self.intr, &pf.c2w, &self.norm, &kz)?;
@@ -849,7 +848,7 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         return train_run(dataset, cfg, run_dir, device, on_progress);
     };
     let fit_steps = fit_cfg.iterations;
-    let total = fit_steps + cfg.iterations;
+    let total = cfg.total_steps();
     let stop = cfg.stop_after.unwrap_or(usize::MAX).min(total);
     fit_cfg.stop_after = Some(stop.min(fit_steps));
     let fit = train_run(dataset, &fit_cfg, &run_dir.join(LENS_FIT_DIR), device, &mut |p| on_progress(&TrainProgress { iterations: total, stage: "lens", ..p.clone() }))?;

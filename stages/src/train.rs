@@ -58,8 +58,8 @@ impl Stage for Train {
         cfg.validate().map_err(|e| StageError::Params(format!("train: {e}")))?;
         let device = device(&device_name)?;
         let dataset = load_dataset(ctx)?;
-        // A lens fitted first (`kernel.lens_fit`) adds its steps: the callback gives the total.
-        ctx.progress.set_length((cfg.iterations + cfg.lens_fit_run().map_or(0, |f| f.iterations)) as u64);
+        // With `kernel.lens_fit`, the lens's own run counts too.
+        ctx.progress.set_length(cfg.total_steps() as u64);
         let mut on_progress = |p: &d2rf_models::TrainProgress| {
             ctx.progress.set_position(p.step as u64);
             ctx.progress.set_message(format!("{} loss {:.4} psnr {:.2}", p.stage, p.loss, p.psnr));
