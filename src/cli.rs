@@ -165,6 +165,10 @@ pub struct BenchModelArgs {
     /// The synth scene's seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Training seeds (`train.seed`): every variant is trained once per seed, and the table and
+    /// the goals' differences use the means over them (one run's PSNR swings by a few tenths).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub train_seeds: Vec<u64>,
     #[arg(long)]
     pub json: bool,
 }

@@ -306,18 +306,25 @@ fn demo_end_to_end_smoke() {
 fn bench_model_trains_and_scores_each_variant() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("bm");
-    let o = d2rf(&["bench", "model", "--dir", dir.to_str().unwrap(), "--preset", "smoke", "--variants", "full,oracle", "--json"]);
+    let o = d2rf(&["bench", "model", "--dir", dir.to_str().unwrap(), "--preset", "smoke", "--variants", "full,oracle", "--train-seeds", "0,1", "--json"]);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{out}\n{err}");
     let v: Value = serde_json::from_str(&out).unwrap();
-    let variants = v["variants"].as_array().unwrap();
-    assert_eq!(variants.iter().map(|r| r["variant"].as_str().unwrap()).collect::<Vec<_>>(), ["full", "oracle"]);
-    for r in variants {
+    let runs = v["runs"].as_array().unwrap();
+    let names: Vec<String> = runs.iter().map(|r| format!("{}/{}", r["variant"].as_str().unwrap(), r["seed"])).collect();
+    assert_eq!(names, ["full/0", "oracle/0", "full/1", "oracle/1"]);
+    for r in runs {
         assert!(r["psnr"].as_f64().is_some_and(|p| p.is_finite() && p > 5.0), "{r}");
         assert!(r["train_s"].as_f64().unwrap() > 0.0 && r["peak_rss_mib"].as_f64().unwrap() > 10.0, "{r}");
     }
+    // Two seeds train two different models; each variant's row is the mean of its two runs.
+    assert_ne!(runs[0]["psnr"], runs[2]["psnr"]);
+    let variants = v["variants"].as_array().unwrap();
+    let mean = |i: usize, j: usize| (runs[i]["psnr"].as_f64().unwrap() + runs[j]["psnr"].as_f64().unwrap()) / 2.0;
+    assert_eq!(variants[0]["runs"], 2);
+    assert!((variants[0]["psnr"].as_f64().unwrap() - mean(0, 2)).abs() < 1e-9 && (variants[1]["psnr"].as_f64().unwrap() - mean(1, 3)).abs() < 1e-9);
     let gap = v["oracle_minus_full_db"].as_f64().unwrap();
-    assert!((gap - (variants[1]["psnr"].as_f64().unwrap() - variants[0]["psnr"].as_f64().unwrap())).abs() < 1e-9);
+    assert!((gap - (mean(1, 3) - mean(0, 2))).abs() < 1e-9);
     assert!(dir.join("results.json").exists() && dir.join("scene-sharp/scene.json").exists());
     // An unknown variant is a usage error.
     let o = d2rf(&["bench", "model", "--dir", dir.to_str().unwrap(), "--variants", "full,bogus"]);

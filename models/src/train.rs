@@ -61,11 +61,12 @@ pub struct TrainProgress {
 /// What a `train` call did.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainSummary {
-    /// Step reached (== iterations when complete).
+    /// Step reached (== iterations when complete). With a lens fit (`kernel.lens_fit`), steps
+    /// and iterations count both runs: the fit's steps first, then the fields' run's.
     pub step: usize,
     pub iterations: usize,
     pub completed: bool,
-    /// Step the run resumed from, if a checkpoint was found.
+    /// Step the run resumed from, if a checkpoint was found (counted as `step`).
     pub resumed_from: Option<usize>,
     pub steps_run: usize,
     pub seconds: f64,
@@ -861,6 +862,10 @@ pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
     main.kernel.lens_fit.steps = 0;
     main.stop_after = Some(stop - fit_steps);
     let mut s = train_run(dataset, &main, run_dir, device, &mut |p| on_progress(&TrainProgress { step: p.step + fit_steps, iterations: total, ..p.clone() }))?;
+    // Steps count over both runs, as the progress does: the fit's, then the fields' run's.
+    s.step += fit_steps;
+    s.iterations = total;
+    s.resumed_from = s.resumed_from.map(|r| r + fit_steps).or(fit.resumed_from);
     s.lens = Some(lens);
     s.lens_fit_seconds = fit.seconds;
     s.seconds += fit.seconds;

@@ -102,7 +102,7 @@ fn a_lens_fitted_first_is_held_by_the_fields_run_and_resumes_exactly() {
     cfg.kernel.lens_fit = d2rf_models::LensFit { steps: 6, ..Default::default() };
     let a = tempfile::tempdir().unwrap();
     let sa = train(&data, &cfg, a.path(), &Device::Cpu, &mut quiet()).unwrap();
-    assert!(sa.completed && sa.step == 8 && sa.steps_run == 14, "{sa:?}");
+    assert!(sa.completed && sa.step == 14 && sa.iterations == 14 && sa.steps_run == 14, "{sa:?}");
     let lens = sa.lens.clone().expect("the fitted lens");
     assert_eq!(lens.focus.len(), 4);
     let start = 2.0 * d2rf_models::KernelConfig { radius_px: cfg.kernel.lens_fit.radius_px, ..cfg.kernel.clone() }.scaled(16).0;
@@ -115,10 +115,10 @@ fn a_lens_fitted_first_is_held_by_the_fields_run_and_resumes_exactly() {
     let b = tempfile::tempdir().unwrap();
     for stop in [3, 10] {
         let s = train(&data, &TrainConfig { stop_after: Some(stop), ..cfg.clone() }, b.path(), &Device::Cpu, &mut quiet()).unwrap();
-        assert!(!s.completed && s.model_dir.is_none(), "stopped at {stop}: {s:?}");
+        assert!(!s.completed && s.model_dir.is_none() && s.step == stop && s.iterations == 14, "stopped at {stop}: {s:?}");
     }
     let sb = train(&data, &cfg, b.path(), &Device::Cpu, &mut quiet()).unwrap();
-    assert!(sb.completed && sb.resumed_from == Some(4) && sb.steps_run == 4, "{sb:?}");
+    assert!(sb.completed && sb.resumed_from == Some(10) && sb.steps_run == 4, "{sb:?}");
     assert_eq!(weights(a.path()), weights(b.path()), "resumed across the fit and the fields' run");
     let nd = TrainConfig { ablation: Ablation::NoDefocus, ..cfg.clone() };
     let c = tempfile::tempdir().unwrap();

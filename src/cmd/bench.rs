@@ -133,14 +133,14 @@ fn read_json(path: &Path) -> Result<serde_json::Value> {
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
-/// One trained and scored variant of `d2rf bench model`.
-fn model_variant(a: &crate::cli::BenchModelArgs, variant: &str, scene: &Path, sharp: &Path) -> Result<serde_json::Value> {
-    let ws = a.dir.join(format!("ws-{variant}"));
+/// One trained and scored run of `d2rf bench model`: `variant` trained with `train.seed = seed`.
+fn model_variant(a: &crate::cli::BenchModelArgs, variant: &str, seed: u64, scene: &Path, sharp: &Path) -> Result<serde_json::Value> {
+    let ws = a.dir.join(format!("ws-{variant}-seed{seed}"));
     let src = if variant == "oracle" { sharp } else { scene };
     let path = |p: &Path| p.to_str().map(str::to_string).context("a UTF-8 path");
     let mut args: Vec<String> = vec!["pipeline".into(), "run".into(), path(&src.join("video.mp4"))?, "-w".into(), path(&ws)?];
     args.extend(["--poses".into(), path(&src.join("transforms.json"))?, "--preset".into(), a.preset.clone()]);
-    args.extend(["--set".into(), "render.video_frames=0".into()]);
+    args.extend(["--set".into(), "render.video_frames=0".into(), "--set".into(), format!("train.seed={seed}")]);
     if !matches!(variant, "full" | "oracle") {
         args.extend(["--ablation".into(), variant.to_string()]);
     }
@@ -155,7 +155,7 @@ fn model_variant(a: &crate::cli::BenchModelArgs, variant: &str, scene: &Path, sh
     let render = read_json(&super::tools::current_artifact(&ws, "render")?.join("summary.json"))?;
     let m = &eval["renders"]["mean"];
     Ok(json!({
-        "variant": variant,
+        "variant": variant, "seed": seed,
         "psnr": m["psnr"], "ssim": m["ssim"], "psnr_dynamic": m["psnr_dynamic"], "ssim_dynamic": m["ssim_dynamic"],
         "train_s": train["seconds"], "s_per_step": train["seconds_per_step"], "steps": train["step"],
         "peak_rss_mib": train["peak_rss_mib"], "render_s_per_frame": render["seconds_per_frame"],
@@ -163,11 +163,31 @@ fn model_variant(a: &crate::cli::BenchModelArgs, variant: &str, scene: &Path, sh
     }))
 }
 
-/// `d2rf bench model`: every variant on the main synth scene, then the goals' differences.
+/// The columns of `d2rf bench model`'s table: each run's, and their means over seeds.
+const MODEL_COLUMNS: [&str; 8] = ["psnr", "ssim", "psnr_dynamic", "ssim_dynamic", "train_s", "s_per_step", "render_s_per_frame", "peak_rss_mib"];
+
+/// The mean of each column over a variant's runs that succeeded (None where none did).
+fn model_mean(variant: &str, runs: &[serde_json::Value]) -> serde_json::Value {
+    let ok: Vec<&serde_json::Value> = runs.iter().filter(|r| r["variant"] == variant && r.get("error").is_none()).collect();
+    let mut m = serde_json::Map::new();
+    m.insert("variant".into(), json!(variant));
+    m.insert("runs".into(), json!(ok.len()));
+    for c in MODEL_COLUMNS {
+        let v: Vec<f64> = ok.iter().filter_map(|r| r[c].as_f64()).collect();
+        m.insert(c.into(), if v.is_empty() { serde_json::Value::Null } else { json!(v.iter().sum::<f64>() / v.len() as f64) });
+    }
+    serde_json::Value::Object(m)
+}
+
+/// `d2rf bench model`: every variant on the main synth scene, once per training seed, then the
+/// goals' differences of the means.
 pub fn model(a: crate::cli::BenchModelArgs) -> Result<ExitCode> {
     const KNOWN: [&str; 7] = ["full", "no-layered", "no-kernel-opt", "no-static", "no-cross-time", "no-defocus", "oracle"];
     if let Some(v) = a.variants.iter().find(|v| !KNOWN.contains(&v.as_str())) {
         return Err(super::UsageError(format!("unknown variant `{v}` (one of {})", KNOWN.join(", "))).into());
+    }
+    if a.train_seeds.is_empty() {
+        return Err(super::UsageError("--train-seeds needs at least one seed".into()).into());
     }
     std::fs::create_dir_all(&a.dir)?;
     let (scene, sharp) = (a.dir.join("scene"), a.dir.join("scene-sharp"));
@@ -180,39 +200,42 @@ pub fn model(a: crate::cli::BenchModelArgs) -> Result<ExitCode> {
         }
     }
     let t0 = Instant::now();
-    // Popped from the back: the first variants listed start first.
-    let queue = std::sync::Mutex::new(a.variants.iter().enumerate().rev().collect::<Vec<_>>());
-    let results = std::sync::Mutex::new(vec![None; a.variants.len()]);
+    // Seed-major, so every variant's first seed finishes before any second one; popped from the back.
+    let jobs: Vec<(&str, u64)> = a.train_seeds.iter().flat_map(|&s| a.variants.iter().map(move |v| (v.as_str(), s))).collect();
+    let queue = std::sync::Mutex::new(jobs.iter().copied().enumerate().rev().collect::<Vec<_>>());
+    let results = std::sync::Mutex::new(vec![None; jobs.len()]);
     std::thread::scope(|s| {
         for _ in 0..a.jobs.max(1) {
             s.spawn(|| loop {
-                let Some((i, v)) = queue.lock().expect("queue").pop() else { break };
-                let r = model_variant(&a, v, &scene, &sharp);
+                let Some((i, (v, seed))) = queue.lock().expect("queue").pop() else { break };
+                let r = model_variant(&a, v, seed, &scene, &sharp);
                 if !a.json {
                     match &r {
-                        Ok(r) => eprintln!("{v}: {:.2} dB after {:.0} s", r["psnr"].as_f64().unwrap_or(f64::NAN), r["train_s"].as_f64().unwrap_or(f64::NAN)),
-                        Err(e) => eprintln!("{v}: failed: {e:#}"),
+                        Ok(r) => eprintln!("{v} (seed {seed}): {:.2} dB after {:.0} s", r["psnr"].as_f64().unwrap_or(f64::NAN), r["train_s"].as_f64().unwrap_or(f64::NAN)),
+                        Err(e) => eprintln!("{v} (seed {seed}): failed: {e:#}"),
                     }
                 }
                 results.lock().expect("results")[i] = Some(r.map_err(|e| format!("{e:#}")));
             });
         }
     });
-    let results: Vec<serde_json::Value> = results
+    let runs: Vec<serde_json::Value> = results
         .into_inner()
         .expect("results")
         .into_iter()
-        .zip(&a.variants)
-        .map(|(r, v)| match r {
+        .zip(&jobs)
+        .map(|(r, (v, seed))| match r {
             Some(Ok(j)) => j,
-            Some(Err(e)) => json!({"variant": v, "error": e}),
-            None => json!({"variant": v, "error": "not run"}),
+            Some(Err(e)) => json!({"variant": v, "seed": seed, "error": e}),
+            None => json!({"variant": v, "seed": seed, "error": "not run"}),
         })
         .collect();
-    let psnr = |name: &str| results.iter().find(|r| r["variant"] == name).and_then(|r| r["psnr"].as_f64());
+    let means: Vec<serde_json::Value> = a.variants.iter().map(|v| model_mean(v, &runs)).collect();
+    let psnr = |name: &str| means.iter().find(|r| r["variant"] == name).and_then(|r| r["psnr"].as_f64());
     let gap = |x: &str, y: &str| Some(psnr(x)? - psnr(y)?);
     let report = json!({
-        "preset": a.preset, "set": a.set, "wall_s": t0.elapsed().as_secs_f64(), "variants": results,
+        "preset": a.preset, "set": a.set, "train_seeds": a.train_seeds, "wall_s": t0.elapsed().as_secs_f64(),
+        "runs": runs, "variants": means,
         "full_minus_no_defocus_db": gap("full", "no-defocus"), "oracle_minus_full_db": gap("oracle", "full"),
         "goals": {"full_minus_no_defocus_db": ">= 1.5", "oracle_minus_full_db": "<= 1.0", "train_s": "<= 2700"},
     });
@@ -222,18 +245,25 @@ pub fn model(a: crate::cli::BenchModelArgs) -> Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let f = |v: &serde_json::Value, d: usize| v.as_f64().map(|x| format!("{x:.d$}")).unwrap_or_else(|| "-".into());
-    println!("{:<14} {:>7} {:>6} {:>9} {:>9} {:>8} {:>7} {:>9} {:>9}", "variant", "PSNR", "SSIM", "PSNR(dyn)", "SSIM(dyn)", "train s", "s/step", "render s", "peak MiB");
-    for r in &results {
-        if let Some(e) = r["error"].as_str() {
-            println!("{:<14} failed: {e}", r["variant"].as_str().unwrap_or("?"));
-            continue;
-        }
+    println!("{:<22} {:>7} {:>6} {:>9} {:>9} {:>8} {:>7} {:>9} {:>9}", "variant", "PSNR", "SSIM", "PSNR(dyn)", "SSIM(dyn)", "train s", "s/step", "render s", "peak MiB");
+    let row = |name: String, r: &serde_json::Value| {
         println!(
-            "{:<14} {:>7} {:>6} {:>9} {:>9} {:>8} {:>7} {:>9} {:>9}",
-            r["variant"].as_str().unwrap_or("?"),
+            "{name:<22} {:>7} {:>6} {:>9} {:>9} {:>8} {:>7} {:>9} {:>9}",
             f(&r["psnr"], 2), f(&r["ssim"], 3), f(&r["psnr_dynamic"], 2), f(&r["ssim_dynamic"], 3),
             f(&r["train_s"], 0), f(&r["s_per_step"], 3), f(&r["render_s_per_frame"], 2), f(&r["peak_rss_mib"], 0)
-        );
+        )
+    };
+    for r in &runs {
+        let name = format!("{} (seed {})", r["variant"].as_str().unwrap_or("?"), r["seed"]);
+        match r["error"].as_str() {
+            Some(e) => println!("{name:<22} failed: {e}"),
+            None => row(name, r),
+        }
+    }
+    if a.train_seeds.len() > 1 {
+        for m in &means {
+            row(format!("{} (mean of {})", m["variant"].as_str().unwrap_or("?"), m["runs"]), m);
+        }
     }
     println!("full − no-defocus: {} dB (goal ≥ +1.5); oracle − full: {} dB (goal ≤ 1.0)", f(&report["full_minus_no_defocus_db"], 2), f(&report["oracle_minus_full_db"], 2));
     println!("results: {}", a.dir.join("results.json").display());
