@@ -333,8 +333,9 @@ impl TrainConfig {
             if !paired_centre_points(self.kernel.lens_fit.points) {
                 return bad("kernel.lens_fit.points must be even and ≥ 4 (two estimates of the centre and K/2 − 1 points)");
             }
-            if !(self.kernel.lens_fit.radius_px > 0.0 && self.kernel.lens_fit.radius_px.is_finite()) || !(self.kernel.lens_fit.tv >= 0.0 && self.kernel.lens_fit.tv.is_finite()) {
-                return bad("kernel.lens_fit: radius_px must be > 0 and tv ≥ 0");
+            let f = &self.kernel.lens_fit;
+            if !(f.radius_px > 0.0 && f.radius_px.is_finite()) || !(f.tv >= 0.0 && f.tv.is_finite()) || !(f.still >= 0.0 && f.still.is_finite()) {
+                return bad("kernel.lens_fit: radius_px must be > 0, tv and still ≥ 0");
             }
         }
         if self.kernel.aperture == ApertureSampling::Dense && (self.kernel.patch == 0 || !(self.kernel.margin_px > 0.0 && self.kernel.margin_px.is_finite())) {
@@ -365,6 +366,7 @@ impl TrainConfig {
         c.kernel.radius_px = fit.radius_px;
         c.kernel.lens_fit.steps = 0;
         c.weights.tv = fit.tv;
+        c.weights.still = fit.still;
         c.planes.frame_volume = false;
         // No hard-mined rays: the movers they over-represent sit off the fit's focus wherever
         // its dynamic geometry is off, and pull the lens towards less blur (README "Measured").
@@ -403,5 +405,28 @@ impl TrainConfig {
     /// Whether the blur kernel is used at `step`.
     pub fn kernel_active(&self, step: usize) -> bool {
         self.ablation.uses_kernel() && step >= self.kernel_start()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernel::FixedLens;
+
+    /// `fast`'s lens fit is its own config with the fit's settings; nothing is fitted where the
+    /// lens is given or the model has none to learn.
+    #[test]
+    fn the_lens_fit_run_of_fast() {
+        let fast = TrainConfig::fast();
+        let fit = fast.lens_fit_run().expect("fast fits its lens first");
+        assert_eq!((fit.iterations, fit.kernel.points, fit.kernel.aperture), (2000, 6, ApertureSampling::PairedCentre));
+        assert_eq!((fit.hard_rays, fit.kernel_start, fit.planes.frame_volume, fit.kernel.dynamic_blur), (0, Some(0), false, true));
+        assert_eq!((fit.weights.tv, fit.weights.still, fit.kernel.lens_fit.steps), (0.001, 0.1, 0));
+        assert_eq!((fit.seed, fit.samples, fit.decay_iter), (fast.seed, fast.samples, fast.decay_iter));
+        assert_eq!(fast.total_steps(), fast.iterations + 2000);
+        let held = TrainConfig { kernel: KernelConfig { lens: Some(FixedLens { coc_px: 8.0, focus: vec![0.5] }), ..fast.kernel.clone() }, ..fast.clone() };
+        assert!(held.lens_fit_run().is_none() && held.total_steps() == fast.iterations);
+        assert!(TrainConfig { ablation: Ablation::NoDefocus, ..fast.clone() }.lens_fit_run().is_none());
+        assert!(TrainConfig { ablation: Ablation::NoKernelOpt, ..fast }.lens_fit_run().is_none());
     }
 }

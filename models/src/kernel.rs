@@ -55,8 +55,10 @@ pub struct KernelConfig {
 /// The thin lens's own run: the config it trains is the main one with the `paired-centre`
 /// aperture of `points` points starting at `radius_px`, total variation `tv` on the planes, no
 /// frame volume (the volume takes part of the per-frame defocus and the lens comes out too
-/// small), no hard-mined rays (the movers pull it smaller too), `dynamic_blur` and the kernel
-/// from step 0; only its lens is kept.
+/// small), no hard-mined rays (the movers pull it smaller too), the blend kept static outside
+/// the motion masks (`still`: else the time-dependent dynamic field takes the static scene's
+/// per-frame blur and the focus can stay where it started), `dynamic_blur` and the kernel from
+/// step 0; only its lens is kept.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct LensFit {
@@ -68,11 +70,13 @@ pub struct LensFit {
     pub radius_px: f32,
     /// Its total-variation weight (`weights.tv`).
     pub tv: f64,
+    /// Its weight on the blend's dynamic share outside the motion masks (`weights.still`).
+    pub still: f64,
 }
 
 impl Default for LensFit {
     fn default() -> Self {
-        Self { steps: 0, points: 6, radius_px: 30.0, tv: 0.001 }
+        Self { steps: 0, points: 6, radius_px: 30.0, tv: 0.001, still: 0.1 }
     }
 }
 
