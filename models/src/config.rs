@@ -206,13 +206,13 @@ impl TrainConfig {
     /// than the paper's MLPs on a CPU: measured in the crate docs), the dynamic field's time planes
     /// as one frame volume, 24 samples, 4000 steps (2000 leave the deblurred fields short: +0.3 dB
     /// from 2000 more, where the sharp-video oracle gains nothing); the depth prior is kept strong
-    /// (0.1) for the first 1000 steps. The blur model is the thin lens (aperture + per-frame focus), fitted first
-    /// by a 2000-step run of its own (kernel on from step 0, so its fields never learn the blur)
-    /// and then held, with the opacity term that keeps the fields opaque; the fields' run compares
-    /// its first 300 steps and the pixels the dynamic field renders unblurred (README "Measured":
-    /// the paper's schedule with a learned kernel leaves the blur in the fields; a lens learned
-    /// with the frame volume comes out too small; without the warm-up and with the dynamic
-    /// pixels blurred the static field takes the mover more often).
+    /// (0.1) for the first 1000 steps. The blur model is the thin lens (aperture + per-frame
+    /// focus), fitted first by a 2000-step run of its own (kernel on from step 0, so its fields
+    /// never learn the blur) and then held, with the opacity term that keeps the fields opaque;
+    /// the fields' run compares its first 300 steps and the pixels the dynamic field renders
+    /// unblurred (README "Measured": the paper's schedule with a learned kernel leaves the blur
+    /// in the fields; a lens learned with the frame volume comes out too small; without the
+    /// warm-up and with the dynamic pixels blurred the static field takes the mover more often).
     pub fn fast() -> Self {
         let field = MlpConfig { depth: 4, width: 64, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
         Self {
