@@ -289,6 +289,12 @@ fn demo_end_to_end_smoke() {
     let masks = v["status"]["stages"].as_array().unwrap().iter().find(|s| s["stage"] == "masks").unwrap();
     assert_eq!(masks["freshness"]["state"], "stale");
     assert_eq!(masks["freshness"]["reason"]["kind"], "input_changed", "{masks}");
+    // A stage run's overrides stay in the workspace's plan, one entry per key.
+    let o = d2rf(&["stage", "run", "flow", "-w", ws_s, "--set", "flow.method=farneback", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let plan: Value = serde_json::from_str(&std::fs::read_to_string(ws.join("plan.json")).unwrap()).unwrap();
+    let sets: Vec<&str> = plan["overrides"].as_array().unwrap().iter().filter_map(|o| o.as_str()).filter(|o| o.starts_with("flow.method=")).collect();
+    assert_eq!(sets, ["flow.method=\"farneback\""], "{plan}");
     // Eval: the model renders the scene's test (right) cameras; scores are finite numbers.
     let o = d2rf(&["eval", "-w", ws_s, "--gt", demo.to_str().unwrap(), "--json"]);
     let (out, err) = text(&o);

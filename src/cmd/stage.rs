@@ -40,7 +40,11 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
         // The plan's own overrides, then these: resolved once, recorded in the workspace.
         let mut overrides: Vec<(String, serde_json::Value)> = plan.overrides.iter().filter_map(|o| d2rf_pipeline::plan::parse_override(o).ok()).collect();
         for s in &a.set {
-            overrides.push(d2rf_pipeline::plan::parse_override(s)?);
+            let (key, value) = d2rf_pipeline::plan::parse_override(s)?;
+            // A key set again replaces its earlier entry (the later one won anyway), so the
+            // plan keeps one entry per key however often a stage is rerun.
+            overrides.retain(|(k, _)| *k != key);
+            overrides.push((key, value));
         }
         let stages: Vec<_> = graph.stages().collect();
         plan = d2rf_pipeline::Plan::resolve(&stages, &d2rf_stages::presets(), &plan.preset, &overrides, plan.files.clone())?;
