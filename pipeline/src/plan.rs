@@ -27,7 +27,8 @@ pub struct Plan {
     pub files: BTreeMap<String, PathBuf>,
     /// Resolved params of every stage.
     pub params: BTreeMap<String, Value>,
-    /// The overrides as given (config and `--set`), for the record.
+    /// The overrides as given (config and `--set`), for the record: one entry per key, the last
+    /// given (an earlier entry of the same key changes nothing the last one leaves).
     pub overrides: Vec<String>,
 }
 
@@ -83,7 +84,12 @@ impl Plan {
             preset: preset.to_string(),
             files,
             params,
-            overrides: overrides.iter().map(|(k, v)| format!("{k}={}", crate::cache::canonical_json(v))).collect(),
+            overrides: overrides
+                .iter()
+                .enumerate()
+                .filter(|(i, (k, _))| !overrides[i + 1..].iter().any(|(later, _)| later == k))
+                .map(|(_, (k, v))| format!("{k}={}", crate::cache::canonical_json(v)))
+                .collect(),
         })
     }
 

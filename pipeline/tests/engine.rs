@@ -349,6 +349,18 @@ fn unknown_override_lists_valid_keys() {
     assert_eq!(err.to_string(), "unknown preset 'nope'; valid presets: default");
 }
 
+/// A key given twice resolves to its last value and is recorded once, where it was last given.
+#[test]
+fn an_override_given_again_is_recorded_once() {
+    let f = fixture(1);
+    let stages: Vec<&dyn Stage> = f.graph.stages().collect();
+    let presets = [Preset { name: "default", about: "", overrides: vec![] }];
+    let ov = [("left.factor".to_string(), json!(2)), ("left.fail".to_string(), json!(false)), ("left.factor".to_string(), json!(3))];
+    let plan = Plan::resolve(&stages, &presets, "default", &ov, BTreeMap::new()).unwrap();
+    assert_eq!(plan.stage_params("left")["factor"], json!(3));
+    assert_eq!(plan.overrides, ["left.fail=false", "left.factor=3"]);
+}
+
 #[test]
 fn second_writer_is_refused_naming_the_holder() {
     let dir = tempfile::tempdir().unwrap();

@@ -37,14 +37,11 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
     let ws = Workspace::open(&a.workspace, None).context("opening the workspace")?;
     let mut plan = ws.read_plan().ok_or_else(|| UsageError(format!("{}: the workspace has no plan.json", a.workspace.display())))?;
     if !a.set.is_empty() {
-        // The plan's own overrides, then these: resolved once, recorded in the workspace.
+        // The plan's own overrides, then these: resolved once, recorded in the workspace (one
+        // entry per key, however often a stage is rerun).
         let mut overrides: Vec<(String, serde_json::Value)> = plan.overrides.iter().filter_map(|o| d2rf_pipeline::plan::parse_override(o).ok()).collect();
         for s in &a.set {
-            let (key, value) = d2rf_pipeline::plan::parse_override(s)?;
-            // A key set again replaces its earlier entry (the later one won anyway), so the
-            // plan keeps one entry per key however often a stage is rerun.
-            overrides.retain(|(k, _)| *k != key);
-            overrides.push((key, value));
+            overrides.push(d2rf_pipeline::plan::parse_override(s)?);
         }
         let stages: Vec<_> = graph.stages().collect();
         plan = d2rf_pipeline::Plan::resolve(&stages, &d2rf_stages::presets(), &plan.preset, &overrides, plan.files.clone())?;
