@@ -421,7 +421,7 @@ mod tests {
         let fit = fast.lens_fit_run().expect("fast fits its lens first");
         assert_eq!((fit.iterations, fit.kernel.points, fit.kernel.aperture), (2000, 6, ApertureSampling::PairedCentre));
         assert_eq!((fit.hard_rays, fit.kernel_start, fit.planes.frame_volume, fit.kernel.dynamic_blur), (0, Some(0), false, true));
-        assert_eq!((fit.weights.tv, fit.weights.still, fit.kernel.lens_fit.steps), (0.001, 0.1, 0));
+        assert_eq!((fit.weights.tv, fit.weights.still, fit.kernel.lens_fit.steps, fit.kernel.lens_fit.hold), (0.001, 0.1, 0, 600));
         assert_eq!((fit.seed, fit.samples, fit.decay_iter), (fast.seed, fast.samples, fast.decay_iter));
         assert_eq!(fast.total_steps(), fast.iterations + 2000);
         let held = TrainConfig { kernel: KernelConfig { lens: Some(FixedLens { coc_px: 8.0, focus: vec![0.5] }), ..fast.kernel.clone() }, ..fast.clone() };

@@ -58,7 +58,7 @@ pub struct KernelConfig {
 /// small), no hard-mined rays (the movers pull it smaller too), the blend kept static outside
 /// the motion masks (`still`: else the time-dependent dynamic field takes the static scene's
 /// per-frame blur and the focus can stay where it started), `dynamic_blur` and the kernel from
-/// step 0; only its lens is kept.
+/// step 0, c held at its start for the first `hold` steps; only its lens is kept.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct LensFit {
@@ -72,11 +72,16 @@ pub struct LensFit {
     pub tv: f64,
     /// Its weight on the blend's dynamic share outside the motion masks (`weights.still`).
     pub still: f64,
+    /// Steps at the start of the run that learns the thin lens (the fit's, or the one run where
+    /// `steps = 0`) during which c stays at its start (`radius_px`) while the fields and the
+    /// focus form. Learned from step 0, c follows the early, blurry fields down (12 → 6 px in
+    /// 100 steps on the bench scene) and climbs back only part of the way (README "Measured").
+    pub hold: usize,
 }
 
 impl Default for LensFit {
     fn default() -> Self {
-        Self { steps: 0, points: 6, radius_px: 30.0, tv: 0.001, still: 0.1 }
+        Self { steps: 0, points: 6, radius_px: 30.0, tv: 0.001, still: 0.1, hold: 600 }
     }
 }
 
@@ -293,6 +298,11 @@ impl ThinLensKernel {
         let paired = matches!(cfg.aperture, ApertureSampling::Paired | ApertureSampling::PairedCentre);
         let centre = cfg.aperture != ApertureSampling::Paired;
         Ok(Self { coc, focus, radius, points: cfg.points, paired, centre })
+    }
+
+    /// The parameter of c (a variable where the lens is learned).
+    pub fn coc_param(&self) -> &Tensor {
+        &self.coc
     }
 
     /// The CoC scale c (pixels) and the focus δ_t of `frame`, as (1, 1, 1) tensors.

@@ -99,7 +99,7 @@ fn a_lens_fitted_first_is_held_by_the_fields_run_and_resumes_exactly() {
     let mut cfg = TrainConfig { kernel_start: Some(0), iterations: 8, checkpoint_every: 4, ..smoke() };
     cfg.kernel.kind = d2rf_models::KernelKind::ThinLens;
     cfg.weights.opacity = 0.1;
-    cfg.kernel.lens_fit = d2rf_models::LensFit { steps: 6, ..Default::default() };
+    cfg.kernel.lens_fit = d2rf_models::LensFit { steps: 6, hold: 2, ..Default::default() };
     let a = tempfile::tempdir().unwrap();
     let sa = train(&data, &cfg, a.path(), &Device::Cpu, &mut quiet()).unwrap();
     assert!(sa.completed && sa.step == 14 && sa.iterations == 14 && sa.steps_run == 14, "{sa:?}");
@@ -124,6 +124,27 @@ fn a_lens_fitted_first_is_held_by_the_fields_run_and_resumes_exactly() {
     let c = tempfile::tempdir().unwrap();
     let sc = train(&data, &nd, c.path(), &Device::Cpu, &mut quiet()).unwrap();
     assert!(sc.completed && sc.steps_run == 8 && sc.lens.is_none() && !c.path().join(d2rf_models::train::LENS_FIT_DIR).exists());
+}
+
+/// `kernel.lens_fit.hold`: the learned lens's c stays at its start for the first `hold` steps
+/// while the focus learns from step 0; after them c learns too.
+#[test]
+fn the_lens_scale_is_held_for_the_first_hold_steps() {
+    let data = common::scene(4, 16, 12);
+    let mut cfg = TrainConfig { kernel_start: Some(0), iterations: 3, ..smoke() };
+    cfg.kernel.kind = d2rf_models::KernelKind::ThinLens;
+    cfg.weights.opacity = 0.1;
+    cfg.kernel.lens_fit.hold = 3;
+    let start = 2.0 * cfg.kernel.scaled(16).0;
+    let lens_after = |iterations: usize| {
+        let dir = tempfile::tempdir().unwrap();
+        train(&data, &TrainConfig { iterations, ..cfg.clone() }, dir.path(), &Device::Cpu, &mut quiet()).unwrap().lens.expect("a learned lens")
+    };
+    let held = lens_after(3);
+    assert!((held.coc_px - start).abs() <= 1e-6 * start, "c held at {start}: {held:?}");
+    assert!(held.focus.iter().any(|d| (*d - 0.5).abs() > 1e-5), "the focus learns meanwhile: {held:?}");
+    let free = lens_after(6);
+    assert!((free.coc_px - start).abs() > 1e-4 * start, "c learns after the hold: {free:?}");
 }
 
 /// `weights.still` keeps the blend's dynamic share down outside the motion masks and
