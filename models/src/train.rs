@@ -926,9 +926,8 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         let t_opt = Instant::now();
         let lr = cfg.lr_at(step) * st.lr_scale;
         match grads {
-            Some((g, norm)) if bad.is_none() => {
+            Some((mut g, norm)) if bad.is_none() => {
                 let scale = if cfg.grad_clip > 0.0 && norm > cfg.grad_clip { cfg.grad_clip / norm } else { 1.0 };
-                let mut g = g;
                 if let (Some(BlurKernel::ThinLens(k)), true) = (&trainer.model.kernel, step < cfg.kernel.lens_fit.hold) {
                     // `kernel.lens_fit.hold`: no update for c yet (a held lens has no variable).
                     g.remove(k.coc_param());
