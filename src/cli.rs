@@ -90,12 +90,27 @@ pub struct SynthArgs {
     /// Focal distance at the first and last frame, A:B (default: pulled from near to far).
     #[arg(long, value_name = "A:B")]
     pub focus_sweep: Option<String>,
-    /// none | slow | fast.
+    /// none | slow | fast | towards | stop-start.
     #[arg(long, default_value = "slow")]
     pub motion: String,
-    /// static | pan | handheld.
+    /// static | still | pan | handheld | dolly | orbit.
     #[arg(long, default_value = "pan")]
     pub camera: String,
+    /// noise | photo | tiles | bricks | stripes | checker | weak | fine.
+    #[arg(long, default_value = "noise")]
+    pub texture: String,
+    /// Photos for `--texture photo` (scikit-image sample names, comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub photos: Vec<String>,
+    /// Number of moving objects (default 2).
+    #[arg(long)]
+    pub movers: Option<usize>,
+    /// Mover speed, world units per frame (default: the motion's own).
+    #[arg(long)]
+    pub mover_speed: Option<f32>,
+    /// Mover size factor (default 1).
+    #[arg(long)]
+    pub mover_size: Option<f32>,
     /// No defocus: the input video is the sharp left view.
     #[arg(long)]
     pub sharp: bool,
@@ -141,6 +156,9 @@ pub enum BenchCmd {
     Depth(BenchPriorsArgs),
     /// Motion masks: IoU against synth ground truth, seconds per frame, a real clip's masks.
     Masks(BenchPriorsArgs),
+    /// The prior stages over the benchmark suite, each beside the plain library baseline on the
+    /// same frames; per scene, and per half the mean and the worst scene. Writes RESULTS.md's suite section.
+    Suite(BenchSuiteArgs),
     /// The model: full D²RF, each ablation and the sharp-video oracle on the main synth scene
     /// (the pipeline's own priors, ground-truth camera import), scored on the sharp right views.
     Model(BenchModelArgs),
@@ -169,6 +187,33 @@ pub struct BenchModelArgs {
     /// the goals' differences use the means over them (one run's PSNR swings by a few tenths).
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub train_seeds: Vec<u64>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchSuiteArgs {
+    /// The suite file.
+    #[arg(long, default_value = "examples/bench/suite.json")]
+    pub suite: PathBuf,
+    /// tuning | check | all.
+    #[arg(long, default_value = "all")]
+    pub half: String,
+    /// Only these scenes (repeatable).
+    #[arg(long = "scene", value_name = "NAME")]
+    pub scenes: Vec<String>,
+    /// The stages to measure: flow, depth, masks.
+    #[arg(long, value_delimiter = ',', default_value = "flow,depth,masks")]
+    pub stages: Vec<String>,
+    /// Plan overrides for the measured stages (STAGE.KEY=VALUE), over the `fast` preset.
+    #[arg(long = "set", value_name = "STAGE.KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Where the scenes and the stages' outputs go.
+    #[arg(long, default_value = "runs/bench-suite")]
+    pub dir: PathBuf,
+    /// The results file whose suite section is regenerated (`-` = none).
+    #[arg(long, default_value = "examples/bench/RESULTS.md")]
+    pub results: PathBuf,
     #[arg(long)]
     pub json: bool,
 }

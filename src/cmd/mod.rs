@@ -38,6 +38,7 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Bench(BenchCmd::Depth(a)) => bench::priors("depth", a),
         Command::Bench(BenchCmd::Masks(a)) => bench::priors("masks", a),
         Command::Bench(BenchCmd::Model(a)) => bench::model(a),
+        Command::Bench(BenchCmd::Suite(a)) => bench::suite(a),
         Command::Doctor(a) => doctor::run(a),
     }
 }

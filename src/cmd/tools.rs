@@ -70,8 +70,13 @@ pub fn synth(a: SynthArgs) -> Result<ExitCode> {
                 height,
                 blur_px: a.blur,
                 focus_sweep,
-                motion: parse_enum("--motion", &a.motion, "none, slow, fast")?,
-                camera: parse_enum("--camera", &a.camera, "static, pan, handheld")?,
+                motion: parse_enum("--motion", &a.motion, "none, slow, fast, towards, stop-start")?,
+                camera: parse_enum("--camera", &a.camera, "static, still, pan, handheld, dolly, orbit")?,
+                texture: parse_enum("--texture", &a.texture, "noise, photo, tiles, bricks, stripes, checker, weak, fine")?,
+                photos: a.photos.clone(),
+                movers: a.movers,
+                mover_speed: a.mover_speed,
+                mover_size: a.mover_size,
                 sharp: a.sharp,
                 ..SynthOptions::default()
             }

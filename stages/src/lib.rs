@@ -9,6 +9,7 @@ use serde_json::json;
 
 pub mod bench_poses;
 pub mod bench_priors;
+pub mod bench_suite;
 pub mod cameras;
 pub mod depth;
 pub mod eval;

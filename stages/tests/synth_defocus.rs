@@ -27,7 +27,7 @@ fn quad(name: &str, size: f32, centre: Vec3, texture: TextureParams) -> Object {
 
 fn scene(objects: Vec<Object>) -> Scene {
     // ambient 1: colour = albedo exactly
-    Scene { objects, light_dir: Vec3::Y, ambient: 1.0, sky: Vec3::ZERO }
+    Scene { objects, light_dir: Vec3::Y, ambient: 1.0, sky: Vec3::ZERO, photos: vec![] }
 }
 
 fn opts(blur_px: f32, focus: f32) -> SynthOptions {

@@ -26,6 +26,7 @@
 pub mod defocus;
 pub mod mesh;
 pub mod output;
+pub mod photos;
 pub mod raster;
 pub mod rng;
 pub mod scene;
@@ -65,6 +66,8 @@ pub enum SynthError {
     FfmpegNotFound(String),
     #[error("ffmpeg: {0}")]
     Ffmpeg(String),
+    #[error("photo textures: {0}")]
+    Photos(String),
 }
 
 /// How the two moving objects move.
@@ -78,6 +81,11 @@ pub enum Motion {
     Slow,
     /// About 0.09 world units per frame.
     Fast,
+    /// Straight towards the camera (and a little sideways), about 0.09 units per frame.
+    Towards,
+    /// As slow, but each mover stands still every other 4 frames.
+    #[serde(rename = "stop-start")]
+    StopStart,
 }
 
 /// The left camera's path (the right camera follows it, one baseline to its right).
@@ -90,6 +98,35 @@ pub enum CameraPath {
     Pan,
     /// Smooth random translation and rotation jitter on a slow lateral drift.
     Handheld,
+    /// Forward towards the scene (≈ 1.6 units over the clip) with a little sideways drift.
+    Dolly,
+    /// An arc around the scene's centre, turning with it (≈ 23° over the clip).
+    Orbit,
+    /// Nearly static: a camera held still by hand (a few centimetres of drift and jitter).
+    Still,
+}
+
+/// What the surfaces look like (every object's palette laid out in one kind of pattern).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum TextureKind {
+    /// Multi-scale noise, checkers and blobs.
+    #[default]
+    Noise,
+    /// Photographs (`photos`, from scikit-image's bundled samples), tiled over the surfaces.
+    Photo,
+    /// Repetitive square tiles.
+    Tiles,
+    /// Repetitive bricks.
+    Bricks,
+    /// Repetitive stripes.
+    Stripes,
+    /// A two-colour checkerboard.
+    Checker,
+    /// Smooth, nearly untextured surfaces.
+    Weak,
+    /// Fine, high-frequency detail.
+    Fine,
 }
 
 /// Options of [`generate`]. Unknown JSON fields are rejected; missing ones take the defaults.
@@ -120,6 +157,26 @@ pub struct SynthOptions {
     pub hfov_deg: f32,
     /// Encode video.mp4 (needs ffmpeg); the PNG frames are written either way.
     pub video: bool,
+    /// The surfaces' pattern.
+    #[serde(skip_serializing_if = "is_default")]
+    pub texture: TextureKind,
+    /// scikit-image sample images the `photo` texture uses (e.g. "astronaut", "coffee"); empty =
+    /// [`photos::DEFAULT`].
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub photos: Vec<String>,
+    /// Number of moving objects (None = 2).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub movers: Option<usize>,
+    /// Mover speed in world units per frame (None = the motion's own).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mover_speed: Option<f32>,
+    /// Mover size factor (None = 1).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mover_size: Option<f32>,
+}
+
+fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
 }
 
 impl Default for SynthOptions {
@@ -139,6 +196,11 @@ impl Default for SynthOptions {
             baseline: 0.1,
             hfov_deg: 60.0,
             video: true,
+            texture: TextureKind::Noise,
+            photos: vec![],
+            movers: None,
+            mover_speed: None,
+            mover_size: None,
         }
     }
 }
@@ -176,6 +238,22 @@ impl SynthOptions {
         }
         if self.fps == 0 || self.fps > 1000 {
             return bad(format!("fps must be in 1..=1000, got {}", self.fps));
+        }
+        if self.movers.is_some_and(|n| n > 8) {
+            return bad(format!("movers must be in 0..=8, got {}", self.movers.unwrap_or(0)));
+        }
+        if let Some(v) = self.mover_speed {
+            if !v.is_finite() || !(0.0..=1.0).contains(&v) {
+                return bad(format!("mover_speed must be in [0, 1] units per frame, got {v}"));
+            }
+        }
+        if let Some(v) = self.mover_size {
+            if !v.is_finite() || !(0.1..=5.0).contains(&v) {
+                return bad(format!("mover_size must be in [0.1, 5], got {v}"));
+            }
+        }
+        if let Some(bad_name) = self.photos.iter().find(|n| !photos::AVAILABLE.contains(&n.as_str())) {
+            return bad(format!("photo {bad_name:?} is not one of {}", photos::AVAILABLE.join(", ")));
         }
         Ok(())
     }
@@ -238,7 +316,12 @@ fn tau(i: usize, n: usize) -> f32 {
 /// The scene and cameras for the options (the random scene of the seed).
 pub fn setup(opts: &SynthOptions) -> Result<Setup, SynthError> {
     opts.validate()?;
-    let scene = scene::build_scene(opts.seed, opts.motion);
+    let photos = match opts.texture {
+        TextureKind::Photo if opts.photos.is_empty() => photos::load(&photos::DEFAULT)?,
+        TextureKind::Photo => photos::load(&opts.photos)?,
+        _ => vec![],
+    };
+    let scene = scene::build_scene(opts, photos);
     let path = PathParams::random(opts.camera, opts.seed);
     let c2w: Vec<Mat4> = (0..opts.frames).map(|i| path.c2w(tau(i, opts.frames))).collect();
     setup_with(opts, scene, Some(path), c2w)
@@ -608,9 +691,20 @@ pub struct BenchSuite {
 #[serde(deny_unknown_fields)]
 pub struct BenchScene {
     pub name: String,
+    /// Which half of the suite: defaults are chosen on `tuning` and reported on both.
+    pub half: SuiteHalf,
     #[serde(default)]
     pub description: String,
     pub options: SynthOptions,
+}
+
+/// The suite's halves: `tuning` scenes choose the defaults, `check` scenes (other seeds, other
+/// photographs) report them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SuiteHalf {
+    Tuning,
+    Check,
 }
 
 /// Reads and validates a suite file.

@@ -277,7 +277,7 @@ fn shade(inst: &Instance, h: &Hit, _d: Vec3) -> Vec3 {
     let obj = &inst.scene.objects[h.obj as usize];
     let (_, uv, n_local) = pl.mesh.surface(&h.mh);
     let n = (pl.shade_normal_matrix * n_local).normalize_or_zero();
-    let albedo = obj.texture.albedo(uv * obj.uv_scale);
+    let albedo = obj.texture.albedo(uv * obj.uv_scale, &inst.scene.photos);
     let amb = inst.scene.ambient;
     let light = amb + (1.0 - amb) * n.dot(inst.scene.light_dir).max(0.0);
     albedo * light

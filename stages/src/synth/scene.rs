@@ -13,8 +13,8 @@ use serde::{Deserialize, Serialize};
 
 use super::mesh::{Mesh, MeshKind};
 use super::rng::Rng;
-use super::texture::TextureParams;
-use super::{CameraPath, Motion, SynthError};
+use super::texture::{Pattern, Photo, TextureParams};
+use super::{CameraPath, Motion, SynthError, SynthOptions, TextureKind};
 
 /// Rigid motion of an object over time (t = frame index).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -25,6 +25,9 @@ pub enum ObjectMotion {
     Oscillate { amplitude: Vec3, omega: f32, phase: Vec3, spin: f32 },
     /// position(t) = base + velocity·t, yaw(t) = spin·t.
     Linear { velocity: Vec3, spin: f32 },
+    /// [`ObjectMotion::Oscillate`] on a clock that runs for `period` frames, then stands for
+    /// `period` frames, and so on (a mover that stops and starts).
+    StopStart { amplitude: Vec3, omega: f32, phase: Vec3, spin: f32, period: f32 },
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -49,17 +52,19 @@ impl Object {
 
     /// World-from-object transform at time t (frame index, fractional allowed).
     pub fn transform(&self, t: f32) -> Mat4 {
+        let oscillate = |amplitude: Vec3, omega: f32, phase: Vec3, spin: f32, t: f32| {
+            let s = Vec3::new((omega * t + phase.x).sin(), (omega * t + phase.y).sin(), (omega * t + phase.z).sin());
+            (amplitude * s, spin * t)
+        };
         let (offset, yaw) = match &self.motion {
             ObjectMotion::Static => (Vec3::ZERO, 0.0),
-            ObjectMotion::Oscillate { amplitude, omega, phase, spin } => {
-                let s = Vec3::new(
-                    (omega * t + phase.x).sin(),
-                    (omega * t + phase.y).sin(),
-                    (omega * t + phase.z).sin(),
-                );
-                (*amplitude * s, spin * t)
-            }
+            ObjectMotion::Oscillate { amplitude, omega, phase, spin } => oscillate(*amplitude, *omega, *phase, *spin, t),
             ObjectMotion::Linear { velocity, spin } => (*velocity * t, spin * t),
+            ObjectMotion::StopStart { amplitude, omega, phase, spin, period } => {
+                let p = period.max(1e-3);
+                let clock = (t / (2.0 * p)).floor() * p + (t.rem_euclid(2.0 * p)).min(p);
+                oscillate(*amplitude, *omega, *phase, *spin, clock)
+            }
         };
         Mat4::from_translation(self.position + offset)
             * Mat4::from_quat(Quat::from_rotation_y(yaw) * self.rotation)
@@ -75,6 +80,9 @@ pub struct Scene {
     pub light_dir: Vec3,
     pub ambient: f32,
     pub sky: Vec3,
+    /// The photographs [`Pattern::Photo`] textures index (named in scene.json's options).
+    #[serde(skip)]
+    pub photos: Vec<Arc<Photo>>,
 }
 
 /// Pinhole intrinsics in pixels; pixel (x, y) has its centre at (x + 0.5, y + 0.5).
@@ -155,9 +163,11 @@ pub const GROUND_Y: f32 = -1.2;
 /// The point every camera path looks towards.
 pub const LOOK_AT: Vec3 = Vec3::new(0.0, -0.45, -7.0);
 
-/// The random scene for a seed: a textured ground plane and back wall, static boxes, spheres and
-/// cylinders standing on the ground, and two rigidly moving objects (static when motion is None).
-pub fn build_scene(seed: u64, motion: Motion) -> Scene {
+/// The random scene for the options' seed: a textured ground plane and back wall, static boxes,
+/// spheres and cylinders standing on the ground, and rigidly moving objects (`movers` of them, two
+/// by default; static when motion is None), textured as `opts.texture` says with `photos`.
+pub fn build_scene(opts: &SynthOptions, photos: Vec<Arc<Photo>>) -> Scene {
+    let (seed, motion) = (opts.seed, opts.motion);
     let mut rng = Rng::new(seed);
     let mut objects = Vec::new();
     let wall_z = -rng.range(11.5, 13.5);
@@ -191,15 +201,26 @@ pub fn build_scene(seed: u64, motion: Motion) -> Scene {
         taken.iter().all(|(tx, tz)| x[1] < tx[0] || x[0] > tx[1] || z[1] < tz[0] || z[0] > tz[1])
     };
 
-    // Moving objects: a spinning box sliding sideways in the middle distance, a ball further back.
+    // Moving objects: a spinning box sliding sideways in the middle distance, a ball further back
+    // (more movers alternate between the two kinds at other depths).
     let speed = match motion {
         Motion::None => 0.0,
-        Motion::Slow => 0.03,
-        Motion::Fast => 0.09,
+        _ if opts.mover_speed.is_some() => opts.mover_speed.unwrap_or(0.0),
+        Motion::Slow | Motion::StopStart => 0.03,
+        Motion::Fast | Motion::Towards => 0.09,
     };
-    let movers = [(MeshKind::Cube, rng.range(-5.4, -4.6)), (MeshKind::Sphere, rng.range(-7.6, -6.8))];
+    let mut movers = vec![(MeshKind::Cube, rng.range(-5.4, -4.6)), (MeshKind::Sphere, rng.range(-7.6, -6.8))];
+    let n_movers = opts.movers.unwrap_or(2);
+    let mut extra = Rng::new(seed ^ 0x4D0E_E125);
+    while movers.len() < n_movers {
+        let kind = if movers.len() % 2 == 0 { MeshKind::Cube } else { MeshKind::Sphere };
+        movers.push((kind, extra.range(-9.0, -4.2)));
+    }
+    movers.truncate(n_movers);
+    let size_scale = opts.mover_size.unwrap_or(1.0);
+    let frames = opts.frames.max(1) as f32;
     for (k, (mesh, z)) in movers.into_iter().enumerate() {
-        let size = rng.range(0.75, 1.0);
+        let size = rng.range(0.75, 1.0) * size_scale;
         let amp_x = rng.range(1.0, 1.5);
         let dir = rng.sign();
         let scale = match mesh {
@@ -208,19 +229,24 @@ pub fn build_scene(seed: u64, motion: Motion) -> Scene {
         };
         let hover = if mesh == MeshKind::Sphere { 0.35 } else { 0.0 };
         let base = Vec3::new(rng.range(-0.4, 0.4), GROUND_Y + 0.5 * scale.y + hover, z);
-        let motion = if speed == 0.0 {
-            ObjectMotion::Static
-        } else {
-            let omega = speed / amp_x;
-            ObjectMotion::Oscillate {
-                amplitude: Vec3::new(amp_x, hover * 0.8, 0.25),
-                omega,
-                phase: Vec3::new(if dir > 0.0 { 0.0 } else { std::f32::consts::PI }, 0.0, 1.3),
-                spin: dir * speed * 0.8 / (0.5 * size),
-            }
+        let amplitude = Vec3::new(amp_x, hover * 0.8, 0.25);
+        let phase = Vec3::new(if dir > 0.0 { 0.0 } else { std::f32::consts::PI }, 0.0, 1.3);
+        let spin = dir * speed * 0.8 / (0.5 * size);
+        let motion = match motion {
+            _ if speed == 0.0 => ObjectMotion::Static,
+            Motion::Towards => ObjectMotion::Linear { velocity: Vec3::new(0.15 * dir * speed, 0.0, speed), spin },
+            Motion::StopStart => ObjectMotion::StopStart { amplitude, omega: speed / amp_x, phase, spin, period: 4.0 },
+            _ => ObjectMotion::Oscillate { amplitude, omega: speed / amp_x, phase, spin },
         };
         let r = 0.75 * size;
-        taken.push(([base.x - amp_x - r, base.x + amp_x + r], [z - 0.25 - r, z + 0.25 + r]));
+        let footprint = match motion {
+            ObjectMotion::Linear { velocity, .. } => {
+                let end = base + velocity * frames;
+                ([base.x.min(end.x) - r, base.x.max(end.x) + r], [z - r, end.z + r])
+            }
+            _ => ([base.x - amp_x - r, base.x + amp_x + r], [z - 0.25 - r, z + 0.25 + r]),
+        };
+        taken.push(footprint);
         objects.push(Object {
             name: format!("mover{k}"),
             mesh,
@@ -273,7 +299,33 @@ pub fn build_scene(seed: u64, motion: Motion) -> Scene {
     }
 
     let light_dir = Vec3::new(rng.range(-0.6, 0.6), 1.0, rng.range(0.3, 0.8)).normalize();
-    Scene { objects, light_dir, ambient: 0.45, sky: Vec3::new(0.55, 0.7, 0.9) }
+    apply_texture_kind(&mut objects, opts.texture, seed, photos.len());
+    Scene { objects, light_dir, ambient: 0.45, sky: Vec3::new(0.55, 0.7, 0.9), photos }
+}
+
+/// Lays every object's palette out in `kind`'s pattern, drawn from a stream of its own so the
+/// scene's geometry is the same whatever the texture. Sizes are in texture units (world units on
+/// the ground and wall, the object's size on the others).
+fn apply_texture_kind(objects: &mut [Object], kind: TextureKind, seed: u64, n_photos: usize) {
+    let mut rng = Rng::new(seed ^ 0x7E87_0A11);
+    for (k, o) in objects.iter_mut().enumerate() {
+        let large = matches!(o.name.as_str(), "ground" | "wall");
+        let unit = if large { 1.0 } else { 1.0 / o.uv_scale.x.max(1e-3) };
+        o.texture.pattern = match kind {
+            TextureKind::Noise => Pattern::Noise,
+            TextureKind::Photo => Pattern::Photo {
+                index: if n_photos == 0 { 0 } else { k % n_photos },
+                size: if large { rng.range(5.0, 8.0) } else { rng.range(1.2, 2.0) * unit },
+                offset: glam::Vec2::new(rng.f32(), rng.f32()),
+            },
+            TextureKind::Tiles => Pattern::Tiles { cells: rng.range(1.5, 2.5) / unit },
+            TextureKind::Bricks => Pattern::Bricks { cells: rng.range(2.5, 4.0) / unit },
+            TextureKind::Stripes => Pattern::Stripes { cells: rng.range(1.5, 3.0) / unit, angle: rng.range(-0.4, 0.4) },
+            TextureKind::Checker => Pattern::Checker { cells: rng.range(1.5, 3.0) / unit },
+            TextureKind::Weak => Pattern::Weak,
+            TextureKind::Fine => Pattern::Fine,
+        };
+    }
 }
 
 /// Random parameters of a camera path (drawn from the seed, stored in scene.json).
@@ -318,6 +370,23 @@ impl PathParams {
                 let j = Vec3::new(jitter(0), jitter(1), jitter(2)) * self.jitter_translation;
                 let r = Vec3::new(jitter(3), jitter(4), jitter(5)) * self.jitter_rotation;
                 (drift + j, r)
+            }
+            CameraPath::Dolly => {
+                // forward towards the scene, with a little sideways drift
+                let s = tau - 0.5;
+                (Vec3::new(0.12 * self.travel * s, 0.0, -1.6 * self.travel.abs() * s), Vec3::ZERO)
+            }
+            CameraPath::Orbit => {
+                // an arc around the look-at point: the camera turns with it (±0.2 rad)
+                let angle = 0.4 * self.travel.signum() * (tau - 0.5);
+                (LOOK_AT + Quat::from_rotation_y(angle) * (Vec3::ZERO - LOOK_AT), Vec3::ZERO)
+            }
+            CameraPath::Still => {
+                // a camera held still by hand: a few centimetres of drift and jitter
+                let s = tau - 0.5;
+                let j = Vec3::new(jitter(0), jitter(1), jitter(2)) * (0.2 * self.jitter_translation);
+                let r = Vec3::new(jitter(3), jitter(4), jitter(5)) * (0.3 * self.jitter_rotation);
+                (Vec3::new(0.04 * self.travel * s, 0.0, 0.0) + j, r)
             }
         };
         look_at_c2w(pos, LOOK_AT) * Mat4::from_euler(glam::EulerRot::YXZ, rot_jitter.y, rot_jitter.x, rot_jitter.z)

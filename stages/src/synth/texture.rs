@@ -1,6 +1,10 @@
-//! Procedural textures: multi-scale value noise mapped through a palette, a checker and coloured
-//! blobs — rich, high-frequency detail at several scales, so blur is measurable and SfM/flow have
-//! something to track.
+//! Surface textures. The default pattern is multi-scale value noise mapped through a palette, a
+//! checker and coloured blobs — detail at several scales, so blur is measurable and SfM/flow have
+//! something to track. The other patterns span what people film: photographs tiled over a
+//! surface, repetitive tiles, bricks and stripes (where matching is ambiguous), a checkerboard,
+//! weak texture (a smooth gradient: little for flow or SfM to hold on to) and fine detail.
+
+use std::sync::Arc;
 
 use glam::{Vec2, Vec3};
 use serde::{Deserialize, Serialize};
@@ -23,6 +27,77 @@ pub struct TextureParams {
     /// A flat colour instead of the pattern (for tests and hand-built scenes).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub flat: Option<Vec3>,
+    /// The pattern the palette is laid out in.
+    #[serde(default, skip_serializing_if = "Pattern::is_noise")]
+    pub pattern: Pattern,
+}
+
+/// How a texture lays out its colours.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Default)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Pattern {
+    /// Fractal value noise, grain, an optional checker and blobs.
+    #[default]
+    Noise,
+    /// Photograph `index` of the scene's photos, mirror-tiled with `size` texture units per tile.
+    Photo { index: usize, size: f32, offset: Vec2 },
+    /// Square tiles with grout lines, each tile a slightly different palette colour.
+    Tiles { cells: f32 },
+    /// Bricks: rows of 2:1 cells, every other row shifted by half a brick.
+    Bricks { cells: f32 },
+    /// Hard stripes at an angle (radians).
+    Stripes { cells: f32, angle: f32 },
+    /// A two-colour checkerboard.
+    Checker { cells: f32 },
+    /// A smooth low-contrast gradient: almost no texture.
+    Weak,
+    /// High-frequency noise and grain at several times the default's frequency.
+    Fine,
+}
+
+impl Pattern {
+    fn is_noise(&self) -> bool {
+        *self == Pattern::Noise
+    }
+}
+
+/// An RGB photograph in linear [0, 1] floats, row-major, for [`Pattern::Photo`].
+#[derive(Clone, PartialEq)]
+pub struct Photo {
+    pub name: String,
+    pub width: usize,
+    pub height: usize,
+    pub rgb: Vec<Vec3>,
+}
+
+impl std::fmt::Debug for Photo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Photo({} {}x{})", self.name, self.width, self.height)
+    }
+}
+
+impl Photo {
+    /// Bilinear lookup at texture coordinate `p` (one tile per unit), mirror-tiled so that tiles
+    /// meet without seams.
+    fn sample(&self, p: Vec2) -> Vec3 {
+        let mirror = |v: f32| {
+            let m = v.rem_euclid(2.0);
+            if m > 1.0 {
+                2.0 - m
+            } else {
+                m
+            }
+        };
+        let x = mirror(p.x) * (self.width - 1) as f32;
+        let y = mirror(p.y) * (self.height - 1) as f32;
+        let (x0, y0) = (x.floor() as usize, y.floor() as usize);
+        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
+        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+        let at = |x: usize, y: usize| self.rgb[y * self.width + x];
+        let top = at(x0, y0).lerp(at(x1, y0), fx);
+        let bot = at(x0, y1).lerp(at(x1, y1), fx);
+        top.lerp(bot, fy)
+    }
 }
 
 impl TextureParams {
@@ -40,6 +115,7 @@ impl TextureParams {
             checker_amp: rng.range(0.15, 0.35),
             blob_freq: rng.range(1.0, 2.5),
             flat: None,
+            pattern: Pattern::Noise,
         }
     }
 
@@ -53,14 +129,91 @@ impl TextureParams {
             checker_amp: 0.0,
             blob_freq: 0.0,
             flat: Some(color),
+            pattern: Pattern::Noise,
         }
     }
 
-    /// Albedo in [0, 1]^3 at texture coordinate `p`.
-    pub fn albedo(&self, p: Vec2) -> Vec3 {
+    /// Albedo in [0, 1]^3 at texture coordinate `p`; `photos` are the scene's photographs that
+    /// [`Pattern::Photo`] indexes (a missing one renders mid-grey).
+    pub fn albedo(&self, p: Vec2, photos: &[Arc<Photo>]) -> Vec3 {
         if let Some(c) = self.flat {
             return c.clamp(Vec3::ZERO, Vec3::ONE);
         }
+        let c = match self.pattern {
+            Pattern::Noise => return self.noise_albedo(p),
+            Pattern::Photo { index, size, offset } => match photos.get(index) {
+                Some(photo) => photo.sample(p / size.max(1e-3) + offset),
+                None => Vec3::splat(0.5),
+            },
+            Pattern::Tiles { cells } => {
+                let q = p * cells;
+                let f = q - q.floor();
+                let grout = f.x < 0.08 || f.y < 0.08;
+                let h = hash2(q.x.floor() as i64, q.y.floor() as i64, self.seed);
+                let tile = palette(&self.palette, 0.35 + 0.3 * ((h >> 40) & 0xFF) as f32 / 255.0);
+                let g = 0.9 + 0.2 * value_noise(p * cells * 8.0, self.seed ^ 0x77);
+                if grout {
+                    Vec3::splat(0.85)
+                } else {
+                    tile * g
+                }
+            }
+            Pattern::Bricks { cells } => {
+                let row = (p.y * cells).floor();
+                let shift = if (row as i64) & 1 == 0 { 0.0 } else { 0.5 };
+                let q = Vec2::new(p.x * cells * 0.5 + shift, p.y * cells);
+                let f = q - q.floor();
+                let mortar = f.x < 0.05 || f.y < 0.1;
+                let h = hash2(q.x.floor() as i64, row as i64, self.seed);
+                let brick = palette(&self.palette, ((h >> 40) & 0xFF) as f32 / 255.0);
+                let g = 0.85 + 0.3 * value_noise(p * cells * 6.0, self.seed ^ 0x99);
+                if mortar {
+                    Vec3::splat(0.8)
+                } else {
+                    brick * g
+                }
+            }
+            Pattern::Stripes { cells, angle } => {
+                let (s, c) = angle.sin_cos();
+                let u = (p.x * c + p.y * s) * cells;
+                if u.rem_euclid(1.0) < 0.5 {
+                    self.palette[0]
+                } else {
+                    self.palette[2]
+                }
+            }
+            Pattern::Checker { cells } => {
+                let q = (p * cells).floor();
+                if ((q.x as i64 + q.y as i64) & 1) == 1 {
+                    self.palette[1]
+                } else {
+                    self.palette[3]
+                }
+            }
+            Pattern::Weak => {
+                let n = value_noise(p * (self.base_freq * 0.15), self.seed);
+                palette(&self.palette, 0.4 + 0.2 * n) * (0.95 + 0.05 * value_noise(p * 0.5, self.seed ^ 3))
+            }
+            Pattern::Fine => {
+                let mut n = 0.0;
+                let mut amp = 0.5;
+                let mut f = self.base_freq * 3.0;
+                for o in 0..3u64 {
+                    n += amp * value_noise(p * f, self.seed.wrapping_add(o));
+                    amp *= 0.7;
+                    f *= 1.9;
+                }
+                // contrast stretched around the middle, and strong grain a few pixels across
+                let n = (0.5 + 1.8 * (n / 0.9 - 0.5)).clamp(0.0, 1.0);
+                let g = value_noise(p * (self.base_freq * 9.0), self.seed ^ 0xA5A5);
+                palette(&self.palette, n) * (0.4 + 1.2 * g)
+            }
+        };
+        c.clamp(Vec3::ZERO, Vec3::ONE)
+    }
+
+    /// The default pattern: fractal noise, grain, an optional checker and blobs.
+    fn noise_albedo(&self, p: Vec2) -> Vec3 {
         // fractal value noise, 4 octaves
         let mut n = 0.0;
         let mut amp = 0.5;

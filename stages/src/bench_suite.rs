@@ -1,0 +1,227 @@
+//! `d2rf bench suite`: the prior stages (flow, depth, masks) over the benchmark suite
+//! (`examples/bench/suite.json`), each stage's own worker with the stage's resolved default params
+//! scored against the scene's ground truth, beside the plain library baseline computed in the same
+//! run on the same frames: OpenCV DIS medium and DeepFlow for flow, per-pixel triangulation of DIS
+//! medium flow densified by the depth stage's fill for depth, a RANSAC homography's flow residual
+//! for masks. The report gives every scene, and per half the mean and the worst scene.
+
+use std::path::{Path, PathBuf};
+
+use d2rf_pipeline::{Progress, PythonEnv, StageError};
+use serde_json::{json, Value};
+
+use crate::synth::{self, BenchScene, BenchSuite, SuiteHalf};
+
+/// The stages `bench suite` measures.
+pub const STAGES: [&str; 3] = ["flow", "depth", "masks"];
+
+/// Where each suite scene is generated: `dir/scenes/<name>`, regenerated only when its options
+/// changed (the PNG frames and ground truth are all the benches read; no video is encoded).
+pub fn prepare_scenes(scenes: &[BenchScene], dir: &Path, progress: &Progress) -> Result<Vec<PathBuf>, synth::SynthError> {
+    let mut out = Vec::new();
+    for (k, sc) in scenes.iter().enumerate() {
+        let path = dir.join("scenes").join(&sc.name);
+        let opts = synth::SynthOptions { video: false, ..sc.options.clone() };
+        let recorded = std::fs::read_to_string(path.join("scene.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .map(|v| v["options"].clone());
+        if recorded != serde_json::to_value(&opts).ok() {
+            progress.set_message(format!("synth {}", sc.name));
+            synth::generate(&opts, &path, &|_, _| {})?;
+        }
+        progress.set_length(scenes.len() as u64);
+        progress.set_position(k as u64 + 1);
+        out.push(path);
+    }
+    Ok(out)
+}
+
+/// The suite's scenes of `half` (all when None), or the named ones.
+pub fn select(suite: &BenchSuite, half: Option<SuiteHalf>, names: &[String]) -> Result<Vec<BenchScene>, String> {
+    for n in names {
+        if !suite.scenes.iter().any(|s| &s.name == n) {
+            let valid: Vec<&str> = suite.scenes.iter().map(|s| s.name.as_str()).collect();
+            return Err(format!("no scene '{n}' in the suite; scenes: {}", valid.join(", ")));
+        }
+    }
+    Ok(suite
+        .scenes
+        .iter()
+        .filter(|s| half.is_none_or(|h| s.half == h))
+        .filter(|s| names.is_empty() || names.contains(&s.name))
+        .cloned()
+        .collect())
+}
+
+/// Runs the `bench_priors` worker's suite bench: one row per (scene, stage). `params` holds the
+/// resolved params of the flow, depth and masks stages.
+pub fn run(
+    env: &PythonEnv,
+    scenes: &[BenchScene],
+    dirs: &[PathBuf],
+    stages: &[String],
+    params: &Value,
+    out_dir: &Path,
+    progress: &Progress,
+) -> Result<Vec<Value>, StageError> {
+    std::fs::create_dir_all(out_dir).map_err(|e| StageError::io(format!("creating {}", out_dir.display()), e))?;
+    let list: Vec<Value> = scenes
+        .iter()
+        .zip(dirs)
+        .map(|(s, d)| json!({"name": s.name, "dir": d, "half": s.half}))
+        .collect();
+    let request = json!({
+        "params": {"what": "suite", "scenes": list, "stages": stages,
+                   "flow": params["flow"], "depth": params["depth"], "masks": params["masks"]},
+        "inputs": {}, "files": {}, "out_dir": out_dir,
+    });
+    let log = out_dir.join("bench_suite.log");
+    let r = env.run_worker("bench_priors", &request, progress, Some(&log)).map_err(StageError::Worker)?;
+    Ok(r["rows"].as_array().cloned().unwrap_or_default())
+}
+
+fn higher_is_better(stage: &str) -> bool {
+    stage == "masks"
+}
+
+fn fmt(v: &Value, digits: usize) -> String {
+    v.as_f64().map(|x| format!("{x:.digits$}")).unwrap_or_else(|| "—".into())
+}
+
+/// The markdown report: a table per stage (every scene), and per half the mean of d2rf and of each
+/// baseline, the worst scene, and the scenes where d2rf is more than 10 % worse than a baseline.
+pub fn report(rows: &[Value]) -> String {
+    let mut md = String::new();
+    for stage in STAGES {
+        let rs: Vec<&Value> = rows.iter().filter(|r| r["stage"] == stage).collect();
+        let Some(first) = rs.first() else { continue };
+        let names: Vec<String> = first["baselines"].as_object().map(|o| o.keys().cloned().collect()).unwrap_or_default();
+        let metric = first["metric"].as_str().unwrap_or("");
+        let better = if higher_is_better(stage) { "higher is better" } else { "lower is better" };
+        let digits = if stage == "flow" { 3 } else { 4 };
+        md.push_str(&format!("\n### {stage}: {metric} ({better})\n\n| scene | half | size×frames | d2rf | s |"));
+        for n in &names {
+            md.push_str(&format!(" {n} | s |"));
+        }
+        md.push_str(" d2rf / best baseline |\n|---|---|---|---|---|");
+        md.push_str(&"---|---|".repeat(names.len()));
+        md.push_str("---|\n");
+        for r in &rs {
+            md.push_str(&format!(
+                "| {} | {} | {}×{} | {} | {} |",
+                r["scene"].as_str().unwrap_or(""),
+                r["half"].as_str().unwrap_or(""),
+                r["size"].as_str().unwrap_or(""),
+                r["frames"],
+                fmt(&r["ours"], digits),
+                fmt(&r["ours_s"], 3)
+            ));
+            for n in &names {
+                md.push_str(&format!(" {} | {} |", fmt(&r["baselines"][n]["value"], digits), fmt(&r["baselines"][n]["s"], 3)));
+            }
+            md.push_str(&format!(" {} |\n", ratio_to_best(stage, r, &names).map(|x| format!("{x:.2}")).unwrap_or("—".into())));
+        }
+        for half in ["tuning", "check"] {
+            let hr: Vec<&&Value> = rs.iter().filter(|r| r["half"] == half && r["ours"].is_number()).collect();
+            if hr.is_empty() {
+                continue;
+            }
+            let mean = |f: &dyn Fn(&Value) -> Option<f64>| {
+                let v: Vec<f64> = hr.iter().filter_map(|r| f(r)).collect();
+                if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
+            };
+            let worst = hr
+                .iter()
+                .max_by(|a, b| {
+                    let (x, y) = (a["ours"].as_f64().unwrap_or(0.0), b["ours"].as_f64().unwrap_or(0.0));
+                    if higher_is_better(stage) { y.total_cmp(&x) } else { x.total_cmp(&y) }
+                })
+                .map(|r| format!("{} {}", r["scene"].as_str().unwrap_or(""), fmt(&r["ours"], digits)))
+                .unwrap_or_default();
+            md.push_str(&format!("\n**{half} half** ({} scenes): d2rf mean {:.digits$}", hr.len(), mean(&|r| r["ours"].as_f64())));
+            for n in &names {
+                md.push_str(&format!(", {n} {:.digits$}", mean(&|r| r["baselines"][n]["value"].as_f64())));
+            }
+            let worse: Vec<String> = hr
+                .iter()
+                .filter(|r| names.iter().any(|n| worse_by(stage, r, n) > 0.10))
+                .map(|r| r["scene"].as_str().unwrap_or("").to_string())
+                .collect();
+            md.push_str(&format!(
+                "; worst scene {worst}; more than 10 % worse than a baseline on {} of {}{}\n",
+                worse.len(),
+                hr.len(),
+                if worse.is_empty() { String::new() } else { format!(" ({})", worse.join(", ")) }
+            ));
+        }
+    }
+    md
+}
+
+/// How much worse d2rf is than baseline `n` on row `r`, as a fraction (negative = better).
+fn worse_by(stage: &str, r: &Value, n: &str) -> f64 {
+    match (r["ours"].as_f64(), r["baselines"][n]["value"].as_f64()) {
+        (Some(o), Some(b)) if higher_is_better(stage) => (b - o) / b.abs().max(1e-9),
+        (Some(o), Some(b)) => (o - b) / b.abs().max(1e-9),
+        _ => f64::NEG_INFINITY,
+    }
+}
+
+/// d2rf's value over the best baseline's on row `r`.
+fn ratio_to_best(stage: &str, r: &Value, names: &[String]) -> Option<f64> {
+    let vals = names.iter().filter_map(|n| r["baselines"][n]["value"].as_f64());
+    let best = if higher_is_better(stage) { vals.fold(f64::NAN, f64::max) } else { vals.fold(f64::NAN, f64::min) };
+    let o = r["ours"].as_f64()?;
+    (best.is_finite() && best != 0.0).then(|| o / best)
+}
+
+/// Replaces the text between `<!-- suite:begin -->` and `<!-- suite:end -->` in `path` (the markers
+/// are appended, under a heading, when missing).
+pub fn write_results(path: &Path, body: &str) -> std::io::Result<()> {
+    const BEGIN: &str = "<!-- suite:begin -->";
+    const END: &str = "<!-- suite:end -->";
+    let old = std::fs::read_to_string(path).unwrap_or_default();
+    let new = match (old.find(BEGIN), old.find(END)) {
+        (Some(b), Some(e)) if e > b => format!("{}{BEGIN}\n{body}\n{END}{}", &old[..b], &old[e + END.len()..]),
+        _ => format!("{old}\n## Held-out suite\n\n{BEGIN}\n{body}\n{END}\n"),
+    };
+    let tmp = path.with_extension("md.tmp");
+    std::fs::write(&tmp, new)?;
+    std::fs::rename(&tmp, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(scene: &str, half: &str, stage: &str, ours: f64, base: f64) -> Value {
+        json!({"scene": scene, "half": half, "stage": stage, "metric": "m", "size": "8x8", "frames": 2,
+               "ours": ours, "ours_s": 0.1, "baselines": {"lib": {"value": base, "s": 0.05}}})
+    }
+
+    #[test]
+    fn the_report_gives_means_the_worst_scene_and_the_scenes_a_baseline_beats() {
+        let rows = vec![
+            row("a", "check", "flow", 1.0, 2.0),
+            row("b", "check", "flow", 3.0, 2.0), // 50 % worse than the baseline, and the worst
+            row("c", "check", "masks", 0.5, 0.9), // masks: higher is better, so c is worse
+        ];
+        let md = report(&rows);
+        assert!(md.contains("d2rf mean 2.000, lib 2.000; worst scene b 3.000; more than 10 % worse than a baseline on 1 of 2 (b)"), "{md}");
+        assert!(md.contains("worst scene c 0.5000; more than 10 % worse than a baseline on 1 of 1 (c)"), "{md}");
+        assert!(md.contains("| a | check | 8x8×2 | 1.000 | 0.100 | 2.000 | 0.050 | 0.50 |"), "{md}");
+    }
+
+    #[test]
+    fn the_results_section_is_replaced_between_its_markers() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("R.md");
+        std::fs::write(&p, "head\n<!-- suite:begin -->\nold\n<!-- suite:end -->\ntail\n").unwrap();
+        write_results(&p, "new").unwrap();
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "head\n<!-- suite:begin -->\nnew\n<!-- suite:end -->\ntail\n");
+        let q = dir.path().join("empty.md");
+        write_results(&q, "x").unwrap();
+        assert!(std::fs::read_to_string(&q).unwrap().contains("## Held-out suite\n\n<!-- suite:begin -->\nx\n<!-- suite:end -->"));
+    }
+}
