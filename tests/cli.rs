@@ -254,6 +254,18 @@ fn a_fresh_python_environment_bootstraps_and_round_trips() {
     assert!(t0.elapsed().as_secs() < 30);
 }
 
+/// Checks that every plain name under `<ws>/results/` is a symlink to something that exists;
+/// returns where `results` itself points (a new set per publication).
+fn results_links(ws: &Path) -> PathBuf {
+    for name in ["frames", "renders", "depth", "static", "dynamic", "cameras/transforms.json"] {
+        let p = ws.join("results").join(name);
+        assert!(p.symlink_metadata().unwrap_or_else(|e| panic!("results/{name}: {e}")).file_type().is_symlink(), "results/{name} is not a link");
+        assert!(p.exists(), "results/{name} points at nothing");
+    }
+    assert!(ws.join("results/renders/000000.png").is_file());
+    std::fs::read_link(ws.join("results")).unwrap()
+}
+
 /// The whole pipeline on the bundled demo (smoke preset, ground-truth cameras imported so SfM is
 /// skipped), then a no-op rerun, a single-stage rerun with its dependants explained, and eval.
 #[test]
@@ -275,10 +287,30 @@ fn demo_end_to_end_smoke() {
     for f in ["renders/000000.png", "renders/000023.png", "depth/000000.png", "static/000000.png", "dynamic/000000.png", "summary.json"] {
         assert!(render.join(f).exists(), "render artifact lacks {f}");
     }
-    // Unchanged: everything reused.
+    // results/ links the current outputs under plain names.
+    assert_eq!(v["results"].as_str().map(PathBuf::from), Some(ws.canonicalize().unwrap().join("results")));
+    let first_set = results_links(&ws);
+    assert!(ws.join("results/spiral.mp4").exists() || ws.join("results/spiral_frames").is_dir());
+    assert_eq!(std::fs::read_link(ws.join("results/renders")).unwrap(), PathBuf::from("..").join("..").join(render.strip_prefix(ws.canonicalize().unwrap()).unwrap()).join("renders"));
+    // Unchanged: everything reused, and results/ is published again.
     let o = d2rf(&run);
     let v: Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["report"]["stages"].as_array().unwrap().iter().all(|s| s["outcome"] == "reused"), "{v}");
+    assert_ne!(results_links(&ws), first_set, "a run publishes a new set of links");
+    // The human table ends by saying where the results are.
+    let mut human: Vec<&str> = run.iter().copied().filter(|a| *a != "--json").collect();
+    human.push("--set");
+    human.push("render.video_frames=0");
+    let o = d2rf(&human);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    assert_eq!(out.lines().last(), Some(format!("results: {ws_s}/results/").as_str()), "{out}");
+    // Only render was rebuilt: results/ now points at its new artifact, and has no videos.
+    results_links(&ws);
+    assert!(!ws.join("results/spiral.mp4").exists() && !ws.join("results/spiral_frames").exists());
+    let renders = std::fs::read_link(ws.join("results/renders")).unwrap();
+    assert!(!render.join("renders").ends_with(renders.strip_prefix("../..").unwrap()), "results/renders still names the first render");
+    assert_eq!(std::fs::read_dir(ws.join("state")).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("results-")).count(), 1, "earlier sets are removed");
     // One stage rerun with another method: only it runs; its dependants say why they are stale.
     let o = d2rf(&["stage", "run", "flow", "-w", ws_s, "--set", "flow.method=farneback", "--json"]);
     let (out, err) = text(&o);
@@ -302,6 +334,8 @@ fn demo_end_to_end_smoke() {
     let v: Value = serde_json::from_str(&out).unwrap();
     let psnr = v["renders"]["mean"]["psnr"].as_f64().unwrap();
     assert!(psnr.is_finite() && psnr > 5.0, "{psnr}");
+    assert_eq!(v["preset"], "smoke");
+    assert!(err.contains("warning: this run used --preset smoke"), "{err}");
     assert_eq!(v["run"]["poses"]["registered"], 24);
     assert!(v["run"]["poses"]["ate_fraction"].as_f64().unwrap() < 1e-4, "imported cameras are the ground truth");
 }

@@ -55,14 +55,19 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         ws.write_plan(&plan)?;
     }
     let report = runner(&graph, &ws, &python, &progress).run(&plan, &req);
+    let results = if a.dry_run { None } else { crate::results::publish(&ws).context("publishing results/")? };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json!({"workspace": ws.root, "plan": plan, "report": report}))?);
+        println!("{}", serde_json::to_string_pretty(&json!({"workspace": ws.root, "plan": plan, "report": report, "results": results}))?);
     } else {
         if a.dry_run {
             println!("plan (preset {}):", plan.preset);
             println!("{}", serde_json::to_string_pretty(&plan)?);
         }
         print_report(&report, &ws, false);
+        if results.is_some() {
+            // As the user named the workspace (relative stays relative).
+            println!("results: {}/", workspace.join("results").display());
+        }
     }
     Ok(if report.failed() { ExitCode::from(crate::EXIT_FAILED) } else { ExitCode::SUCCESS })
 }
@@ -153,6 +158,7 @@ pub fn batch(a: BatchArgs) -> Result<ExitCode> {
                     ws.write_plan(&plan)?;
                     let req = RunRequest { until: a.until.clone(), jobs: 1, ..Default::default() };
                     let report = runner(&graph, &ws, &python, &progress).run(&plan, &req);
+                    crate::results::publish(&ws).context("publishing results/")?;
                     let errors: Vec<String> = report
                         .stages
                         .iter()

@@ -58,8 +58,9 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
     let r = runner(&graph, &ws, &python, &progress);
     let report = r.run(&plan, &req);
     let status = r.status(&plan);
+    let results = crate::results::publish(&ws).context("publishing results/")?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json!({"run": report, "status": status}))?);
+        println!("{}", serde_json::to_string_pretty(&json!({"run": report, "status": status, "results": results}))?);
     } else {
         print_report(&report, &ws, false);
         let stale: Vec<String> = status
@@ -70,6 +71,9 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
             .collect();
         if !stale.is_empty() {
             println!("dependants now: {}", stale.join("; "));
+        }
+        if results.is_some() {
+            println!("results: {}/", a.workspace.join("results").display());
         }
     }
     Ok(if report.failed() { ExitCode::from(crate::EXIT_FAILED) } else { ExitCode::SUCCESS })
