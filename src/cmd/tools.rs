@@ -96,11 +96,16 @@ pub fn synth(a: SynthArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// What `eval` says about a run trained with `--preset smoke`.
+const SMOKE_WARNING: &str = "this run used --preset smoke, which is for tests: its model is tiny and its render a meaningless image, so these scores say nothing about d2rf (use --preset fast)";
+
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     let mut run_scores = None;
+    let mut preset = None;
     let (renders, gt, masks) = match (&a.workspace, &a.renders) {
         (Some(ws), None) => {
             let w = Workspace::open(ws, None)?;
+            preset = w.read_plan().map(|p| p.preset);
             let artifact = |stage: &str| w.pointer(stage).map(|p| w.artifact_dir(&p));
             let scores = d2rf_stages::eval::run::evaluate_run(&artifact, &a.gt)?;
             if w.pointer("train").is_none() {
@@ -129,8 +134,12 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         _ => return Err(UsageError("give --workspace DIR --gt SCENE_DIR, or --renders DIR --gt DIR".into()).into()),
     };
     let report = d2rf_stages::eval::evaluate_renders(&renders, &gt, masks.as_deref())?;
+    let warning = (preset.as_deref() == Some("smoke")).then_some(SMOKE_WARNING);
+    if let Some(w) = warning {
+        eprintln!("warning: {w}");
+    }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json!({"renders": report, "run": run_scores}))?);
+        println!("{}", serde_json::to_string_pretty(&json!({"renders": report, "run": run_scores, "preset": preset, "warning": warning}))?);
     } else {
         print!("{}", report.to_table());
         if let Some(r) = &run_scores {

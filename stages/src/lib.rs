@@ -61,14 +61,14 @@ fn frames_overrides(max_frames: u32, long_side: u32) -> Vec<(String, serde_json:
     vec![("frames.max_frames".into(), json!(max_frames)), ("frames.long_side".into(), json!(long_side))]
 }
 
-/// Named param sets: `smoke` (seconds; tests), `fast` (the CPU default), `paper` (the published
-/// configuration, for a GPU).
+/// Named param sets: `smoke` (seconds; for tests only: its render is a meaningless image),
+/// `fast` (the CPU default), `paper` (the published configuration, for a GPU).
 pub fn presets() -> Vec<Preset> {
     vec![
         Preset { name: "fast", about: "the CPU default: minutes on a laptop-class CPU", overrides: train::preset_overrides("fast") },
         Preset {
             name: "smoke",
-            about: "seconds: tests and fault injection",
+            about: "for tests only: runs every stage in seconds; the render is a meaningless image",
             overrides: [frames_overrides(8, 96), train::preset_overrides("smoke")].concat(),
         },
         Preset {
