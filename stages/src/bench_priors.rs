@@ -7,7 +7,7 @@
 //! `vtest.avi`) whose masks are saved as a PNG montage to look at. A `d2rf synth` folder is read as
 //! is: frames/*.png, cameras from transforms.json, ground truth from gt/ (depth = z-depth,
 //! flow_fwd i→i+1, masks_left). Each run writes `bench_<what>.json` and `bench_<what>.md` into `out_dir`.
-//! Results and the commands that produced them: examples/bench/priors-results.md.
+//! Results and the commands that produced them: examples/bench/RESULTS.md ("Depth, flow and masks").
 
 use std::path::{Path, PathBuf};
 

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use d2rf_stages::synth::{self, SynthOptions};
 
-// Measured on the tiny scene (96×54, 24 frames; see examples/bench/priors-results.md): flow EPE 0.081
+// Measured on the tiny scene (96×54, 24 frames; see examples/bench/RESULTS.md): flow EPE 0.081
 // px (DIS medium 0.123), depth AbsRel 0.132 (static pixels 0.081), mask IoU 0.780. Bounds with margin.
 const BOUND_EPE: f64 = 0.15;
 const BOUND_ABS_REL: f64 = 0.2;
@@ -43,7 +43,7 @@ fn rows(b: &d2rf_stages::bench_priors::PriorsBench) -> Vec<serde_json::Value> {
 
 /// A tiny real synth scene (the main scene's generator: seed 1, two moving objects, panning camera,
 /// defocus), scored end to end through the bench worker. Bounds: measured values (see
-/// examples/bench/priors-results.md, "tiny test scene") with margin.
+/// examples/bench/RESULTS.md, "The tiny test scene") with margin.
 #[test]
 fn priors_error_on_a_tiny_synth_scene() {
     use d2rf_pipeline::Progress;
