@@ -135,9 +135,6 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     };
     let report = d2rf_stages::eval::evaluate_renders(&renders, &gt, masks.as_deref())?;
     let warning = (preset.as_deref() == Some("smoke")).then_some(SMOKE_WARNING);
-    if let Some(w) = warning {
-        eprintln!("warning: {w}");
-    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({"renders": report, "run": run_scores, "preset": preset, "warning": warning}))?);
     } else {
@@ -145,6 +142,10 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         if let Some(r) = &run_scores {
             print!("{}", r.to_table());
         }
+    }
+    // After the tables, where the reader's eye ends up.
+    if let Some(w) = warning {
+        eprintln!("warning: {w}");
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -65,7 +65,7 @@ fn frames_overrides(max_frames: u32, long_side: u32) -> Vec<(String, serde_json:
 /// `fast` (the CPU default), `paper` (the published configuration, for a GPU).
 pub fn presets() -> Vec<Preset> {
     vec![
-        Preset { name: "fast", about: "the CPU default: minutes on a laptop-class CPU", overrides: train::preset_overrides("fast") },
+        Preset { name: "fast", about: "the CPU default: a sharp render in tens of minutes, most of it training", overrides: train::preset_overrides("fast") },
         Preset {
             name: "smoke",
             about: "for tests only: runs every stage in seconds; the render is a meaningless image",
