@@ -1,7 +1,7 @@
 //! The thin lens's blur integrated densely over the pixel grid (`kernel.aperture = "dense"`).
 //!
 //! K kernel rays per pixel sample the aperture disk sparsely, and a fixed K-point pattern cannot
-//! reproduce a disk blur of fine texture (README "Measured": the learned aperture settles at half
+//! reproduce a disk blur of fine texture (examples/bench/RESULTS.md: the learned aperture settles at half
 //! its true size). Here a training batch is square patches of pinhole rays instead, and the blur
 //! is formed on the pixel grid: every rendered pixel q spreads its colour over the antialiased
 //! disk of its CoC radius r_q = c·|near/z̄_q − δ_t| (the thin lens of [`crate::kernel`], z̄ the
@@ -12,7 +12,7 @@
 //! reproduces the bench's defocused frames to 37–40 dB PSNR). Each rendered ray serves every
 //! supervised pixel its CoC reaches; the margin rays are rendered for colour and depth only, so
 //! an 8² patch with a 6 px margin (20² rays) costs about what K = 5 kernel rays per pixel cost.
-//! Measured (README): it trains worse than the kernel rays so far — an option, not the default.
+//! Measured (examples/bench/RESULTS.md): it trains worse than the kernel rays so far — an option, not the default.
 //!
 //! Patches are placed so that every pixel of the image is supervised equally often: the inner
 //! (supervised) square may hang over the image edge, and the rendered square, clamped into the

@@ -210,7 +210,7 @@ impl TrainConfig {
     /// focus), fitted first by a 2000-step run of its own (kernel on from step 0, so its fields
     /// never learn the blur) and then held, with the opacity term that keeps the fields opaque;
     /// the fields' run compares its first 300 steps and the pixels the dynamic field renders
-    /// unblurred (README "Measured": the paper's schedule with a learned kernel leaves the blur
+    /// unblurred (examples/bench/RESULTS.md: the paper's schedule with a learned kernel leaves the blur
     /// in the fields; a lens learned with the frame volume comes out too small; without the
     /// warm-up and with the dynamic pixels blurred the static field takes the mover more often).
     pub fn fast() -> Self {
@@ -369,7 +369,7 @@ impl TrainConfig {
         c.weights.still = fit.still;
         c.planes.frame_volume = false;
         // No hard-mined rays: the movers they over-represent sit off the fit's focus wherever
-        // its dynamic geometry is off, and pull the lens towards less blur (README "Measured").
+        // its dynamic geometry is off, and pull the lens towards less blur (examples/bench/RESULTS.md).
         // Every pixel is compared through the lens, the dynamic field's too.
         c.hard_rays = 0;
         c.kernel.dynamic_blur = true;

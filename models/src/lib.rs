@@ -18,7 +18,7 @@
 //!
 //! `fast` was the 4×64 MLP until the plane field got a fused CPU lookup ([`grid`]): on the demo
 //! with the pipeline's priors the MLP reached 20.1 dB on the novel right views after 3000 steps in
-//! 1607 s; planes reach ~23.4 dB after 2000 steps in ~250 s (`d2rf bench model`, README).
+//! 1607 s; planes reach ~23.4 dB after 2000 steps in ~250 s (`d2rf bench model`, examples/bench/RESULTS.md).
 //! On a shared, oversubscribed CPU candle's spinning thread pool costs up to 2× (perf: 40 % in
 //! `BarrierGuard::drop`); run with `CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=1` there (`d2rf bench
 //! model` sets them for its side-by-side runs).

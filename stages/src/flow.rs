@@ -11,7 +11,7 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Deserializer, Serialize};
 use serde_json::Value;
 
-/// OpenCV DIS optical flow settings (OpenCV's names). Defaults are tuned (see the README's bench).
+/// OpenCV DIS optical flow settings (OpenCV's names). Defaults are tuned (examples/bench/RESULTS.md, "Flow").
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct DisParams {
