@@ -148,6 +148,24 @@ impl SceneNormalization {
     }
 }
 
+/// Rigid inverse of a camera-to-world matrix.
+pub(crate) fn invert_rigid(m: &Mat4) -> Mat4 {
+    let mut o = [[0.0f32; 4]; 4];
+    for r in 0..3 {
+        for c in 0..3 {
+            o[r][c] = m[c][r];
+        }
+        o[r][3] = -(0..3).map(|k| m[k][r] * m[k][3]).sum::<f32>();
+    }
+    o[3][3] = 1.0;
+    o
+}
+
+/// The centre of pixel `j` (row-major, `w` wide) in pixel coordinates.
+pub(crate) fn pixel_centre(j: usize, w: usize) -> [f32; 2] {
+    [(j % w) as f32 + 0.5, (j / w) as f32 + 0.5]
+}
+
 /// A 4×4 matrix as a (4, 4) tensor.
 pub fn mat4_tensor(m: &Mat4, device: &Device) -> Result<Tensor> {
     let v: Vec<f32> = m.iter().flat_map(|r| r.iter().copied()).collect();

@@ -5,12 +5,12 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 
-use crate::camera::{mat4_tensor, sample_depths, Camera, Intrinsics};
+use crate::camera::{invert_rigid, mat4_tensor, pixel_centre, sample_depths, Camera, Intrinsics};
 use crate::error::{io_err, Error, Result};
 use crate::kernel::{BlurKernel, KernelGeometry};
 use crate::render::{volume_render, weighted_sum};
 use crate::scene::{ray_set, to_world, Blended, SceneModel};
-use crate::train::{invert_rigid, pixel_centre, ModelMeta, FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
+use crate::train::{ModelMeta, FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
 
 /// Rendered images, row-major, pixel (x, y) at index y·W + x.
 #[derive(Debug, Clone)]

@@ -1,0 +1,79 @@
+//! The final model: `model.safetensors` and `model.json` (see `TrainedModel::load`), written
+//! into a temporary directory and renamed into place, and copied elsewhere by `export`.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{Camera, SceneNormalization};
+use crate::config::TrainConfig;
+use crate::error::{io_err, Result};
+
+use super::checkpoint::write_atomic;
+use super::trainer::Trainer;
+use super::{FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
+
+/// What the model directory's `model.json` holds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelMeta {
+    pub format_version: u32,
+    pub config: TrainConfig,
+    pub normalization: SceneNormalization,
+    pub width: usize,
+    pub height: usize,
+    pub fx: f32,
+    pub fy: f32,
+    pub cx: f32,
+    pub cy: f32,
+    /// Training cameras in the user's world frame and their times in [0, 1].
+    pub cameras: Vec<Camera>,
+    pub times: Vec<f32>,
+    pub step: usize,
+}
+
+/// Write the trained model of `t` at `step` to `run_dir/model/`.
+pub(super) fn write_model(run_dir: &Path, t: &Trainer, step: usize) -> Result<PathBuf> {
+    let dir = run_dir.join(MODEL_DIR);
+    let tmp = run_dir.join(".tmp-model");
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    t.model.varmap.save(tmp.join(MODEL_WEIGHTS))?;
+    let d = t.data;
+    let meta = ModelMeta {
+        format_version: FORMAT_VERSION,
+        config: t.cfg.clone(),
+        normalization: t.norm.clone(),
+        width: d.width,
+        height: d.height,
+        fx: d.fx,
+        fy: d.fy,
+        cx: d.cx,
+        cy: d.cy,
+        cameras: d.frames.iter().map(|f| Camera { width: d.width, height: d.height, fx: d.fx, fy: d.fy, cx: d.cx, cy: d.cy, c2w: f.c2w }).collect(),
+        times: d.frames.iter().map(|f| f.time).collect(),
+        step,
+    };
+    write_atomic(&tmp.join(MODEL_META), &serde_json::to_vec_pretty(&meta)?)?;
+    if dir.exists() {
+        fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
+    }
+    fs::rename(&tmp, &dir).map_err(io_err(&dir))?;
+    Ok(dir)
+}
+
+/// Copy the final model of `run_dir` (`model.safetensors`, `model.json`) into `out_dir`.
+pub fn export(run_dir: &Path, out_dir: &Path) -> Result<()> {
+    let src = run_dir.join(MODEL_DIR);
+    fs::create_dir_all(out_dir).map_err(io_err(out_dir))?;
+    for f in [MODEL_WEIGHTS, MODEL_META] {
+        let from = src.join(f);
+        let to = out_dir.join(f);
+        let tmp = out_dir.join(format!(".{f}.tmp"));
+        fs::copy(&from, &tmp).map_err(io_err(&from))?;
+        fs::rename(&tmp, &to).map_err(io_err(&to))?;
+    }
+    Ok(())
+}

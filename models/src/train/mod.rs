@@ -1,0 +1,280 @@
+//! Training D²RF: the loop, its schedule, the NaN/Inf guard and the summary of a run.
+//!
+//! The parts, in the order a step meets them: [`batch`] samples the rays, [`losses`] renders
+//! them (through [`renders`] once the blur kernel is on) and sums the loss terms, the loop here
+//! steps Adam or rolls back, [`log`] records the step, [`checkpoint`] persists the run and
+//! [`export`] writes the final model. [`lens_fit`] runs the thin lens's own fit first when
+//! `kernel.lens_fit` asks for one; [`trainer`] holds the model and the prepared frames.
+//!
+//! Layout of `run_dir`:
+//! ```text
+//! run_dir/checkpoints/step-00000250/{weights.safetensors, optimizer.safetensors, state.json}
+//! run_dir/checkpoints/latest          name of the newest complete checkpoint
+//! run_dir/train_log.jsonl             one JSON object per line (steps and events)
+//! run_dir/model/{model.safetensors, model.json}   the final model (see `TrainedModel::load`)
+//! run_dir/lens-fit/                   the lens fit's own run, laid out the same way
+//! ```
+//! Determinism: every random number of step `i` comes from an RNG seeded by (seed, i), so a run
+//! resumed from a checkpoint draws the same batches, jitter and noise as an uninterrupted one.
+
+mod batch;
+mod checkpoint;
+mod export;
+mod lens_fit;
+mod log;
+mod losses;
+mod renders;
+mod trainer;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::Device;
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use crate::config::TrainConfig;
+use crate::data::Dataset;
+use crate::error::{io_err, Error, Result};
+use crate::kernel::FixedLens;
+use crate::loss::psnr;
+use crate::optim::Adam;
+
+pub use checkpoint::latest_checkpoint;
+pub use export::{export, ModelMeta};
+pub use trainer::scene_normalization;
+
+use checkpoint::{load_checkpoint, save_checkpoint, RunState};
+use trainer::Trainer;
+
+pub const LOG_FILE: &str = "train_log.jsonl";
+pub const CHECKPOINT_DIR: &str = "checkpoints";
+pub const MODEL_DIR: &str = "model";
+/// Where `kernel.lens_fit`'s own run lives inside a run directory.
+pub const LENS_FIT_DIR: &str = "lens-fit";
+pub const MODEL_WEIGHTS: &str = "model.safetensors";
+pub const MODEL_META: &str = "model.json";
+/// Bumped when the checkpoint or model format changes.
+pub const FORMAT_VERSION: u32 = 2;
+
+
+/// Reported to the caller's callback every `log_every` steps.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainProgress {
+    pub step: usize,
+    pub iterations: usize,
+    pub loss: f32,
+    /// PSNR of the (blurred, kernel-rendered once the kernel is on) training reconstruction.
+    pub psnr: f32,
+    pub lr: f64,
+    pub stage: &'static str,
+    pub elapsed_s: f64,
+}
+
+/// What a `train` call did.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainSummary {
+    /// Step reached (== iterations when complete). With a lens fit (`kernel.lens_fit`), steps
+    /// and iterations count both runs: the fit's steps first, then the fields' run's.
+    pub step: usize,
+    pub iterations: usize,
+    pub completed: bool,
+    /// Step the run resumed from, if a checkpoint was found (counted as `step`).
+    pub resumed_from: Option<usize>,
+    pub steps_run: usize,
+    pub seconds: f64,
+    pub seconds_per_step: f64,
+    pub final_loss: f32,
+    pub final_psnr: f32,
+    /// Non-finite losses/gradients caught by the guard (in this call).
+    pub nonfinite_events: usize,
+    /// Where the final model was written (when completed).
+    pub model_dir: Option<PathBuf>,
+    /// The thin lens the run learned (None for other kernels and a lens held fixed).
+    pub lens: Option<FixedLens>,
+    /// Seconds of the lens's own run (`kernel.lens_fit`; included in `seconds`), 0 without one.
+    pub lens_fit_seconds: f64,
+}
+
+
+/// Train D²RF on `dataset` in `run_dir` (resuming from its newest checkpoint) and write the
+/// final model to `run_dir/model/`; `on_progress` is called every `cfg.log_every` steps. With
+/// `kernel.lens_fit`, the thin lens is first fitted by a run of its own and then held fixed
+/// while the fields are trained; progress and `stop_after` count the steps of both runs.
+pub fn train(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Device, on_progress: &mut dyn FnMut(&TrainProgress)) -> Result<TrainSummary> {
+    cfg.validate()?;
+    dataset.validate()?;
+    match cfg.lens_fit_run() {
+        Some(fit_cfg) => lens_fit::train_with_lens_fit(dataset, cfg, fit_cfg, run_dir, device, on_progress),
+        None => train_run(dataset, cfg, run_dir, device, on_progress),
+    }
+}
+
+/// One training run of `cfg` (the whole of `train` without `kernel.lens_fit`).
+fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Device, on_progress: &mut dyn FnMut(&TrainProgress)) -> Result<TrainSummary> {
+    std::fs::create_dir_all(run_dir).map_err(io_err(run_dir))?;
+    let trainer = Trainer::new(dataset, cfg, device)?;
+    let mut adam = Adam::new(trainer.model.named_vars())?;
+    let mut st = RunState { step: 0, lr_scale: 1.0, rollbacks: 0 };
+    let mut resumed_from = None;
+    if let Some(dir) = latest_checkpoint(run_dir)? {
+        st = load_checkpoint(&dir, &trainer, &mut adam)?;
+        resumed_from = Some(st.step);
+    }
+    let mut log = log::Log::open(&run_dir.join(LOG_FILE))?;
+    if let Some(s) = resumed_from {
+        log.write(serde_json::json!({"event": "resume", "step": s}));
+    } else {
+        log.write(serde_json::json!({"event": "start", "config": cfg}));
+    }
+    let start = Instant::now();
+    let first_step = st.step;
+    let mut snapshot = adam.snapshot()?;
+    let mut events = 0usize;
+    let (mut last_loss, mut last_psnr) = (f32::NAN, f32::NAN);
+    let stop = cfg.stop_after.unwrap_or(usize::MAX).min(cfg.iterations);
+    // Per-step timings on stderr (forward, backward, update) for profiling.
+    let profile = std::env::var_os("D2RF_PROFILE_STEPS").is_some();
+    while st.step < stop {
+        let step = st.step;
+        let mut rng = step_rng(cfg.seed, step);
+        let batch = trainer.sample_batch(step, &mut rng);
+        let t_fwd = Instant::now();
+        let losses = trainer.losses(&batch, step, &mut rng)?;
+        let loss_v = losses.total.to_scalar::<f32>()?;
+        let t_fwd = t_fwd.elapsed().as_secs_f64();
+        let t_bwd = Instant::now();
+        // The gradients and their norm, or what was not finite.
+        let grads = if !loss_v.is_finite() {
+            Err(format!("loss {loss_v}"))
+        } else {
+            let g = losses.total.backward()?;
+            let norm = adam.grad_norm(&g)?;
+            if norm.is_finite() {
+                Ok((g, norm))
+            } else {
+                Err(format!("gradient norm {norm}"))
+            }
+        };
+        let t_bwd = t_bwd.elapsed().as_secs_f64();
+        let t_opt = Instant::now();
+        let lr = cfg.lr_at(step) * st.lr_scale;
+        match grads {
+            Ok((mut g, norm)) => {
+                let scale = if cfg.grad_clip > 0.0 && norm > cfg.grad_clip { cfg.grad_clip / norm } else { 1.0 };
+                trainer.hold_lens_scale(&mut g, step);
+                adam.step(&g, lr, scale)?;
+                last_loss = loss_v;
+                last_psnr = psnr(losses.mse.to_scalar::<f32>()?);
+            }
+            Err(what) => {
+                events += 1;
+                st.roll_back(&mut adam, &snapshot, cfg.rollback_lr_factor)?;
+                log.nonfinite(step, &what, "skipped step, rolled back to last good snapshot, lowered lr", &st);
+                if st.rollbacks > cfg.max_rollbacks {
+                    return Err(Error::Diverged(format!("{} non-finite steps (last at step {step}: {what})", st.rollbacks)));
+                }
+            }
+        }
+        if profile {
+            eprintln!("step {step}: forward {t_fwd:.3}s backward {t_bwd:.3}s update {:.3}s", t_opt.elapsed().as_secs_f64());
+        }
+        st.step += 1;
+        // Only finite parameters become the rollback target (an update can overflow them even
+        // when the loss and gradient it came from were finite).
+        if every(st.step, cfg.snapshot_every) && last_loss.is_finite() && adam.params_finite()? {
+            snapshot = adam.snapshot()?;
+        }
+        if every(st.step, cfg.log_every) || st.step == stop {
+            let progress = TrainProgress {
+                step: st.step,
+                iterations: cfg.iterations,
+                loss: last_loss,
+                psnr: last_psnr,
+                lr,
+                stage: stage_name(cfg, step),
+                elapsed_s: start.elapsed().as_secs_f64(),
+            };
+            log.step(&progress, &losses.terms, trainer.learned_lens()?.map(|l| l.coc_px));
+            on_progress(&progress);
+        }
+        if every(st.step, cfg.checkpoint_every) || st.step == stop {
+            // Never persist non-finite weights: roll back first.
+            if !adam.params_finite()? {
+                events += 1;
+                st.roll_back(&mut adam, &snapshot, cfg.rollback_lr_factor)?;
+                log.nonfinite(st.step, "parameters before checkpoint", "rolled back to last good snapshot, lowered lr", &st);
+            }
+            save_checkpoint(run_dir, &trainer, &adam, &st)?;
+        }
+    }
+    let completed = st.step >= cfg.iterations;
+    let model_dir = if completed { Some(export::write_model(run_dir, &trainer, st.step)?) } else { None };
+    let lens = trainer.learned_lens()?;
+    let steps_run = st.step - first_step;
+    let seconds = start.elapsed().as_secs_f64();
+    log.write(serde_json::json!({"event": if completed { "done" } else { "stopped" }, "step": st.step, "seconds": seconds, "lens": lens}));
+    Ok(TrainSummary {
+        step: st.step,
+        iterations: cfg.iterations,
+        completed,
+        resumed_from,
+        steps_run,
+        seconds,
+        seconds_per_step: if steps_run > 0 { seconds / steps_run as f64 } else { 0.0 },
+        final_loss: last_loss,
+        final_psnr: last_psnr,
+        nonfinite_events: events,
+        model_dir,
+        lens,
+        lens_fit_seconds: 0.0,
+    })
+}
+
+/// The RNG of `step`: splitmix64 of (seed, step), an independent stream per step.
+fn step_rng(seed: u64, step: usize) -> StdRng {
+    let mut z = seed ^ (step as u64).wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    StdRng::seed_from_u64(z ^ (z >> 31))
+}
+
+/// The schedule's stage at `step`, for the log and the progress.
+fn stage_name(cfg: &TrainConfig, step: usize) -> &'static str {
+    if step < cfg.kernel_start() {
+        "warmup"
+    } else if step < 2 * cfg.decay_iter {
+        "kernel"
+    } else {
+        "late"
+    }
+}
+
+/// `step` is a multiple of `n` (n = 0 counts as 1).
+#[allow(unknown_lints, clippy::manual_is_multiple_of)] // is_multiple_of needs Rust 1.87; MSRV is 1.85
+fn every(step: usize, n: usize) -> bool {
+    step % n.max(1) == 0
+}
+
+
+/// Gradient norm of every trainable variable after one loss evaluation at `step` (no update).
+/// For tests and diagnostics: a variable at 0 is disconnected from the loss.
+#[doc(hidden)]
+pub fn gradient_norms(dataset: &Dataset, cfg: &TrainConfig, step: usize, device: &Device) -> Result<Vec<(String, f64)>> {
+    cfg.validate()?;
+    dataset.validate()?;
+    let trainer = Trainer::new(dataset, cfg, device)?;
+    let mut rng = step_rng(cfg.seed, step);
+    let batch = trainer.sample_batch(step, &mut rng);
+    let grads = trainer.losses(&batch, step, &mut rng)?.total.backward()?;
+    let mut out = Vec::new();
+    for (name, var) in trainer.model.named_vars() {
+        let n = match grads.get(var.as_tensor()) {
+            Some(g) => (g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64).sqrt(),
+            None => 0.0,
+        };
+        out.push((name, n));
+    }
+    Ok(out)
+}
