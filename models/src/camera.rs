@@ -29,6 +29,17 @@ pub struct Camera {
     pub c2w: Mat4,
 }
 
+impl Camera {
+    /// A `width`×`height` camera with intrinsics `k` at pose `c2w`.
+    pub fn new(width: usize, height: usize, k: Intrinsics, c2w: Mat4) -> Self {
+        Self { width, height, fx: k.fx, fy: k.fy, cx: k.cx, cy: k.cy, c2w }
+    }
+
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics { fx: self.fx, fy: self.fy, cx: self.cx, cy: self.cy }
+    }
+}
+
 /// The fixed projective warp into normalised device coordinates (NDC) of forward-facing scenes,
 /// defined once by the training camera (near plane at z = −near of the normalised world).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -172,8 +183,9 @@ pub fn mat4_tensor(m: &Mat4, device: &Device) -> Result<Tensor> {
     Ok(Tensor::from_vec(v, (4, 4), device)?)
 }
 
-/// Pinhole intrinsics used to build rays.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Pinhole intrinsics in pixels: focal lengths and principal point (`cx`, `cy` in the pixel
+/// coordinates whose pixel centres lie at +0.5).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Intrinsics {
     pub fx: f32,
     pub fy: f32,

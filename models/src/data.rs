@@ -1,6 +1,6 @@
 //! The training data, as plain Rust types (no files of the pipeline).
 
-use crate::camera::Mat4;
+use crate::camera::{Intrinsics, Mat4};
 use crate::error::{Error, Result};
 
 /// One video frame with its camera and optional priors. Images are row-major, pixel (x, y) at
@@ -50,6 +50,11 @@ impl Dataset {
     #[allow(clippy::too_many_arguments)]
     pub fn new(width: usize, height: usize, fx: f32, fy: f32, cx: f32, cy: f32, near: f32, far: f32, frames: Vec<Frame>) -> Self {
         Self { width, height, fx, fy, cx, cy, near, far, frames, ndc: true }
+    }
+
+    /// The pinhole intrinsics every frame shares.
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics { fx: self.fx, fy: self.fy, cx: self.cx, cy: self.cy }
     }
 
     pub fn validate(&self) -> Result<()> {

@@ -15,6 +15,7 @@
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::camera::Intrinsics;
 use crate::encoding::{encoded_dim, positional_encoding};
 use crate::error::Result;
 use crate::params::{Init, Linear, ParamBuilder};
@@ -130,8 +131,7 @@ pub enum KernelKind {
 pub struct KernelGeometry {
     pub width: usize,
     pub height: usize,
-    pub fx: f32,
-    pub fy: f32,
+    pub intr: Intrinsics,
     /// Normalised near bound (camera depth; rays pivot through depth 1).
     pub near: f32,
 }
@@ -356,8 +356,8 @@ impl ThinLensKernel {
         let (ux, uy) = ((theta.cos()? * &rho)?, (theta.sin()? * &rho)?); // (R, K, 1) each
         let (c, delta) = self.lens_tensors(frame)?;
         let lever = c.broadcast_mul(&delta.affine(-1.0, geom.near as f64)?)?; // c·(near − δ)
-        let offsets = Tensor::cat(&[ux.broadcast_mul(&lever)?, uy.broadcast_mul(&lever)?.affine((geom.fy / geom.fx) as f64, 0.0)?], 2)?;
-        let a = c.affine((geom.near / geom.fx) as f64, 0.0)?;
+        let offsets = Tensor::cat(&[ux.broadcast_mul(&lever)?, uy.broadcast_mul(&lever)?.affine((geom.intr.fy / geom.intr.fx) as f64, 0.0)?], 2)?;
+        let a = c.affine((geom.near / geom.intr.fx) as f64, 0.0)?;
         let shift = Tensor::cat(&[ux.broadcast_mul(&a)?, uy.broadcast_mul(&a)?.neg()?], 2)?;
         Ok(KernelRays {
             offsets,
@@ -422,7 +422,7 @@ fn jitter_tensor(rng: &mut impl rand::Rng, r: usize, k: usize, std: f32, device:
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::{camera_rays, mat4_tensor, Intrinsics};
+    use crate::camera::{camera_rays, mat4_tensor};
     use crate::params::ParamBuilder;
     use candle_nn::VarMap;
 
@@ -434,8 +434,8 @@ mod tests {
         let vm = VarMap::new();
         let cfg = KernelConfig { kind: KernelKind::ThinLens, ..KernelConfig::default() };
         let lens = ThinLensKernel::new(ParamBuilder::new(&vm, 0, &dev), &cfg, 3, 940).unwrap();
-        let geom = KernelGeometry { width: 940, height: 360, fx: 500.0, fy: 480.0, near: 0.8 };
-        let intr = Intrinsics { fx: geom.fx, fy: geom.fy, cx: 470.0, cy: 180.0 };
+        let intr = Intrinsics { fx: 500.0, fy: 480.0, cx: 470.0, cy: 180.0 };
+        let geom = KernelGeometry { width: 940, height: 360, intr, near: 0.8 };
         let (c, delta) = lens.lens(1).unwrap();
         assert!((c - 20.0).abs() < 1e-4 && (delta - 0.5).abs() < 1e-6, "init: c = 2·radius, δ = ½ ({c}, {delta})");
         let pix = Tensor::new(&[[300.5f32, 100.5]], &dev).unwrap();
@@ -472,7 +472,7 @@ mod tests {
         let cfg = KernelConfig { kind: KernelKind::ThinLens, points: 6, aperture, ..KernelConfig::default() };
         let kernel = BlurKernel::ThinLens(ThinLensKernel::new(ParamBuilder::new(&VarMap::new(), 0, &dev), &cfg, 2, 940).unwrap());
         assert!(kernel.paired());
-        let geom = KernelGeometry { width: 940, height: 360, fx: 500.0, fy: 500.0, near: 0.8 };
+        let geom = KernelGeometry { width: 940, height: 360, intr: Intrinsics { fx: 500.0, fy: 500.0, cx: 470.0, cy: 180.0 }, near: 0.8 };
         let BlurKernel::ThinLens(lens) = &kernel else { unreachable!() };
         let (c, delta) = lens.lens(0).unwrap();
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);

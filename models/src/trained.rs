@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 
-use crate::camera::{invert_rigid, mat4_tensor, pixel_centre, sample_depths, Camera, Intrinsics};
+use crate::camera::{invert_rigid, mat4_tensor, pixel_centre, sample_depths, Camera};
 use crate::error::{io_err, Error, Result};
 use crate::kernel::{BlurKernel, KernelGeometry};
 use crate::render::{volume_render, weighted_sum};
@@ -59,7 +59,7 @@ impl TrainedModel {
         let flat: Vec<f32> = pix.iter().flatten().copied().collect();
         let t = candle_core::Tensor::from_vec(flat, (pix.len(), 2), &self.device)?;
         let m = &self.meta;
-        let geom = KernelGeometry { width: m.width, height: m.height, fx: m.fx, fy: m.fy, near: m.normalization.near };
+        let geom = KernelGeometry { width: m.width, height: m.height, intr: m.intrinsics, near: m.normalization.near };
         let kr = kernel.forward(frame, &t, &geom, None)?;
         let offsets: Vec<Vec<Vec<f32>>> = kr.offsets.to_vec3()?;
         let offsets = offsets.into_iter().map(|p| p.into_iter().map(|o| [o[0], o[1]]).collect()).collect();
@@ -90,7 +90,7 @@ impl TrainedModel {
         let c2w_n = norm.normalize_c2w(&camera.c2w);
         let c2w = mat4_tensor(&c2w_n, &self.device)?;
         let w2c = mat4_tensor(&invert_rigid(&c2w_n), &self.device)?;
-        let intr = Intrinsics { fx: camera.fx, fy: camera.fy, cx: camera.cx, cy: camera.cy };
+        let intr = camera.intrinsics();
         let s = self.meta.config.samples;
         let (near, far) = norm.sample_range();
         let t = 2.0 * time.clamp(0.0, 1.0) - 1.0;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::camera::{Camera, SceneNormalization};
+use crate::camera::{Camera, Intrinsics, SceneNormalization};
 use crate::config::TrainConfig;
 use crate::error::{io_err, Result};
 
@@ -22,10 +22,9 @@ pub struct ModelMeta {
     pub normalization: SceneNormalization,
     pub width: usize,
     pub height: usize,
-    pub fx: f32,
-    pub fy: f32,
-    pub cx: f32,
-    pub cy: f32,
+    /// The training cameras' shared intrinsics (`fx`, `fy`, `cx`, `cy` at the top level).
+    #[serde(flatten)]
+    pub intrinsics: Intrinsics,
     /// Training cameras in the user's world frame and their times in [0, 1].
     pub cameras: Vec<Camera>,
     pub times: Vec<f32>,
@@ -48,11 +47,8 @@ pub(super) fn write_model(run_dir: &Path, t: &Trainer, step: usize) -> Result<Pa
         normalization: t.norm.clone(),
         width: d.width,
         height: d.height,
-        fx: d.fx,
-        fy: d.fy,
-        cx: d.cx,
-        cy: d.cy,
-        cameras: d.frames.iter().map(|f| Camera { width: d.width, height: d.height, fx: d.fx, fy: d.fy, cx: d.cx, cy: d.cy, c2w: f.c2w }).collect(),
+        intrinsics: d.intrinsics(),
+        cameras: d.frames.iter().map(|f| Camera::new(d.width, d.height, d.intrinsics(), f.c2w)).collect(),
         times: d.frames.iter().map(|f| f.time).collect(),
         step,
     };

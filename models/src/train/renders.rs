@@ -42,7 +42,7 @@ impl Trainer<'_> {
         let s = cfg.samples;
         let k = kernel.points();
         let noise = kernel.training_noise(rng, r, &cfg.kernel, self.data.width, &self.device)?;
-        let geom = KernelGeometry { width: self.data.width, height: self.data.height, fx: self.data.fx, fy: self.data.fy, near: self.norm.near };
+        let geom = KernelGeometry { width: self.data.width, height: self.data.height, intr: self.intr, near: self.norm.near };
         let kr = kernel.forward(frame, pix, &geom, noise.as_ref())?;
         let kpix = pix.unsqueeze(1)?.broadcast_add(&kr.offsets)?.reshape((r * k, 2))?;
         let shift = kr.shift.reshape((r * k, 2))?;
