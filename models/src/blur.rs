@@ -1,18 +1,18 @@
 //! The thin lens's blur integrated densely over the pixel grid (`kernel.aperture = "dense"`).
 //!
 //! K kernel rays per pixel sample the aperture disk sparsely, and a fixed K-point pattern cannot
-//! reproduce a disk blur of fine texture (examples/bench/RESULTS.md: the learned aperture settles at half
-//! its true size). Here a training batch is square patches of pinhole rays instead, and the blur
+//! reproduce a disk blur of fine texture (the learned aperture settles well below its true size).
+//! Here a training batch is square patches of pinhole rays instead, and the blur
 //! is formed on the pixel grid: every rendered pixel q spreads its colour over the antialiased
 //! disk of its CoC radius r_q = c·|near/z̄_q − δ_t| (the thin lens of [`crate::kernel`], z̄ the
 //! render's expected depth), with tap weights w_q(d) = clamp(r_q + 0.5 − |d|, 0, 1) / Σ_d clamp(…);
 //! a supervised pixel p is Σ_q w_q(p − q) C_q / Σ_q w_q(p − q) over the in-image q within the
 //! margin. That is the image formation of a disk-PSF camera for one surface per pixel (outside the
-//! image counts as transparent, as in `synth::defocus`: with the scene's true depth and lens this
-//! reproduces the bench's defocused frames to 37–40 dB PSNR). Each rendered ray serves every
+//! image counts as transparent, as in `synth::defocus`, which makes the bench's defocused frames
+//! the same way). Each rendered ray serves every
 //! supervised pixel its CoC reaches; the margin rays are rendered for colour and depth only, so
 //! an 8² patch with a 6 px margin (20² rays) costs about what K = 5 kernel rays per pixel cost.
-//! Measured (examples/bench/RESULTS.md): it trains worse than the kernel rays so far — an option, not the default.
+//! It is an option, not the default: it trains worse than the kernel rays.
 //!
 //! Patches are placed so that every pixel of the image is supervised equally often: the inner
 //! (supervised) square may hang over the image edge, and the rendered square, clamped into the

@@ -202,17 +202,16 @@ impl TrainConfig {
         }
     }
 
-    /// The CPU default: factorised planes at one grid point per pixel (several times faster to fit
-    /// than the paper's MLPs on a CPU: measured in the crate docs), the dynamic field's time planes
-    /// as one frame volume, 24 samples, 4000 steps (2000 leave the deblurred fields short: +0.3 dB
-    /// from 2000 more, where the sharp-video oracle gains nothing); the depth prior is kept strong
-    /// (0.1) for the first 1000 steps. The blur model is the thin lens (aperture + per-frame
-    /// focus), fitted first by a 2000-step run of its own (kernel on from step 0, so its fields
+    /// The CPU default: factorised planes at one grid point per pixel (faster to fit than the
+    /// paper's MLPs on a CPU), the dynamic field's time planes as one frame volume, few samples,
+    /// and enough steps for the deblurred fields to finish sharpening; the depth prior is kept
+    /// strong for the first `decay_iter` steps. The blur model is the thin lens (aperture +
+    /// per-frame focus), fitted first by a run of its own (kernel on from step 0, so its fields
     /// never learn the blur) and then held, with the opacity term that keeps the fields opaque;
-    /// the fields' run compares its first 300 steps and the pixels the dynamic field renders
-    /// unblurred (examples/bench/RESULTS.md: the paper's schedule with a learned kernel leaves the blur
-    /// in the fields; a lens learned with the frame volume comes out too small; without the
-    /// warm-up and with the dynamic pixels blurred the static field takes the mover more often).
+    /// the fields' run compares its first steps and the pixels the dynamic field renders
+    /// unblurred. Why: the paper's schedule with a learned kernel leaves the blur in the fields;
+    /// a lens learned with the frame volume comes out too small; without the warm-up and with the
+    /// dynamic pixels blurred the static field takes the mover more often.
     pub fn fast() -> Self {
         let field = MlpConfig { depth: 4, width: 64, skip: Some(2), pos_freqs: 8, time_freqs: 4, dir_freqs: 4 };
         Self {
@@ -369,7 +368,7 @@ impl TrainConfig {
         c.weights.still = fit.still;
         c.planes.frame_volume = false;
         // No hard-mined rays: the movers they over-represent sit off the fit's focus wherever
-        // its dynamic geometry is off, and pull the lens towards less blur (examples/bench/RESULTS.md).
+        // its dynamic geometry is off, and pull the lens towards less blur.
         // Every pixel is compared through the lens, the dynamic field's too.
         c.hard_rays = 0;
         c.kernel.dynamic_blur = true;

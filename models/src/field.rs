@@ -264,11 +264,11 @@ pub struct PlaneConfig {
     pub hidden: usize,
     /// Frequencies of the direction encoding.
     pub dir_freqs: usize,
-    /// Resolution scales of the plane sets (1.0: the resolution above; examples/bench/RESULTS.md).
+    /// Resolution scales of the plane sets (1.0: the resolution above).
     pub scales: Vec<f32>,
     /// The time-varying field's xy, xt and yt planes replaced by one x·y·t volume — a feature
     /// image per time step — so a moving texture is not forced into products of xt and yt (which
-    /// streak it); the volume holds x·y·t·channels values (examples/bench/RESULTS.md).
+    /// streak it); the volume holds x·y·t·channels values.
     pub frame_volume: bool,
 }
 

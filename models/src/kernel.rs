@@ -36,7 +36,7 @@ pub struct KernelConfig {
     pub embed_dim: usize,
     /// The kernel model: `sparse` (the paper's learned points) or `thin-lens`.
     pub kind: KernelKind,
-    /// Thin lens: how the aperture points are placed in training (examples/bench/RESULTS.md).
+    /// Thin lens: how the aperture points are placed in training.
     pub aperture: ApertureSampling,
     /// `aperture = "dense"`: the side of a patch's supervised square, pixels.
     pub patch: usize,
@@ -44,12 +44,12 @@ pub struct KernelConfig {
     /// `reference_width`.
     pub margin_px: f32,
     /// Photometric terms see the blurred render also where the dynamic field renders (the blend's
-    /// dynamic share); off compares those pixels with the pinhole render (examples/bench/RESULTS.md).
+    /// dynamic share); off compares those pixels with the pinhole render.
     pub dynamic_blur: bool,
     /// Thin lens: a known lens, held fixed instead of learned (None: learned).
     pub lens: Option<FixedLens>,
     /// Thin lens, learned: fitted first by a run of its own, then held fixed (as `lens`) in the
-    /// run that trains the fields (examples/bench/RESULTS.md).
+    /// run that trains the fields.
     pub lens_fit: LensFit,
 }
 
@@ -75,8 +75,8 @@ pub struct LensFit {
     pub still: f64,
     /// Steps at the start of the run that learns the thin lens (the fit's, or the one run where
     /// `steps = 0`) during which c stays at its start (`radius_px`) while the fields and the
-    /// focus form. Learned from step 0, c follows the early, blurry fields down (12 → 6 px in
-    /// 100 steps on the bench scene) and climbs back only part of the way (examples/bench/RESULTS.md).
+    /// focus form: learned from step 0, c follows the early, blurry fields down and climbs back
+    /// only part of the way.
     pub hold: usize,
 }
 

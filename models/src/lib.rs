@@ -8,20 +8,17 @@
 //! - [`TrainedModel::load`] that directory;
 //! - [`TrainedModel::render`] any [`Camera`] (user world frame) at any time in [0, 1].
 //!
-//! # Presets (measured on the 2-core dev machine, the demo scene: 24 frames, 192×108)
+//! # Presets
 //!
-//! | preset | fields | samples | rays/step (warm-up → kernel) | s/step | steps |
-//! |---|---|---|---|---|---|
-//! | `smoke` | 2×32 MLPs | 8 | 32+16 → 16×5 | ~0.01 (16×12 px) | 24 |
-//! | `fast` | planes, 1 grid point per pixel, 16 channels | 24 | 192+64 → 64×5 | 0.11–0.15 single-threaded | 2000 |
-//! | `paper` | 8×256 MLPs, PE 10/10/4 | 128 | 1024+512 → 512×5 | (GPU) | 300k |
+//! - `smoke`: 2×32 MLPs and a handful of rays and steps, for the tests (seconds).
+//! - `fast`: the CPU default — factorised planes with a fused CPU lookup ([`grid`]), which fit
+//!   faster than MLPs on a CPU, and a thin lens fitted by a run of its own.
+//! - `paper`: the published configuration (8×256 MLPs, 128 samples, 300k steps), for a GPU.
 //!
-//! `fast` was the 4×64 MLP until the plane field got a fused CPU lookup ([`grid`]): on the demo
-//! with the pipeline's priors the MLP reached 20.1 dB on the novel right views after 3000 steps in
-//! 1607 s; planes reach ~23.4 dB after 2000 steps in ~250 s (`d2rf bench model`, examples/bench/RESULTS.md).
-//! On a shared, oversubscribed CPU candle's spinning thread pool costs up to 2× (perf: 40 % in
-//! `BarrierGuard::drop`); run with `CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=1` there (`d2rf bench
-//! model` sets them for its side-by-side runs).
+//! Their timings and scores are in `examples/bench/RESULTS.md`, written by `d2rf bench model`.
+//! On a shared, oversubscribed CPU candle's spinning thread pool wastes much of each step; run
+//! with `CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=1` there (`d2rf bench model` sets them for its
+//! side-by-side runs).
 //!
 //! Modules, in the order a reader meets them: [`camera`] (rays, NDC, scene normalisation),
 //! [`encoding`], [`field`] (the `Field` trait, static and dynamic fields), [`grid`] (the plane
