@@ -185,7 +185,7 @@ pub fn mat4_tensor(m: &Mat4, device: &Device) -> Result<Tensor> {
 
 /// Pinhole intrinsics in pixels: focal lengths and principal point (`cx`, `cy` in the pixel
 /// coordinates whose pixel centres lie at +0.5).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Intrinsics {
     pub fx: f32,
     pub fy: f32,

@@ -33,10 +33,8 @@ pub struct Frame {
 pub struct Dataset {
     pub width: usize,
     pub height: usize,
-    pub fx: f32,
-    pub fy: f32,
-    pub cx: f32,
-    pub cy: f32,
+    /// The pinhole intrinsics every frame shares.
+    pub intrinsics: Intrinsics,
     /// Scene depth bounds (camera space, user units) over all cameras.
     pub near: f32,
     pub far: f32,
@@ -49,12 +47,7 @@ impl Dataset {
     /// A forward-facing (NDC) dataset.
     #[allow(clippy::too_many_arguments)]
     pub fn new(width: usize, height: usize, fx: f32, fy: f32, cx: f32, cy: f32, near: f32, far: f32, frames: Vec<Frame>) -> Self {
-        Self { width, height, fx, fy, cx, cy, near, far, frames, ndc: true }
-    }
-
-    /// The pinhole intrinsics every frame shares.
-    pub fn intrinsics(&self) -> Intrinsics {
-        Intrinsics { fx: self.fx, fy: self.fy, cx: self.cx, cy: self.cy }
+        Self { width, height, intrinsics: Intrinsics { fx, fy, cx, cy }, near, far, frames, ndc: true }
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -65,8 +58,9 @@ impl Dataset {
         if self.frames.is_empty() {
             return bad("no frames".into());
         }
-        if !(self.fx > 0.0 && self.fy > 0.0) {
-            return bad(format!("focal lengths must be positive (fx {}, fy {})", self.fx, self.fy));
+        let Intrinsics { fx, fy, .. } = self.intrinsics;
+        if !(fx > 0.0 && fy > 0.0) {
+            return bad(format!("focal lengths must be positive (fx {fx}, fy {fy})"));
         }
         if !(self.near > 0.0 && self.far > self.near) {
             return bad(format!("need 0 < near < far (near {}, far {})", self.near, self.far));

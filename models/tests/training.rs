@@ -347,7 +347,7 @@ fn renders_are_in_the_users_world_frame() {
     // A novel camera, expressed in each world.
     let mut c2w = data.frames[1].c2w;
     c2w[0][3] += 0.03;
-    let cam = Camera { width: 12, height: 8, fx: data.fx, fy: data.fy, cx: 6.0, cy: 4.0, c2w };
+    let cam = Camera { width: 12, height: 8, fx: data.intrinsics.fx, fy: data.intrinsics.fy, cx: 6.0, cy: 4.0, c2w };
     let cam2 = Camera { c2w: map(&c2w), ..cam.clone() };
     let (o1, o2) = (m1.render(&cam, 0.3, 1000).unwrap(), m2.render(&cam2, 0.3, 1000).unwrap());
     let drgb = o1.rgb.iter().zip(&o2.rgb).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);

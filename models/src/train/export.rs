@@ -47,8 +47,8 @@ pub(super) fn write_model(run_dir: &Path, t: &Trainer, step: usize) -> Result<Pa
         normalization: t.norm.clone(),
         width: d.width,
         height: d.height,
-        intrinsics: d.intrinsics(),
-        cameras: d.frames.iter().map(|f| Camera::new(d.width, d.height, d.intrinsics(), f.c2w)).collect(),
+        intrinsics: d.intrinsics,
+        cameras: d.frames.iter().map(|f| Camera::new(d.width, d.height, d.intrinsics, f.c2w)).collect(),
         times: d.frames.iter().map(|f| f.time).collect(),
         step,
     };

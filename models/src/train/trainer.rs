@@ -16,7 +16,7 @@ use crate::scene::{to_world, Evaluated, RaySet, SceneModel, Warped};
 /// The normalisation `train` uses for a dataset (LLFF recentring and scaling; NDC with near 1).
 pub fn scene_normalization(dataset: &Dataset) -> SceneNormalization {
     let poses: Vec<Mat4> = dataset.frames.iter().map(|f| f.c2w).collect();
-    let k = dataset.intrinsics();
+    let k = dataset.intrinsics;
     let ndc = dataset.ndc.then_some(NdcSpace { width: dataset.width as f32, height: dataset.height as f32, fx: k.fx, fy: k.fy, near: 1.0 });
     let far = dataset.frames.iter().filter_map(|f| f.near_far.map(|b| b[1])).fold(dataset.far, f32::max);
     SceneNormalization::from_poses(&poses, &dataset.nears(), far, ndc)
@@ -73,7 +73,7 @@ impl<'a> Trainer<'a> {
             });
         }
         let model = SceneModel::new(cfg, n, (data.width, data.height), device)?;
-        Ok(Self { cfg, data, norm, intr: data.intrinsics(), frames, model, device: device.clone() })
+        Ok(Self { cfg, data, norm, intr: data.intrinsics, frames, model, device: device.clone() })
     }
 
     /// The thin lens being learned: its CoC scale and every frame's focus (None for other
