@@ -3,7 +3,6 @@
 //! schedule or dataset shape. Also the NaN/Inf guard's rollback to the last good snapshot.
 
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -11,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{io_err, Error, Result};
 use crate::optim::{Adam, Snapshot};
 
+use super::atomic::{fresh_dir, replace_dir, write_atomic};
 use super::trainer::Trainer;
 use super::{CHECKPOINT_DIR, FORMAT_VERSION};
 
@@ -47,17 +47,6 @@ impl RunState {
     }
 }
 
-/// Write `bytes` to `path` through a synced temporary file, so a reader never sees half a file.
-pub(super) fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    {
-        let mut f = fs::File::create(&tmp).map_err(io_err(&tmp))?;
-        f.write_all(bytes).map_err(io_err(&tmp))?;
-        f.sync_all().map_err(io_err(&tmp))?;
-    }
-    fs::rename(&tmp, path).map_err(io_err(path))
-}
-
 fn checkpoint_root(run_dir: &Path) -> PathBuf {
     run_dir.join(CHECKPOINT_DIR)
 }
@@ -81,10 +70,7 @@ pub(super) fn save_checkpoint(run_dir: &Path, t: &Trainer, adam: &Adam, st: &Run
     fs::create_dir_all(&root).map_err(io_err(&root))?;
     let name = format!("step-{:08}", st.step);
     let tmp = root.join(format!(".tmp-{name}"));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
-    }
-    fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    fresh_dir(&tmp)?;
     t.model.varmap.save(tmp.join("weights.safetensors"))?;
     candle_core::safetensors::save(&adam.state_tensors(), tmp.join("optimizer.safetensors"))?;
     let state = CheckpointState {
@@ -100,11 +86,7 @@ pub(super) fn save_checkpoint(run_dir: &Path, t: &Trainer, adam: &Adam, st: &Run
         height: t.data.height,
     };
     write_atomic(&tmp.join("state.json"), &serde_json::to_vec_pretty(&state)?)?;
-    let dst = root.join(&name);
-    if dst.exists() {
-        fs::remove_dir_all(&dst).map_err(io_err(&dst))?;
-    }
-    fs::rename(&tmp, &dst).map_err(io_err(&dst))?;
+    replace_dir(&tmp, &root.join(&name))?;
     write_atomic(&root.join("latest"), name.as_bytes())?;
     // Prune old checkpoints, newest first kept.
     let mut all: Vec<String> = fs::read_dir(&root)

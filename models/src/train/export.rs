@@ -10,7 +10,7 @@ use crate::camera::{Camera, Intrinsics, SceneNormalization};
 use crate::config::TrainConfig;
 use crate::error::{io_err, Result};
 
-use super::checkpoint::write_atomic;
+use super::atomic::{fresh_dir, replace_dir, write_atomic};
 use super::trainer::Trainer;
 use super::{FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
 
@@ -35,10 +35,7 @@ pub struct ModelMeta {
 pub(super) fn write_model(run_dir: &Path, t: &Trainer, step: usize) -> Result<PathBuf> {
     let dir = run_dir.join(MODEL_DIR);
     let tmp = run_dir.join(".tmp-model");
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
-    }
-    fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    fresh_dir(&tmp)?;
     t.model.varmap.save(tmp.join(MODEL_WEIGHTS))?;
     let d = t.data;
     let meta = ModelMeta {
@@ -53,10 +50,7 @@ pub(super) fn write_model(run_dir: &Path, t: &Trainer, step: usize) -> Result<Pa
         step,
     };
     write_atomic(&tmp.join(MODEL_META), &serde_json::to_vec_pretty(&meta)?)?;
-    if dir.exists() {
-        fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
-    }
-    fs::rename(&tmp, &dir).map_err(io_err(&dir))?;
+    replace_dir(&tmp, &dir)?;
     Ok(dir)
 }
 
