@@ -5,6 +5,11 @@
 //! stage's pointer `current/<stage>.json` move (atomically, by rename). A directory without a
 //! complete manifest is never taken for a result.
 //!
+//! An artifact's content digest covers its files only. Timings and host facts a stage wants to
+//! keep go into `run.json` in its build directory ([`RUN_FACTS`]): the engine moves that file into
+//! the manifest's `run` field, so a rebuild that reproduces the same files has the same digest and
+//! leaves its dependants fresh (early cutoff).
+//!
 //! Everything that goes into a cache key (keep this table true):
 //!
 //! | ingredient                         | why                                                        |
@@ -104,6 +109,10 @@ pub struct FileEntry {
     pub path: String,
     pub size: u64,
     pub blake3: String,
+    /// Modification time when sealed (ns since the epoch): a file whose size and mtime still match
+    /// is taken as intact without reading it (see [`verify`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mtime_ns: Option<i64>,
 }
 
 /// `manifest.json`: what an artifact is, how it was made and what it holds.
@@ -118,9 +127,12 @@ pub struct Manifest {
     pub started: f64,
     pub duration_s: f64,
     pub tool_versions: BTreeMap<String, String>,
-    /// Whatever the stage chose to report (e.g. a worker's result).
+    /// The artifact's `summary.json`, if it has one (a copy, for reading without the files).
     #[serde(default)]
     pub summary: Value,
+    /// Timings and host facts the stage wrote to [`RUN_FACTS`]; not part of the content.
+    #[serde(default)]
+    pub run: Value,
     /// Written last; a manifest without it is not an artifact.
     pub complete: bool,
 }
@@ -188,8 +200,8 @@ pub fn list_files(root: &Path) -> Result<Vec<FileEntry>, CacheError> {
                 if rel == MANIFEST {
                     continue;
                 }
-                let size = entry.metadata().map_err(io(format!("reading {}", path.display())))?.len();
-                out.push(FileEntry { path: rel, size, blake3: digest_file(&path)? });
+                let meta = entry.metadata().map_err(io(format!("reading {}", path.display())))?;
+                out.push(FileEntry { path: rel, size: meta.len(), blake3: digest_file(&path)?, mtime_ns: mtime_ns(&meta) });
             }
         }
         Ok(())
@@ -212,6 +224,42 @@ fn content_digest(files: &[FileEntry]) -> String {
 }
 
 pub const MANIFEST: &str = "manifest.json";
+/// A build's timings and host facts (JSON), moved into the manifest's `run` field when sealed.
+pub const RUN_FACTS: &str = "run.json";
+
+fn mtime_ns(meta: &fs::Metadata) -> Option<i64> {
+    let d = meta.modified().ok()?.duration_since(UNIX_EPOCH).ok()?;
+    i64::try_from(d.as_nanos()).ok()
+}
+
+/// What is wrong with an artifact's files, against its manifest.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{file}: {problem}")]
+pub struct Damage {
+    /// The file's path inside the artifact.
+    pub file: String,
+    pub problem: String,
+}
+
+/// Checks the files of the artifact in `dir` against `manifest`: every file is there with its
+/// size; its digest is compared when `full`, or when its mtime differs from the sealed one.
+pub fn verify(dir: &Path, manifest: &Manifest, full: bool) -> Result<(), Damage> {
+    for f in &manifest.files {
+        let damage = |problem: String| Damage { file: f.path.clone(), problem };
+        let path = dir.join(&f.path);
+        let meta = fs::metadata(&path).map_err(|e| damage(format!("cannot read it: {e}")))?;
+        if meta.len() != f.size {
+            return Err(damage(format!("{} bytes, the manifest says {}", meta.len(), f.size)));
+        }
+        if full || f.mtime_ns.is_none() || mtime_ns(&meta) != f.mtime_ns {
+            let digest = digest_file(&path).map_err(|e| damage(e.to_string()))?;
+            if digest != f.blake3 {
+                return Err(damage("content differs from the manifest's digest".into()));
+            }
+        }
+    }
+    Ok(())
+}
 
 /// Writes `bytes` to `path` atomically: a temporary file beside it, fsynced, renamed over.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CacheError> {
@@ -241,9 +289,15 @@ impl Store {
         read_manifest(&self.artifact_dir(stage, version, key)).ok().flatten()
     }
 
+    /// `tmp/<what>-<pid>`: every entry of `tmp/` names the process that made it, so leftovers of
+    /// dead runs can be told from builds in progress ([`crate::gc::clean_tmp`]).
+    pub fn tmp_path(&self, what: &str) -> PathBuf {
+        self.tmp_root.join(format!("{what}-{}", std::process::id()))
+    }
+
     /// A fresh empty build directory for `stage`.
     pub fn new_build_dir(&self, stage: &str, key: &CacheKey) -> Result<PathBuf, CacheError> {
-        let dir = self.tmp_root.join(format!("{stage}-{}-{}", &key.0[..16], std::process::id()));
+        let dir = self.tmp_path(&format!("{stage}-{}", &key.0[..16]));
         if dir.exists() {
             fs::remove_dir_all(&dir).map_err(io(format!("removing {}", dir.display())))?;
         }
@@ -255,6 +309,15 @@ impl Store {
     /// and renames it into the cache, replacing an older artifact of the same key (a forced rerun).
     pub fn commit(&self, build_dir: &Path, key_inputs: KeyInputs, started: f64, tool_versions: BTreeMap<String, String>, summary: Value) -> Result<Manifest, CacheError> {
         let key = key_inputs.key();
+        let run_path = build_dir.join(RUN_FACTS);
+        let run = match fs::read(&run_path) {
+            Ok(bytes) => {
+                let run = serde_json::from_slice(&bytes).map_err(|e| CacheError::Corrupt { path: run_path.clone(), message: e.to_string() })?;
+                fs::remove_file(&run_path).map_err(io(format!("removing {}", run_path.display())))?;
+                run
+            }
+            Err(_) => Value::Null,
+        };
         let files = list_files(build_dir)?;
         for f in &files {
             // Durability before the rename makes the artifact visible.
@@ -270,6 +333,7 @@ impl Store {
             duration_s: (now_s() - started).max(0.0),
             tool_versions,
             summary,
+            run,
             key_inputs: key_inputs.clone(),
             complete: true,
         };
@@ -279,7 +343,7 @@ impl Store {
         let parent = dest.parent().expect("artifact dirs have a parent");
         fs::create_dir_all(parent).map_err(io(format!("creating {}", parent.display())))?;
         if dest.exists() {
-            let trash = self.tmp_root.join(format!("trash-{}-{}", &key.0[..16], std::process::id()));
+            let trash = self.tmp_path(&format!("trash-{}", &key.0[..16]));
             fs::rename(&dest, &trash).map_err(io(format!("moving aside {}", dest.display())))?;
             fs::rename(build_dir, &dest).map_err(io(format!("moving {} into the cache", build_dir.display())))?;
             let _ = fs::remove_dir_all(&trash);

@@ -62,6 +62,8 @@ pub enum StaleReason {
     PythonEnvChanged,
     /// The current artifact was deleted from the cache.
     ArtifactGone,
+    /// The artifact's files no longer match its manifest (a truncated or altered file).
+    Damaged { problem: String },
 }
 
 impl fmt::Display for StaleReason {
@@ -82,6 +84,7 @@ impl fmt::Display for StaleReason {
             StaleReason::FileChanged { files } => write!(f, "file changed: {}", files.join(", ")),
             StaleReason::PythonEnvChanged => f.write_str("Python environment changed"),
             StaleReason::ArtifactGone => f.write_str("its artifact was removed from the cache"),
+            StaleReason::Damaged { problem } => write!(f, "artifact damaged: {problem}"),
         }
     }
 }

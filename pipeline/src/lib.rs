@@ -3,6 +3,7 @@
 //! It knows stages, params, artifacts and processes — nothing about radiance fields.
 //! * [`stage`]: the interface a stage implements.
 //! * [`cache`]: cache keys, artifacts and manifests (the key's ingredients are tabled there).
+//! * [`gc`]: cache upkeep (`tmp/` leftovers, unused artifacts, full verification).
 //! * [`freshness`]: `Fresh | Stale(reason) | Missing`.
 //! * [`plan`]: the validated run plan (presets, config, `--set` overrides, files).
 //! * [`runner`]: scheduling stages side by side, failures stopping only dependants.
@@ -19,6 +20,7 @@ pub use python::{PythonEnv, PythonLayout, WorkerBundle, WorkerError};
 pub use stage::{Stage, StageContext, StageError};
 pub mod cache;
 pub mod freshness;
+pub mod gc;
 pub mod lock;
 pub mod plan;
 pub mod runner;

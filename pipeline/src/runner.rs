@@ -10,7 +10,7 @@ use std::sync::{mpsc, OnceLock};
 use serde::Serialize;
 use serde_json::Value;
 
-use crate::cache::{now_s, read_manifest, CacheKey, KeyInputs, Manifest};
+use crate::cache::{now_s, read_manifest, verify, CacheKey, KeyInputs, Manifest};
 use crate::freshness::{explain, Freshness, StaleReason};
 use crate::plan::Plan;
 use crate::progress::{Progress, ProgressSet};
@@ -139,14 +139,20 @@ pub struct RunRequest {
     pub dry_run: bool,
     /// Stages built at once.
     pub jobs: usize,
+    /// Check every reused artifact's file digests, not only sizes and mtimes.
+    pub verify: bool,
 }
 
 /// What happened to one stage.
 #[derive(Debug, Clone, Serialize)]
 #[serde(tag = "outcome", rename_all = "snake_case")]
 pub enum Outcome {
-    /// Fresh: its artifact was reused.
-    Reused,
+    /// Fresh: its artifact was reused. `after_rebuild_of` names inputs rebuilt in this run whose
+    /// content came out the same (early cutoff).
+    Reused {
+        #[serde(skip_serializing_if = "Vec::is_empty")]
+        after_rebuild_of: Vec<String>,
+    },
     /// Would be built (dry run).
     WouldBuild,
     Built { seconds: f64 },
@@ -221,6 +227,16 @@ impl Runner<'_> {
         // Freshness of the stages being built, as decided before building.
         let mut before: BTreeMap<String, Freshness> = BTreeMap::new();
         let jobs = req.jobs.max(1);
+        // Stages built in this run, and inputs found damaged (`stage run`).
+        let mut built: BTreeSet<String> = BTreeSet::new();
+        let mut damaged: BTreeMap<String, String> = BTreeMap::new();
+
+        if !req.dry_run {
+            let removed = crate::gc::clean_tmp(self.workspace);
+            if !removed.is_empty() {
+                self.progress.println(&format!("removed {} leftover(s) of interrupted runs from tmp/", removed.len()));
+            }
+        }
 
         if req.only.is_some() {
             // Inputs come from whatever artifact each upstream stage currently points at.
@@ -228,8 +244,15 @@ impl Runner<'_> {
                 if selected.contains(s.name()) {
                     continue;
                 }
-                if let Some(m) = self.current_manifest(s.name()) {
-                    digests.insert(s.name().to_string(), m.content_digest);
+                if let Some((dir, m)) = self.current_manifest(s.name()) {
+                    match verify(&dir, &m, req.verify) {
+                        Ok(()) => {
+                            digests.insert(s.name().to_string(), m.content_digest);
+                        }
+                        Err(d) => {
+                            damaged.insert(s.name().to_string(), d.to_string());
+                        }
+                    }
                 }
             }
         }
@@ -258,6 +281,7 @@ impl Runner<'_> {
                             Some(Outcome::WouldBuild) => Outcome::WouldBuild,
                             Some(Outcome::Failed { .. }) => Outcome::Skipped { because: format!("input {i} failed") },
                             Some(Outcome::Skipped { .. }) => Outcome::Skipped { because: format!("input {i} was skipped") },
+                            _ if damaged.contains_key(*i) => Outcome::Skipped { because: format!("input {i}'s artifact is damaged ({}); rebuild it", damaged[*i]) },
                             _ => Outcome::Skipped { because: format!("input {i} has no artifact; run the pipeline first") },
                         };
                         let freshness = self.pending_freshness(s, i);
@@ -281,7 +305,11 @@ impl Runner<'_> {
                             }
                             digests.insert(name.clone(), m.content_digest.clone());
                             let artifact = Some(self.workspace.artifact_dir(&p));
-                            reports.insert(name.clone(), StageReport { stage: name, freshness, outcome: Outcome::Reused, key: Some(key), artifact });
+                            let after_rebuild_of: Vec<String> = s.inputs().iter().filter(|i| built.contains(**i)).map(|i| i.to_string()).collect();
+                            if !after_rebuild_of.is_empty() {
+                                self.progress.println(&format!("{name}: reused: inputs unchanged after rebuild of {}", after_rebuild_of.join(", ")));
+                            }
+                            reports.insert(name.clone(), StageReport { stage: name, freshness, outcome: Outcome::Reused { after_rebuild_of }, key: Some(key), artifact });
                         }
                         Decision::Ready { freshness, key_inputs, key, .. } => {
                             if req.dry_run {
@@ -319,6 +347,7 @@ impl Runner<'_> {
                     Ok(m) => {
                         self.progress.println(&format!("{}: built in {:.1} s", done.stage, done.seconds));
                         digests.insert(done.stage.clone(), m.content_digest.clone());
+                        built.insert(done.stage.clone());
                         let p = Pointer { stage: done.stage.clone(), version: m.key_inputs.version, key: m.key.clone() };
                         StageReport { stage: done.stage.clone(), freshness, outcome: Outcome::Built { seconds: done.seconds }, key: Some(m.key), artifact: Some(self.workspace.artifact_dir(&p)) }
                     }
@@ -333,9 +362,11 @@ impl Runner<'_> {
         RunReport { stages: self.graph.stages().filter_map(|s| reports.remove(s.name())).collect() }
     }
 
-    fn current_manifest(&self, stage: &str) -> Option<Manifest> {
-        let p = self.workspace.pointer(stage)?;
-        read_manifest(&self.workspace.artifact_dir(&p)).ok().flatten()
+    /// The directory and manifest of `stage`'s current artifact.
+    fn current_manifest(&self, stage: &str) -> Option<(PathBuf, Manifest)> {
+        let dir = self.workspace.artifact_dir(&self.workspace.pointer(stage)?);
+        let m = read_manifest(&dir).ok().flatten()?;
+        Some((dir, m))
     }
 
     fn not_requested(&self, s: &dyn Stage) -> StageReport {
@@ -380,8 +411,15 @@ impl Runner<'_> {
             }
         };
         let key = key_inputs.key();
-        let existing = self.workspace.store.lookup(s.name(), s.version(), &key);
-        let freshness = if req.force.contains(s.name()) {
+        let mut existing = self.workspace.store.lookup(s.name(), s.version(), &key);
+        let dir = self.workspace.store.artifact_dir(s.name(), s.version(), &key);
+        let damage = existing.as_ref().and_then(|m| verify(&dir, m, req.verify).err());
+        if damage.is_some() {
+            existing = None; // reported and rebuilt, never used
+        }
+        let freshness = if let Some(d) = damage {
+            Freshness::Stale(StaleReason::Damaged { problem: d.to_string() })
+        } else if req.force.contains(s.name()) {
             Freshness::Stale(StaleReason::Forced)
         } else if existing.is_some() {
             Freshness::Fresh

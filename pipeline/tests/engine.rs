@@ -15,7 +15,8 @@ use serde_json::{json, Value};
 
 const NO_WORKERS: WorkerBundle = WorkerBundle { requirements: "", files: &[] };
 
-/// Reads the plan file `src`, writes it upper-cased (param `upper`) to `out.txt`.
+/// Reads the plan file `src`, writes it upper-cased (param `upper`) to `out.txt`, and its build
+/// time (different on every build) to the run facts.
 struct Source {
     version: u32,
     runs: Arc<AtomicUsize>,
@@ -47,6 +48,8 @@ impl Stage for Source {
             text = text.to_uppercase();
         }
         fs::write(ctx.out_dir.join("out.txt"), text).map_err(|e| StageError::io("writing", e))?;
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos();
+        fs::write(ctx.out_dir.join(d2rf_pipeline::cache::RUN_FACTS), json!({"built_at_ns": now.to_string()}).to_string()).unwrap();
         Ok(())
     }
 }
@@ -147,8 +150,11 @@ impl Fixture {
         let ov: Vec<(String, Value)> = overrides.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
         Plan::resolve(&stages, &presets, "default", &ov, BTreeMap::from([("src".to_string(), self.src.clone())])).unwrap()
     }
+    fn ws(&self) -> Workspace {
+        Workspace::open(&self.root, None).unwrap()
+    }
     fn run(&self, plan: &Plan, req: RunRequest) -> d2rf_pipeline::RunReport {
-        let ws = Workspace::open(&self.root, None).unwrap();
+        let ws = self.ws();
         let python = PythonProvider::new(NO_WORKERS, PythonLayout::resolve(&NO_WORKERS, &self.root.join("home"), None), false);
         let progress = ProgressSet::new(false);
         let runner = Runner { graph: &self.graph, workspace: &ws, python: &python, progress: &progress, tool_versions: BTreeMap::new() };
@@ -167,7 +173,7 @@ impl Fixture {
 
 fn outcome(report: &d2rf_pipeline::RunReport, stage: &str) -> String {
     match &report.get(stage).unwrap().outcome {
-        Outcome::Reused => "reused".into(),
+        Outcome::Reused { .. } => "reused".into(),
         Outcome::Built { .. } => "built".into(),
         Outcome::Failed { .. } => "failed".into(),
         Outcome::Skipped { .. } => "skipped".into(),
@@ -398,3 +404,169 @@ fn graph_rejects_cycles_and_unknown_inputs() {
     assert!(Graph::new(vec![Box::new(Join)]).is_err());
 }
 
+
+fn manifest(report: &d2rf_pipeline::RunReport, stage: &str) -> d2rf_pipeline::Manifest {
+    d2rf_pipeline::cache::read_manifest(report.get(stage).unwrap().artifact.as_ref().unwrap()).unwrap().unwrap()
+}
+
+fn force(stage: &str) -> RunRequest {
+    RunRequest { force: BTreeSet::from([stage.to_string()]), ..Default::default() }
+}
+
+/// A forced rebuild of `source` reproduces `out.txt` but not its build time: the time lands in the
+/// manifest, not in the content, so nothing downstream rebuilds and the reuse says why.
+#[test]
+fn a_rebuild_with_the_same_output_leaves_dependants_fresh() {
+    let f = fixture(1);
+    let plan = f.plan(&[]);
+    let r1 = f.all(&plan);
+    let m1 = manifest(&r1, "source");
+    let r2 = f.run(&plan, force("source"));
+    assert_eq!(outcome(&r2, "source"), "built");
+    let m2 = manifest(&r2, "source");
+    assert_ne!(m1.run["built_at_ns"], m2.run["built_at_ns"], "the run facts are this build's");
+    assert!(m2.run["built_at_ns"].is_string());
+    assert_eq!(m1.content_digest, m2.content_digest);
+    assert_eq!(m2.files.iter().map(|f| f.path.as_str()).collect::<Vec<_>>(), ["out.txt"], "run.json is not a file of the artifact");
+    for s in ["left", "right"] {
+        match &r2.get(s).unwrap().outcome {
+            Outcome::Reused { after_rebuild_of } => assert_eq!(after_rebuild_of, &["source".to_string()], "{s}"),
+            o => panic!("{s}: {o:?}"),
+        }
+    }
+    // join's inputs were not rebuilt: a plain reuse.
+    assert!(matches!(&r2.get("join").unwrap().outcome, Outcome::Reused { after_rebuild_of } if after_rebuild_of.is_empty()));
+    assert_eq!(f.counts(), (2, 1, 1));
+}
+
+/// Rewrites `file` with `bytes`, keeping its modification time (bit rot, or a careless tool).
+fn overwrite_keeping_mtime(file: &std::path::Path, bytes: &[u8]) {
+    let mtime = fs::metadata(file).unwrap().modified().unwrap();
+    fs::write(file, bytes).unwrap();
+    fs::File::options().write(true).open(file).unwrap().set_modified(mtime).unwrap();
+}
+
+#[test]
+fn a_truncated_artifact_file_is_reported_and_rebuilt_never_used() {
+    let f = fixture(1);
+    let plan = f.plan(&[]);
+    let r1 = f.all(&plan);
+    let art = r1.get("source").unwrap().artifact.clone().unwrap();
+    fs::write(art.join("out.txt"), "he").unwrap();
+    let status = f.run(&plan, RunRequest { dry_run: true, ..Default::default() });
+    assert_eq!(status.get("source").unwrap().freshness.to_string(), "stale: artifact damaged: out.txt: 2 bytes, the manifest says 5");
+    let r2 = f.all(&plan);
+    assert_eq!(outcome(&r2, "source"), "built");
+    assert_eq!(fs::read_to_string(art.join("out.txt")).unwrap(), "hello");
+    // The rebuild restored the same content, so the dependants stay as they were.
+    assert_eq!(outcome(&r2, "left"), "reused");
+    assert_eq!(f.counts(), (2, 1, 1));
+}
+
+/// Same size and mtime passes the cheap check; `verify` reads the digests and catches it. A
+/// changed mtime alone makes the cheap check read the digest too.
+#[test]
+fn same_size_damage_is_caught_by_verify_or_by_a_changed_mtime() {
+    let f = fixture(1);
+    let plan = f.plan(&[]);
+    let r1 = f.all(&plan);
+    let len = r1.get("left").unwrap().artifact.clone().unwrap().join("len.txt");
+    overwrite_keeping_mtime(&len, b"7");
+    assert_eq!(outcome(&f.all(&plan), "left"), "reused", "the cheap check trusts size and mtime");
+    let r = f.run(&plan, RunRequest { verify: true, ..Default::default() });
+    assert_eq!(r.get("left").unwrap().freshness.to_string(), "stale: artifact damaged: len.txt: content differs from the manifest's digest");
+    assert_eq!(outcome(&r, "left"), "built");
+    assert_eq!(fs::read_to_string(&len).unwrap(), "5");
+    // A touched file with the right content is intact; a touched file with other content is not.
+    fs::write(&len, "5").unwrap();
+    assert_eq!(outcome(&f.all(&plan), "left"), "reused");
+    std::thread::sleep(std::time::Duration::from_millis(10));
+    fs::write(&len, "6").unwrap();
+    assert_eq!(outcome(&f.all(&plan), "left"), "built");
+    assert_eq!(f.counts(), (1, 3, 1));
+}
+
+#[test]
+fn a_stage_run_refuses_a_damaged_input() {
+    let f = fixture(1);
+    let plan = f.plan(&[]);
+    let r1 = f.all(&plan);
+    fs::remove_file(r1.get("left").unwrap().artifact.clone().unwrap().join("len.txt")).unwrap();
+    let r = f.run(&plan, RunRequest { only: Some("join".into()), force: BTreeSet::from(["join".to_string()]), ..Default::default() });
+    match &r.get("join").unwrap().outcome {
+        Outcome::Skipped { because } => assert!(because.starts_with("input left's artifact is damaged (len.txt: cannot read it"), "{because}"),
+        o => panic!("{o:?}"),
+    }
+}
+
+/// The pid of a process that has exited.
+fn dead_pid() -> u32 {
+    let mut child = std::process::Command::new("true").spawn().unwrap();
+    let pid = child.id();
+    child.wait().unwrap();
+    pid
+}
+
+#[test]
+fn a_run_removes_tmp_leftovers_of_dead_runs_only() {
+    let f = fixture(1);
+    let plan = f.plan(&[]);
+    f.all(&plan);
+    let tmp = f.root.join("tmp");
+    let dead = tmp.join(format!("left-0123456789abcdef-{}", dead_pid()));
+    let trash = tmp.join(format!("trash-0123456789abcdef-{}", dead_pid()));
+    let ours = tmp.join(format!("import-{}", std::process::id()));
+    for d in [&dead, &trash, &ours] {
+        fs::create_dir_all(d.join("sub")).unwrap();
+        fs::write(d.join("sub/x"), "partial").unwrap();
+    }
+    f.all(&plan);
+    assert!(!dead.exists() && !trash.exists(), "leftovers of dead runs are removed");
+    assert!(ours.exists(), "a directory of the running process is kept");
+    // A dry run (status) writes nothing, tmp/ included.
+    let again = tmp.join(format!("left-0123456789abcdef-{}", dead_pid()));
+    fs::create_dir_all(&again).unwrap();
+    f.run(&plan, RunRequest { dry_run: true, ..Default::default() });
+    assert!(again.exists());
+}
+
+#[test]
+fn gc_keeps_what_pointers_use_and_the_newest_unused() {
+    let f = fixture(1);
+    for factor in [1, 2, 3] {
+        f.all(&f.plan(&[("left.factor", json!(factor))]));
+    }
+    let count = |bucket: &str| fs::read_dir(f.root.join("cache").join(bucket)).map(|d| d.count()).unwrap_or(0);
+    assert_eq!((count("left-v1"), count("join-v1")), (3, 3));
+    fs::create_dir_all(f.root.join("cache/left-v1/not-an-artifact")).unwrap();
+    let tmp_left = f.root.join(format!("tmp/left-0123456789abcdef-{}", dead_pid()));
+    fs::create_dir_all(&tmp_left).unwrap();
+    let report = d2rf_pipeline::gc::collect(&f.ws(), 1).unwrap();
+    assert_eq!(report.tmp, [tmp_left]);
+    // left: factor 1 and the incomplete dir; join: its factor-1 artifact.
+    assert_eq!(report.artifacts.len(), 3, "{:?}", report.artifacts);
+    assert!(report.bytes > 0);
+    assert_eq!((count("left-v1"), count("join-v1"), count("source-v1")), (2, 2, 1));
+    // The kept unused artifact (factor 2) is found again; the collected one (factor 1) is rebuilt.
+    assert_eq!(outcome(&f.all(&f.plan(&[("left.factor", json!(2))])), "left"), "reused");
+    assert_eq!(outcome(&f.all(&f.plan(&[("left.factor", json!(1))])), "left"), "built");
+    d2rf_pipeline::gc::collect(&f.ws(), 0).unwrap();
+    assert_eq!((count("left-v1"), count("join-v1"), count("source-v1")), (1, 1, 1));
+    let r = f.all(&f.plan(&[("left.factor", json!(1))]));
+    assert!(r.stages.iter().all(|s| outcome(&r, &s.stage) == "reused"), "what the pointers use survives");
+}
+
+#[test]
+fn verify_all_names_each_damaged_artifact_and_file() {
+    let f = fixture(1);
+    let r = f.all(&f.plan(&[]));
+    let right = r.get("right").unwrap().artifact.clone().unwrap();
+    overwrite_keeping_mtime(&right.join("len.txt"), b"9");
+    let checked = d2rf_pipeline::gc::verify_all(&f.ws()).unwrap();
+    assert_eq!(checked.len(), 4);
+    let bad: Vec<_> = checked.iter().filter(|c| c.result.is_err()).collect();
+    assert_eq!(bad.len(), 1);
+    assert_eq!(bad[0].dir, right);
+    assert!(bad[0].current);
+    assert_eq!(bad[0].result.as_ref().unwrap_err().to_string(), "len.txt: content differs from the manifest's digest");
+}

@@ -106,7 +106,7 @@ fn print_report(report: &RunReport, workspace: &Workspace, status: bool) {
     }
     for s in &report.stages {
         let outcome = match &s.outcome {
-            d2rf_pipeline::Outcome::Reused => "reused".to_string(),
+            d2rf_pipeline::Outcome::Reused { .. } => "reused".to_string(),
             d2rf_pipeline::Outcome::WouldBuild => "would build".to_string(),
             d2rf_pipeline::Outcome::Built { seconds } => format!("built {seconds:.1}s"),
             d2rf_pipeline::Outcome::Failed { .. } => "FAILED".to_string(),
@@ -135,6 +135,9 @@ fn print_report(report: &RunReport, workspace: &Workspace, status: bool) {
         match &s.outcome {
             d2rf_pipeline::Outcome::Failed { error } => eprintln!("error: stage {}: {error}", s.stage),
             d2rf_pipeline::Outcome::Skipped { because } => eprintln!("note: stage {} skipped: {because}", s.stage),
+            d2rf_pipeline::Outcome::Reused { after_rebuild_of } if !after_rebuild_of.is_empty() => {
+                println!("note: stage {} reused: inputs unchanged after rebuild of {}", s.stage, after_rebuild_of.join(", "))
+            }
             _ => {}
         }
     }

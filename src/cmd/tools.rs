@@ -176,7 +176,7 @@ pub fn import(a: ImportArgs) -> Result<ExitCode> {
     let env = d2rf_stages::open_python(true)?;
     let progress = ProgressSet::new(true);
     let bar = progress.stage("import");
-    let staging = ws.root.join("tmp").join(format!("import-{}", std::process::id()));
+    let staging = ws.store.tmp_path("import");
     let _ = std::fs::remove_dir_all(&staging);
     let imported = d2rf_stages::poses::import_nsff(&env, &scene, &staging, &bar)?;
     bar.finish();
