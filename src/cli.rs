@@ -30,6 +30,9 @@ pub enum Command {
     Import(ImportArgs),
     /// Export a workspace's cameras as transforms.json, poses_bounds.npy and points.ply.
     Export(ExportArgs),
+    /// Clean or check a workspace's cache.
+    #[command(subcommand)]
+    Cache(CacheCmd),
     /// Benchmarks: time against error, on this machine.
     #[command(subcommand)]
     Bench(BenchCmd),
@@ -267,6 +270,33 @@ pub enum PipelineCmd {
 }
 
 #[derive(Debug, Subcommand)]
+pub enum CacheCmd {
+    /// Remove tmp/ leftovers of dead runs and the artifacts no current/ pointer uses.
+    Gc(CacheGcArgs),
+    /// Check every artifact's files against its manifest (sizes and digests); exit 1 if any is damaged.
+    Verify(CacheVerifyArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct CacheGcArgs {
+    #[arg(long, short = 'w')]
+    pub workspace: PathBuf,
+    /// Keep the N newest unused artifacts of each stage (a reverted param finds them again).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub keep: usize,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct CacheVerifyArgs {
+    #[arg(long, short = 'w')]
+    pub workspace: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Subcommand)]
 pub enum StageCmd {
     /// The stages, their inputs and versions.
     List(JsonFlag),
@@ -341,6 +371,10 @@ pub struct RunArgs {
     /// Stages built side by side.
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
+    /// Check the full digest of every reused artifact's files (by default: sizes, and digests
+    /// only of files whose mtime changed).
+    #[arg(long)]
+    pub verify: bool,
 }
 
 #[derive(Debug, Args)]
@@ -398,6 +432,9 @@ pub struct StageRunArgs {
     pub json: bool,
     #[arg(long)]
     pub wait: bool,
+    /// Check the full digest of the input artifacts' files.
+    #[arg(long)]
+    pub verify: bool,
 }
 
 #[derive(Debug, Args)]

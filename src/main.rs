@@ -12,8 +12,9 @@ mod results;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-/// Exit codes (also in the README): 0 success; 1 a stage or command failed; 2 bad usage or input
-/// the command could not accept; 3 the workspace is locked by another run.
+/// Exit codes (also in the README): 0 success; 1 a stage or command failed (a lock file that
+/// cannot be made included); 2 bad usage or input the command could not accept; 3 the workspace
+/// is locked by another run.
 pub const EXIT_FAILED: u8 = 1;
 pub const EXIT_USAGE: u8 = 2;
 pub const EXIT_LOCKED: u8 = 3;
@@ -28,7 +29,7 @@ fn main() -> ExitCode {
                 return ExitCode::SUCCESS;
             }
             eprintln!("error: {e:#}");
-            let code = if e.downcast_ref::<d2rf_pipeline::LockError>().is_some() {
+            let code = if matches!(e.downcast_ref::<d2rf_pipeline::LockError>(), Some(d2rf_pipeline::LockError::Held { .. })) {
                 EXIT_LOCKED
             } else if e.downcast_ref::<cmd::UsageError>().is_some() || e.downcast_ref::<d2rf_pipeline::PlanError>().is_some() {
                 EXIT_USAGE

@@ -187,6 +187,58 @@ fn bad_inputs_name_the_file_and_cache_nothing() {
     }
 }
 
+/// Errors found before any stage runs: each exits with its code, names the file or key, prints
+/// the OS's reason once, and creates nothing (no workspace, no artifact). No Python is needed.
+#[test]
+fn plan_and_workspace_errors_exit_with_their_code_and_create_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let video = dir.join("x.mp4");
+    std::fs::write(&video, b"x").unwrap();
+    let empty = dir.join("empty.mp4");
+    std::fs::write(&empty, b"").unwrap();
+    let a_file = dir.join("a-file");
+    std::fs::write(&a_file, b"not a folder").unwrap();
+    let p = |p: &Path| p.to_str().unwrap().to_string();
+    let (v, ws, missing) = (p(&video), p(&dir.join("ws")), p(&dir.join("missing")));
+    let out = p(&dir.join("out"));
+    // (args, exit code, what the error names)
+    let cases: Vec<(Vec<String>, i32, Vec<&str>)> = vec![
+        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), p(&a_file)], 1, vec!["cannot create the workspace", "a-file", "File exists"]),
+        // /sys refuses new files even to root: a read-only workspace.
+        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), "/sys".into()], 1, vec!["/sys/.lock", "denied"]),
+        (vec!["eval".into(), "-w".into(), missing.clone(), "--gt".into(), p(dir)], 2, vec!["missing", "not a d2rf workspace"]),
+        (vec!["render".into(), "-w".into(), missing.clone(), "--out".into(), out.clone()], 2, vec!["missing", "not a d2rf workspace"]),
+        (vec!["export".into(), "-w".into(), missing.clone(), "--out".into(), out.clone()], 2, vec!["missing", "not a d2rf workspace"]),
+        (vec!["pipeline".into(), "status".into(), "-w".into(), missing.clone()], 2, vec!["missing", "not a d2rf workspace"]),
+        (vec!["cache".into(), "gc".into(), "-w".into(), missing.clone()], 2, vec!["missing", "not a d2rf workspace"]),
+        (vec!["cache".into(), "verify".into(), "-w".into(), missing.clone()], 2, vec!["missing", "not a d2rf workspace"]),
+        (vec!["pipeline".into(), "run".into(), p(&empty), "-w".into(), ws.clone()], 2, vec!["empty.mp4", "empty file"]),
+        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), ws.clone(), "--config".into(), p(&dir.join("nope.json"))], 2, vec!["--config", "nope.json", "no such file"]),
+        (vec!["pipeline".into(), "batch".into(), missing.clone(), "--out".into(), out.clone()], 2, vec!["batch folder", "missing", "no such file"]),
+        (vec!["pipeline".into(), "batch".into(), v.clone(), "--out".into(), out.clone()], 2, vec!["batch folder", "x.mp4", "not a folder"]),
+        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), ws.clone(), "--ablation".into(), "no-blur".into()], 2, vec!["train.ablation", "no-blur", "no-defocus"]),
+        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), ws.clone(), "--set".into(), "frames.max_frames=-5".into()], 2, vec!["frames.max_frames", "-5"]),
+        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), ws.clone(), "--set".into(), "flow.scale=9.0".into()], 2, vec!["flow", "scale", "9"]),
+    ];
+    for (args, code, names) in &cases {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = d2rf(&args);
+        let (stdout, err) = text(&o);
+        let shown = args.join(" ");
+        assert_eq!(o.status.code(), Some(*code), "d2rf {shown}\n{stdout}\n{err}");
+        for n in names {
+            assert!(err.contains(n), "d2rf {shown}: the error does not name '{n}':\n{err}");
+        }
+        assert!(err.matches("os error").count() <= 1, "d2rf {shown}: the OS's reason is printed more than once:\n{err}");
+        assert!(!err.contains("panicked"), "{err}");
+        for made in [&ws, &missing, &out] {
+            assert!(!Path::new(made).exists(), "d2rf {shown} created {made}");
+        }
+    }
+    assert_eq!(std::fs::read(&a_file).unwrap(), b"not a folder");
+}
+
 #[test]
 fn a_locked_workspace_is_refused_naming_the_holder() {
     let tmp = tempfile::tempdir().unwrap();

@@ -139,15 +139,16 @@ pub struct Manifest {
 
 #[derive(Debug, thiserror::Error)]
 pub enum CacheError {
-    #[error("{context}: {source}")]
-    Io { context: String, source: std::io::Error },
+    /// The OS's reason is part of the message, not a separate source, so it is printed once.
+    #[error("{context}: {reason}")]
+    Io { context: String, reason: std::io::Error },
     #[error("{path}: corrupt manifest: {message}")]
     Corrupt { path: PathBuf, message: String },
 }
 
 pub(crate) fn io(context: impl std::fmt::Display) -> impl FnOnce(std::io::Error) -> CacheError {
     let context = context.to_string();
-    move |source| CacheError::Io { context, source }
+    move |reason| CacheError::Io { context, reason }
 }
 
 pub fn now_s() -> f64 {
@@ -268,7 +269,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CacheError> {
     let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(format!("creating a file in {}", dir.display())))?;
     tmp.write_all(bytes).map_err(io(format!("writing {}", path.display())))?;
     tmp.as_file().sync_all().map_err(io(format!("syncing {}", path.display())))?;
-    tmp.persist(path).map_err(|e| CacheError::Io { context: format!("replacing {}", path.display()), source: e.error })?;
+    tmp.persist(path).map_err(|e| CacheError::Io { context: format!("replacing {}", path.display()), reason: e.error })?;
     Ok(())
 }
 

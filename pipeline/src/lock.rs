@@ -17,8 +17,9 @@ pub struct WorkspaceLock {
 pub enum LockError {
     #[error("workspace {workspace} is in use by another d2rf run ({holder}); wait for it to finish, or pass --wait")]
     Held { workspace: PathBuf, holder: String },
-    #[error("locking {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    /// The lock file cannot be made or locked (a read-only workspace, a path that is a file).
+    #[error("{what} {path}: {reason}")]
+    Io { what: &'static str, path: PathBuf, reason: std::io::Error },
 }
 
 impl WorkspaceLock {
@@ -26,8 +27,8 @@ impl WorkspaceLock {
     /// `who` is written into the lock file for the next one to read (pid, command).
     pub fn acquire(workspace: &Path, wait: bool, who: &str) -> Result<Self, LockError> {
         let path = workspace.join(".lock");
-        let err = |source| LockError::Io { path: path.clone(), source };
-        fs::create_dir_all(workspace).map_err(err)?;
+        let err = |reason| LockError::Io { what: "cannot lock the workspace with", path: path.clone(), reason };
+        fs::create_dir_all(workspace).map_err(|reason| LockError::Io { what: "cannot create the workspace", path: workspace.to_path_buf(), reason })?;
         let mut file = OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(err)?;
         if wait {
             file.lock_exclusive().map_err(err)?;

@@ -44,6 +44,9 @@ pub enum PlanError {
     Malformed(String),
     #[error("{key}: expected {expected}, got {got}")]
     WrongType { key: String, expected: &'static str, got: String },
+    /// A stage's [`Stage::check_params`] refused the resolved value.
+    #[error("invalid param {0}")]
+    Invalid(String),
 }
 
 /// Parses `--set` values: JSON when it parses (numbers, booleans, arrays, quoted strings), else a string.
@@ -79,6 +82,9 @@ impl Plan {
         }
         for (k, v) in overrides {
             set_key(&mut params, k, v.clone())?;
+        }
+        for s in stages {
+            s.check_params(&params[s.name()]).map_err(PlanError::Invalid)?;
         }
         Ok(Plan {
             preset: preset.to_string(),

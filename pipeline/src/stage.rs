@@ -28,6 +28,12 @@ pub trait Stage: Send + Sync {
     }
     /// The params with their defaults, as a JSON object (usually `to_value(P::default())`).
     fn default_params(&self) -> Value;
+    /// Checks the resolved params (types, ranges) before anything runs; the error names the key.
+    /// [`crate::Plan::resolve`] calls it for every stage, so a bad value fails the whole run up
+    /// front. Usually `parse_params::<P>(self.name(), params).map(drop)`.
+    fn check_params(&self, _params: &Value) -> Result<(), String> {
+        Ok(())
+    }
     /// Whether the stage runs Python workers (then the worker environment's fingerprint enters its key).
     fn uses_python(&self) -> bool {
         false
@@ -62,11 +68,25 @@ pub struct StageContext<'a> {
     pub log_file: Option<&'a Path>,
 }
 
+/// Deserialises `stage`'s params into `P`, naming the offending key on error
+/// (`frames.max_frames: invalid value: integer `-5`, expected u32`). `P` fills missing fields
+/// with defaults (`#[serde(default)]`), so each key can be tried on its own to find the bad one.
+pub fn parse_params<P: DeserializeOwned>(stage: &str, params: &Value) -> Result<P, String> {
+    serde_json::from_value(params.clone()).map_err(|e| {
+        let bad = params.as_object().and_then(|m| {
+            m.iter().find_map(|(k, v)| {
+                let alone = Value::Object([(k.clone(), v.clone())].into_iter().collect());
+                serde_json::from_value::<P>(alone).err().map(|e| format!("{stage}.{k}: {e}"))
+            })
+        });
+        bad.unwrap_or_else(|| format!("{stage}: {e}"))
+    })
+}
+
 impl StageContext<'_> {
-    /// The params, deserialised into the stage's typed struct.
+    /// The params, deserialised into the stage's typed struct ([`parse_params`]).
     pub fn params<T: DeserializeOwned>(&self) -> Result<T, StageError> {
-        serde_json::from_value(self.params.clone())
-            .map_err(|e| StageError::Params(format!("{}: {e}", self.stage)))
+        parse_params(self.stage, self.params).map_err(StageError::Params)
     }
 
     /// The artifact directory of upstream stage `name` (declared in `inputs`).

@@ -207,13 +207,15 @@ fn model_variant(a: &crate::cli::BenchModelArgs, variant: &str, seed: u64, scene
     let eval = d2rf_output(&["eval".into(), "-w".into(), path(&ws)?, "--gt".into(), path(scene)?, "--json".into()])?;
     let eval: serde_json::Value = serde_json::from_str(&eval).context("parsing d2rf eval --json")?;
     let train = read_json(&super::tools::current_artifact(&ws, "train")?.join("summary.json"))?;
-    let render = read_json(&super::tools::current_artifact(&ws, "render")?.join("summary.json"))?;
+    // Timings are the builds' run facts, in the manifests.
+    let train_run = read_json(&super::tools::current_artifact(&ws, "train")?.join("manifest.json"))?["run"].take();
+    let render_run = read_json(&super::tools::current_artifact(&ws, "render")?.join("manifest.json"))?["run"].take();
     let m = &eval["renders"]["mean"];
     Ok(json!({
         "variant": variant, "seed": seed,
         "psnr": m["psnr"], "ssim": m["ssim"], "psnr_dynamic": m["psnr_dynamic"], "ssim_dynamic": m["ssim_dynamic"],
-        "train_s": train["seconds"], "s_per_step": train["seconds_per_step"], "steps": train["step"],
-        "peak_rss_mib": train["peak_rss_mib"], "render_s_per_frame": render["seconds_per_frame"],
+        "train_s": train_run["seconds"], "s_per_step": train_run["seconds_per_step"], "steps": train["step"],
+        "peak_rss_mib": train_run["peak_rss_mib"], "render_s_per_frame": render_run["seconds_per_frame"],
         "workspace": ws,
     }))
 }

@@ -7,9 +7,10 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use d2rf_pipeline::{Plan, PythonProvider, Runner, RunReport, Workspace};
 
-use crate::cli::{BenchCmd, Cli, Command, PipelineCmd, PlanArgs, StageCmd};
+use crate::cli::{BenchCmd, CacheCmd, Cli, Command, PipelineCmd, PlanArgs, StageCmd};
 
 mod bench;
+mod cache;
 mod doctor;
 mod pipeline;
 mod stage;
@@ -32,6 +33,8 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Import(a) => tools::import(a),
         Command::Export(a) => tools::export(a),
         Command::Eval(a) => tools::eval(a),
+        Command::Cache(CacheCmd::Gc(a)) => cache::gc(a),
+        Command::Cache(CacheCmd::Verify(a)) => cache::verify(a),
         Command::Bench(BenchCmd::Engine(a)) => bench::engine(a),
         Command::Bench(BenchCmd::Poses(a)) => bench::poses(a),
         Command::Bench(BenchCmd::Flow(a)) => bench::priors("flow", a),
@@ -56,7 +59,8 @@ pub fn tool_versions() -> BTreeMap<String, String> {
 fn overrides(plan: &PlanArgs) -> Result<Vec<(String, serde_json::Value)>> {
     let mut out = Vec::new();
     if let Some(path) = &plan.config {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+        let path = &existing(path, "--config")?;
+        let text = std::fs::read_to_string(path).map_err(|e| UsageError(format!("--config {}: {e}", path.display())))?;
         let doc: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| UsageError(format!("{}: not JSON: {e}", path.display())))?;
         let obj = doc
@@ -75,12 +79,24 @@ fn overrides(plan: &PlanArgs) -> Result<Vec<(String, serde_json::Value)>> {
     Ok(out)
 }
 
-/// An input path made absolute, or a clear error if it is not there.
+/// An input path made absolute, or a clear error if it is not there or is an empty file.
 pub(crate) fn existing(path: &Path, what: &str) -> Result<PathBuf> {
-    if !path.exists() {
-        return Err(UsageError(format!("{what} {}: no such file or folder", path.display())).into());
+    let meta = std::fs::metadata(path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => UsageError(format!("{what} {}: no such file or folder", path.display())),
+        _ => UsageError(format!("{what} {}: {e}", path.display())),
+    })?;
+    if meta.is_file() && meta.len() == 0 {
+        return Err(UsageError(format!("{what} {}: empty file", path.display())).into());
     }
     path.canonicalize().with_context(|| format!("resolving {}", path.display()))
+}
+
+/// An existing workspace, opened (never created: a missing one is a usage error).
+pub(crate) fn open_workspace(path: &Path) -> Result<Workspace> {
+    if !Workspace::exists(path) {
+        return Err(UsageError(format!("{}: not a d2rf workspace (run `d2rf pipeline run` first)", path.display())).into());
+    }
+    Workspace::open(path, None).with_context(|| format!("opening the workspace {}", path.display()))
 }
 
 /// Resolves a plan from arguments for `input`.

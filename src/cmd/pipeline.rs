@@ -11,7 +11,7 @@ use d2rf_pipeline::{ProgressSet, RunRequest, Workspace, WorkspaceLock};
 use serde::Serialize;
 use serde_json::json;
 
-use super::{print_report, python_provider, resolve_plan, runner, UsageError};
+use super::{existing, open_workspace, print_report, python_provider, resolve_plan, runner, UsageError};
 use crate::cli::{BatchArgs, RunArgs, StatusArgs};
 
 /// The demo clip shipped in `examples/demo/` (found next to the sources of this build).
@@ -50,7 +50,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
     let ws = Workspace::open(&workspace, a.cache.as_deref()).context("opening the workspace")?;
     let python = python_provider(true);
     let progress = ProgressSet::new(!a.json);
-    let req = RunRequest { until: a.until.clone(), force: a.force.iter().cloned().collect::<BTreeSet<_>>(), only: None, dry_run: a.dry_run, jobs: a.jobs };
+    let req = RunRequest { until: a.until.clone(), force: a.force.iter().cloned().collect::<BTreeSet<_>>(), only: None, dry_run: a.dry_run, jobs: a.jobs, verify: a.verify };
     if !a.dry_run {
         ws.write_plan(&plan)?;
     }
@@ -73,10 +73,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
 }
 
 pub fn status(a: StatusArgs) -> Result<ExitCode> {
-    if !Workspace::exists(&a.workspace) {
-        return Err(UsageError(format!("{}: not a d2rf workspace", a.workspace.display())).into());
-    }
-    let ws = Workspace::open(&a.workspace, None).context("opening the workspace")?;
+    let ws = open_workspace(&a.workspace)?;
     let plan = ws.read_plan().ok_or_else(|| UsageError(format!("{}: the workspace has no plan.json", a.workspace.display())))?;
     let graph = d2rf_stages::graph();
     let python = python_provider(false);
@@ -126,7 +123,11 @@ struct BatchRow {
 }
 
 pub fn batch(a: BatchArgs) -> Result<ExitCode> {
-    let mut inputs = batch_inputs(&a.dir)?;
+    let dir = existing(&a.dir, "batch folder")?;
+    if !dir.is_dir() {
+        return Err(UsageError(format!("batch folder {}: not a folder", a.dir.display())).into());
+    }
+    let mut inputs = batch_inputs(&dir)?;
     if let Some(s) = &a.shard {
         let (i, n) = parse_shard(s)?;
         inputs = inputs.into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, p)| p).collect();

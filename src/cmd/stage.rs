@@ -3,11 +3,11 @@
 use std::collections::BTreeSet;
 use std::process::ExitCode;
 
-use anyhow::{Context, Result};
-use d2rf_pipeline::{ProgressSet, RunRequest, Workspace, WorkspaceLock};
+use anyhow::Result;
+use d2rf_pipeline::{ProgressSet, RunRequest, WorkspaceLock};
 use serde_json::json;
 
-use super::{print_report, python_provider, runner, UsageError};
+use super::{open_workspace, print_report, python_provider, runner, UsageError};
 use crate::cli::{JsonFlag, StageRunArgs};
 
 pub fn list(a: JsonFlag) -> Result<ExitCode> {
@@ -30,11 +30,9 @@ pub fn list(a: JsonFlag) -> Result<ExitCode> {
 pub fn run(a: StageRunArgs) -> Result<ExitCode> {
     let graph = d2rf_stages::graph();
     graph.get(&a.stage).map_err(|e| UsageError(e.to_string()))?;
-    if !Workspace::exists(&a.workspace) {
-        return Err(UsageError(format!("{}: not a d2rf workspace (run `d2rf pipeline run` first)", a.workspace.display())).into());
-    }
+    open_workspace(&a.workspace)?;
     let _lock = WorkspaceLock::acquire(&a.workspace, a.wait, &format!("d2rf stage run {}", a.stage))?;
-    let ws = Workspace::open(&a.workspace, None).context("opening the workspace")?;
+    let ws = open_workspace(&a.workspace)?;
     let mut plan = ws.read_plan().ok_or_else(|| UsageError(format!("{}: the workspace has no plan.json", a.workspace.display())))?;
     if !a.set.is_empty() {
         // The plan's own overrides, then these: resolved once, recorded in the workspace (one
@@ -53,6 +51,7 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
         only: Some(a.stage.clone()),
         force: if a.force { BTreeSet::from([a.stage.clone()]) } else { BTreeSet::new() },
         jobs: 1,
+        verify: a.verify,
         ..Default::default()
     };
     let r = runner(&graph, &ws, &python, &progress);

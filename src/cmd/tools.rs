@@ -13,10 +13,7 @@ use crate::cli::{EvalArgs, ExportArgs, ImportArgs, RenderArgs, SynthArgs};
 
 /// The current artifact of `stage` in a workspace, or a clear error.
 pub(crate) fn current_artifact(workspace: &Path, stage: &str) -> Result<PathBuf> {
-    if !Workspace::exists(workspace) {
-        return Err(UsageError(format!("{}: not a d2rf workspace", workspace.display())).into());
-    }
-    let ws = Workspace::open(workspace, None)?;
+    let ws = super::open_workspace(workspace)?;
     let p = ws.pointer(stage).ok_or_else(|| UsageError(format!("{}: no {stage} artifact yet; run `d2rf pipeline run` first", workspace.display())))?;
     Ok(ws.artifact_dir(&p))
 }
@@ -109,7 +106,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     let mut preset = None;
     let (renders, gt, masks) = match (&a.workspace, &a.renders) {
         (Some(ws), None) => {
-            let w = Workspace::open(ws, None)?;
+            let w = super::open_workspace(ws)?;
             preset = w.read_plan().map(|p| p.preset);
             let artifact = |stage: &str| w.pointer(stage).map(|p| w.artifact_dir(&p));
             let scores = d2rf_stages::eval::run::evaluate_run(&artifact, &a.gt)?;

@@ -258,6 +258,9 @@ impl Stage for Depth {
     fn default_params(&self) -> Value {
         serde_json::to_value(DepthParams::default()).expect("params serialise")
     }
+    fn check_params(&self, params: &Value) -> Result<(), String> {
+        crate::check_params(self.name(), params, DepthParams::validate)
+    }
     fn uses_python(&self) -> bool {
         true
     }

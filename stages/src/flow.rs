@@ -261,6 +261,9 @@ impl Stage for Flow {
     fn default_params(&self) -> Value {
         serde_json::to_value(FlowParams::default()).expect("params serialise")
     }
+    fn check_params(&self, params: &Value) -> Result<(), String> {
+        crate::check_params(self.name(), params, FlowParams::validate)
+    }
     fn uses_python(&self) -> bool {
         true
     }

@@ -46,6 +46,9 @@ impl Stage for Frames {
     fn default_params(&self) -> Value {
         serde_json::to_value(FramesParams::default()).expect("params serialise")
     }
+    fn check_params(&self, params: &Value) -> Result<(), String> {
+        crate::check_params::<FramesParams>(self.name(), params, |_| Ok(()))
+    }
     fn uses_python(&self) -> bool {
         true
     }

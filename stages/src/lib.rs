@@ -39,6 +39,22 @@ pub fn open_python(install: bool) -> Result<PythonEnv, WorkerError> {
     PythonEnv::open(&WORKERS, python_layout(), install, &Progress::hidden())
 }
 
+/// A stage's [`Stage::check_params`]: the params parse into `P` (the bad key named) and pass `validate`.
+pub(crate) fn check_params<P: serde::de::DeserializeOwned>(stage: &str, params: &serde_json::Value, validate: impl Fn(&P) -> Result<(), d2rf_pipeline::StageError>) -> Result<(), String> {
+    let p: P = d2rf_pipeline::stage::parse_params(stage, params)?;
+    validate(&p).map_err(|e| match e {
+        d2rf_pipeline::StageError::Params(m) => m,
+        e => e.to_string(),
+    })
+}
+
+/// Writes a build's timings and host facts to `out_dir/run.json`, which the engine moves into the
+/// artifact's manifest, outside its content: every other file depends only on the inputs.
+pub fn write_run_facts(out_dir: &std::path::Path, facts: &serde_json::Value) -> Result<(), d2rf_pipeline::StageError> {
+    let path = out_dir.join(d2rf_pipeline::cache::RUN_FACTS);
+    std::fs::write(&path, serde_json::to_vec_pretty(facts).expect("JSON serialises")).map_err(|e| d2rf_pipeline::StageError::io(format!("writing {}", path.display()), e))
+}
+
 /// Every stage of the pipeline (the engine orders them by their inputs).
 pub fn all_stages() -> Vec<Box<dyn Stage>> {
     vec![

@@ -183,6 +183,9 @@ impl Stage for Masks {
     fn default_params(&self) -> Value {
         serde_json::to_value(MasksParams::default()).expect("params serialise")
     }
+    fn check_params(&self, params: &Value) -> Result<(), String> {
+        crate::check_params(self.name(), params, MasksParams::validate)
+    }
     fn uses_python(&self) -> bool {
         true
     }

@@ -249,6 +249,9 @@ impl Stage for Sfm {
     fn default_params(&self) -> Value {
         serde_json::to_value(SfmParams::default()).expect("params serialise")
     }
+    fn check_params(&self, params: &Value) -> Result<(), String> {
+        crate::check_params(self.name(), params, SfmParams::check)
+    }
     fn uses_python(&self) -> bool {
         true
     }
@@ -278,6 +281,9 @@ impl Stage for Poses {
     }
     fn default_params(&self) -> Value {
         serde_json::to_value(PosesParams::default()).expect("params serialise")
+    }
+    fn check_params(&self, params: &Value) -> Result<(), String> {
+        crate::check_params::<PosesParams>(self.name(), params, |_| Ok(()))
     }
     fn uses_python(&self) -> bool {
         true
@@ -348,7 +354,7 @@ fn run_sfm_pass(ctx: &StageContext, frames: &FramesMeta, p: &SfmParams, masked: 
     let cams = cameras_from_worker(&result, frames)?;
     let mut summary = result.get("summary").cloned().unwrap_or_else(|| json!({}));
     summary["params"] = serde_json::to_value(p).expect("params serialise");
-    summary["time_s"] = json!(t0.elapsed().as_secs_f64());
+    crate::write_run_facts(ctx.out_dir, &json!({"time_s": t0.elapsed().as_secs_f64(), "worker": result.get("run")}))?;
     if let (Some(o), Some(e)) = (summary.as_object_mut(), extra.as_object()) {
         for (k, v) in e {
             o.insert(k.clone(), v.clone());
@@ -407,7 +413,6 @@ fn import_poses(ctx: &StageContext, file: &Path, frames: &FramesMeta, p: &SfmPar
     let (mut cams, how, rescaled_from) = match_cameras_to_frames(file, frames)?;
     let mut summary = json!({
         "source": "import",
-        "file": file,
         "matched_by": how,
         "rescaled_from": rescaled_from,
         "registered": cams.frames.len(),
@@ -442,7 +447,7 @@ fn import_poses(ctx: &StageContext, file: &Path, frames: &FramesMeta, p: &SfmPar
     if cams.bounds.is_none() {
         summary["note"] = json!("no depth bounds (the file has none and triangulation failed): poses_bounds.npy not written");
     }
-    summary["time_s"] = json!(t0.elapsed().as_secs_f64());
+    crate::write_run_facts(ctx.out_dir, &json!({"time_s": t0.elapsed().as_secs_f64(), "file": file}))?;
     write_pose_files(ctx.out_dir, &cams, &summary)
 }
 

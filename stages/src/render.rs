@@ -41,13 +41,16 @@ impl Stage for Render {
         "render"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["train"]
     }
     fn default_params(&self) -> Value {
         serde_json::to_value(RenderParams::default()).expect("params serialise")
+    }
+    fn check_params(&self, params: &Value) -> Result<(), String> {
+        crate::check_params::<RenderParams>(self.name(), params, |_| Ok(()))
     }
     fn about(&self) -> &'static str {
         "sharp renders at the training cameras, a spiral and a time sweep, depth and decomposition"
@@ -83,7 +86,8 @@ impl Stage for Render {
                 };
             }
         }
-        let summary = json!({"views": n, "seconds_per_frame": per_frame, "width": model.meta.width, "height": model.meta.height, "videos": videos});
+        crate::write_run_facts(ctx.out_dir, &json!({"seconds_per_frame": per_frame}))?;
+        let summary = json!({"views": n, "width": model.meta.width, "height": model.meta.height, "videos": videos});
         std::fs::write(ctx.out_dir.join("summary.json"), serde_json::to_vec_pretty(&summary).expect("JSON")).map_err(|e| StageError::io("writing summary.json", e))?;
         Ok(())
     }

@@ -40,7 +40,7 @@ impl Stage for Train {
         "train"
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "poses", "depth", "flow", "masks"]
@@ -48,14 +48,14 @@ impl Stage for Train {
     fn default_params(&self) -> Value {
         default_params("fast")
     }
+    fn check_params(&self, params: &Value) -> Result<(), String> {
+        config(params).map(drop)
+    }
     fn about(&self) -> &'static str {
         "D²RF training (candle): static/dynamic fields, sparse blur kernel, layered DoF rendering"
     }
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
-        let mut params = ctx.params.clone();
-        let device_name = params.as_object_mut().and_then(|m| m.remove("device")).and_then(|d| d.as_str().map(str::to_string)).unwrap_or_else(|| "cpu".into());
-        let cfg: TrainConfig = serde_json::from_value(params).map_err(|e| StageError::Params(format!("train: {e}")))?;
-        cfg.validate().map_err(|e| StageError::Params(format!("train: {e}")))?;
+        let (cfg, device_name) = config(ctx.params).map_err(StageError::Params)?;
         let device = device(&device_name)?;
         let dataset = load_dataset(ctx)?;
         // With `kernel.lens_fit`, the lens's own run counts too.
@@ -81,13 +81,30 @@ impl Stage for Train {
         let mut s = serde_json::to_value(&summary).expect("summaries serialise");
         s["frames"] = Value::from(dataset.frames.len());
         s["device"] = Value::String(device_name);
-        s["peak_rss_mib"] = peak_rss_mib().map_or(Value::Null, Value::from);
+        // How this build went (timings, resumes, memory) is not the model's content.
+        let mut run = serde_json::Map::new();
         if let Some(m) = s.as_object_mut() {
             m.remove("model_dir");
+            for k in ["seconds", "seconds_per_step", "lens_fit_seconds", "steps_run", "resumed_from"] {
+                if let Some(v) = m.remove(k) {
+                    run.insert(k.into(), v);
+                }
+            }
         }
+        run.insert("peak_rss_mib".into(), peak_rss_mib().map_or(Value::Null, Value::from));
+        crate::write_run_facts(ctx.out_dir, &Value::Object(run))?;
         std::fs::write(ctx.out_dir.join("summary.json"), serde_json::to_vec_pretty(&s).expect("JSON")).map_err(|e| StageError::io("writing summary.json", e))?;
         Ok(())
     }
+}
+
+/// The train params: the model's config (checked) and the device's name.
+fn config(params: &Value) -> Result<(TrainConfig, String), String> {
+    let mut params = params.clone();
+    let device = params.as_object_mut().and_then(|m| m.remove("device")).and_then(|d| d.as_str().map(str::to_string)).unwrap_or_else(|| "cpu".into());
+    let cfg: TrainConfig = d2rf_pipeline::stage::parse_params("train", &params)?;
+    cfg.validate().map_err(|e| format!("train: {e}"))?;
+    Ok((cfg, device))
 }
 
 /// The process's peak resident memory (Linux `VmHWM`), in MiB.

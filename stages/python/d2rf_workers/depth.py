@@ -41,7 +41,7 @@ from .vision_multiview import (FlowCache, motion_score, neighbours, observe, ref
                                weighted_quantile)
 from .vision_io import (check_finite, consistency_mask, disparity_to_rgb, load_bounds, load_cameras,
                         load_frames, n_threads, parallel_map, save_npy, save_png, set_cv_threads, stem,
-                        write_json)
+                        write_json, write_run_facts)
 
 STAGE = "depth"
 
@@ -329,11 +329,12 @@ def run(request):
         if p.get("previews", True):
             save_png(os.path.join(out, "preview", f"{name}.png"), disparity_to_rgb(d))
     dt = time.perf_counter() - t0
-    summary.update({"seconds": round(dt, 3), "seconds_per_frame": round(dt / n, 4),
-                    "mean_confidence": round(float(np.mean([c.mean() for c in confs])), 4),
+    summary.update({"mean_confidence": round(float(np.mean([c.mean() for c in confs])), 4),
                     "files": {"disparity": "depth/{i:06d}.npy (float32, relative inverse depth)",
                               "confidence": "confidence/{i:06d}.npy (float32 0..1)",
                               "preview": "preview/{i:06d}.png"}})
     write_json(os.path.join(out, "summary.json"), summary)
+    timing = {"seconds": round(dt, 3), "seconds_per_frame": round(dt / n, 4)}
+    write_run_facts(out, timing)
     log(f"{STAGE}: {n} frames in {dt:.2f} s ({method})")
-    return summary
+    return {**summary, **timing}

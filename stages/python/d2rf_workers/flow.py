@@ -30,7 +30,7 @@ import numpy as np
 from .protocol import WorkerError, log, progress
 from .vision_flow import FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
 from .vision_io import (check_finite, flow_to_rgb, load_frames, save_npy, save_png,
-                        set_cv_threads, parallel_map, stem, write_json, n_threads)
+                        set_cv_threads, parallel_map, stem, write_json, write_run_facts, n_threads)
 
 STAGE = "flow"
 
@@ -112,7 +112,6 @@ def run(request):
     summary = dict(desc)
     summary.update({
         "pairs": n - 1, "width": w, "height": h,
-        "seconds": round(dt, 3), "seconds_per_pair": round(dt / (n - 1), 4),
         "consistent_fraction_fwd": round(float(np.mean([s[0] for s in stats])), 4),
         "consistent_fraction_bwd": round(float(np.mean([s[1] for s in stats])), 4),
         "mean_magnitude_px": round(float(np.mean([s[2] for s in stats])), 4),
@@ -123,5 +122,7 @@ def run(request):
                   "mask": "flow/{name}_mask.png (255 = consistent)"},
     })
     write_json(os.path.join(out, "summary.json"), summary)
+    timing = {"seconds": round(dt, 3), "seconds_per_pair": round(dt / (n - 1), 4)}
+    write_run_facts(out, timing)
     log(f"{STAGE}: {n - 1} pairs in {dt:.2f} s; consistent {summary['consistent_fraction_fwd']:.1%}")
-    return summary
+    return {**summary, **timing}

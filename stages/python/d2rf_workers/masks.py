@@ -37,7 +37,7 @@ from .protocol import WorkerError, log, progress
 from .vision_geom import fundamental, project, sampson, triangulate
 from .vision_multiview import FlowCache, motion_score, neighbours, observe, refine_score
 from .vision_io import (cv2, load_bounds, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
-                        write_json, n_threads)
+                        write_json, write_run_facts, n_threads)
 
 STAGE = "masks"
 
@@ -302,11 +302,12 @@ def run(request):
         "frames": n, "width": w, "height": h, "geometry": geometry,
         "registered_frames": int(sum(cams.registered)) if cams else None,
         "used_depth": bool(depth_dir), "seg_model": seg.describe() if seg else None,
-        "seconds": round(dt, 3), "seconds_per_frame": round(dt / n, 4),
         "fits": [r[1] for r in res],
         "files": {"masks": "masks/{i:06d}.png (255 = moving)",
                   "colmap_masks": "colmap_masks/<frame file>.png (COLMAP convention: 0 = moving, ignore)"},
     }
     write_json(os.path.join(out, "summary.json"), summary)
+    timing = {"seconds": round(dt, 3), "seconds_per_frame": round(dt / n, 4)}
+    write_run_facts(out, timing)
     log(f"{STAGE}: {n} frames in {dt:.2f} s; moving fraction {summary['moving_fraction']:.3f}")
-    return {k: v for k, v in summary.items() if k not in ("fits", "per_frame")}
+    return {**{k: v for k, v in summary.items() if k not in ("fits", "per_frame")}, **timing}

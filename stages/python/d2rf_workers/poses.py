@@ -482,7 +482,7 @@ def _run_sfm(request, pycolmap):
         prepared = {}  # feature_min_size -> (scale, img_dir, mask_dir)
         extracted = {}  # (scale, features, peak) -> db path
         matched = {}  # (extraction key, matching, overlap, min matches) -> db path
-        attempts, best, parallax = [], None, None
+        attempts, attempt_s, best, parallax = [], [], None, None
         min_parallax = float(params.get("min_parallax_px", 0.5))
         for ai, rung in enumerate(ladder):
             s = _rung_settings(rung, params)
@@ -523,7 +523,8 @@ def _run_sfm(request, pycolmap):
                 res = parallax.get("rotation_residual_px")
                 if res is not None and res < min_parallax:
                     attempts.append({"name": s["name"], "registered": 0, "of": n, "ok": False,
-                                     "failure": "no parallax", "time_s": round(time.monotonic() - ta, 3)})
+                                     "failure": "no parallax"})
+                    attempt_s.append(round(time.monotonic() - ta, 3))
                     break
             progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): mapping")
             run_seed = seed + int(s["seed_offset"])
@@ -542,7 +543,8 @@ def _run_sfm(request, pycolmap):
                    "registered": ev["registered"], "of": n,
                    "registered_fraction": ev["registered"] / n,
                    "reproj_error": ev["reproj_error"], "baseline_ratio": ev["baseline_ratio"],
-                   "points": ev["points"], "ok": ok, "time_s": round(time.monotonic() - ta, 3)}
+                   "points": ev["points"], "ok": ok}
+            attempt_s.append(round(time.monotonic() - ta, 3))
             if failure:
                 att["failure"] = failure
             attempts.append(att)
@@ -568,10 +570,11 @@ def _run_sfm(request, pycolmap):
             "chosen_attempt": attempts[ai]["name"],
             "feature_scale": scale,
             "seed": seed,
-            "time_s": round(time.monotonic() - t0, 3),
             "baseline_ratio": attempts[ai]["baseline_ratio"],
             "parallax": parallax,
         })
+        # Timings: for the manifest, not the artifact's content.
+        result["run"] = {"time_s": round(time.monotonic() - t0, 3), "attempt_s": attempt_s}
         return result
     finally:
         shutil.rmtree(work, ignore_errors=True)

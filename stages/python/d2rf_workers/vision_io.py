@@ -146,6 +146,12 @@ def write_json(path, obj):
         f.write("\n")
 
 
+def write_run_facts(out, facts):
+    """Timings and host facts of this build: ``out/run.json``, which the engine moves into the
+    artifact's manifest, outside its content (the other files must depend only on the inputs)."""
+    write_json(os.path.join(out, "run.json"), facts)
+
+
 def check_finite(arr, stage, what, file=None):
     bad = ~np.isfinite(arr)
     if bad.any():
