@@ -239,6 +239,56 @@ fn plan_and_workspace_errors_exit_with_their_code_and_create_nothing() {
     assert_eq!(std::fs::read(&a_file).unwrap(), b"not a folder");
 }
 
+/// A workspace with two artifacts of stage `frames` (the second one current) and a leftover of a
+/// dead run in tmp/, made with the engine directly (no Python).
+fn hand_made_workspace(root: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    use d2rf_pipeline::{workspace::Pointer, KeyInputs, Workspace};
+    let ws = Workspace::open(root, None).unwrap();
+    let mut dirs = Vec::new();
+    for n in [1, 2] {
+        let build = ws.store.new_build_dir("frames", &d2rf_pipeline::CacheKey("0".repeat(64))).unwrap();
+        std::fs::write(build.join("frames.json"), format!("{{\"n\": {n}}}")).unwrap();
+        let ki = KeyInputs { stage: "frames".into(), version: 1, params: serde_json::json!({"n": n}), inputs: Default::default(), files: Default::default(), python: None };
+        let m = ws.store.commit(&build, ki, n as f64, Default::default(), Value::Null).unwrap();
+        let p = Pointer { stage: "frames".into(), version: 1, key: m.key };
+        ws.set_pointer(&p).unwrap();
+        dirs.push(ws.artifact_dir(&p));
+    }
+    let mut child = Command::new("true").spawn().unwrap();
+    let dead = child.id();
+    child.wait().unwrap();
+    let leftover = ws.root.join(format!("tmp/frames-0123456789abcdef-{dead}"));
+    std::fs::create_dir_all(&leftover).unwrap();
+    (dirs[0].clone(), dirs[1].clone(), leftover)
+}
+
+#[test]
+fn cache_verify_reports_damage_and_gc_removes_what_nothing_uses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("ws");
+    let (old, current, leftover) = hand_made_workspace(&root);
+    let w = root.to_str().unwrap();
+    let o = d2rf(&["cache", "verify", "-w", w]);
+    let (out, err) = text(&o);
+    assert_eq!(o.status.code(), Some(0), "{out}\n{err}");
+    assert!(out.contains("2 artifact(s) checked, 0 damaged"), "{out}");
+    std::fs::write(current.join("frames.json"), "{}").unwrap();
+    let o = d2rf(&["cache", "verify", "-w", w]);
+    let (out, _) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{out}");
+    let key = current.file_name().unwrap().to_str().unwrap();
+    assert!(out.contains(&format!("DAMAGED cache/frames-v1/{key} (in use): frames.json: 2 bytes, the manifest says 8")), "{out}");
+    assert!(out.contains("2 artifact(s) checked, 1 damaged"), "{out}");
+    let o = d2rf(&["cache", "gc", "-w", w, "--keep", "1"]);
+    assert!(o.status.success());
+    assert!(old.exists() && !leftover.exists(), "--keep 1 keeps the newest unused artifact");
+    let o = d2rf(&["cache", "gc", "-w", w]);
+    let (out, _) = text(&o);
+    assert!(o.status.success(), "{out}");
+    assert!(out.contains("0 leftover(s) of dead runs, 1 unused artifact(s)"), "{out}");
+    assert!(!old.exists() && current.exists(), "the artifact in use is kept, even damaged");
+}
+
 #[test]
 fn a_locked_workspace_is_refused_naming_the_holder() {
     let tmp = tempfile::tempdir().unwrap();
