@@ -413,6 +413,20 @@ fn demo_end_to_end_smoke() {
     let renders = std::fs::read_link(ws.join("results/renders")).unwrap();
     assert!(!render.join("renders").ends_with(renders.strip_prefix("../..").unwrap()), "results/renders still names the first render");
     assert_eq!(std::fs::read_dir(ws.join("state")).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with("results-")).count(), 1, "earlier sets are removed");
+    // A forced rebuild that reproduces the masks leaves poses, train and render fresh (early cutoff):
+    // the masks' timings are in the manifest, not in the artifact's files.
+    let forced: Vec<&str> = run.iter().copied().chain(["--force", "masks"]).collect();
+    let o = d2rf(&forced);
+    let v: Value = serde_json::from_slice(&o.stdout).unwrap();
+    let outcome = |stage: &str| v["report"]["stages"].as_array().unwrap().iter().find(|s| s["stage"] == stage).unwrap().clone();
+    assert_eq!(outcome("masks")["outcome"], "built", "{v}");
+    for stage in ["poses", "train"] {
+        assert_eq!(outcome(stage)["outcome"], "reused", "{v}");
+        assert_eq!(outcome(stage)["after_rebuild_of"], serde_json::json!(["masks"]), "{v}");
+    }
+    assert_eq!(outcome("render")["outcome"], "reused", "{v}");
+    let masks_manifest: Value = serde_json::from_slice(&std::fs::read(PathBuf::from(outcome("masks")["artifact"].as_str().unwrap()).join("manifest.json")).unwrap()).unwrap();
+    assert!(masks_manifest["run"]["seconds"].as_f64().unwrap() > 0.0, "{masks_manifest}");
     // One stage rerun with another method: only it runs; its dependants say why they are stale.
     let o = d2rf(&["stage", "run", "flow", "-w", ws_s, "--set", "flow.method=farneback", "--json"]);
     let (out, err) = text(&o);
