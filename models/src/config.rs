@@ -144,6 +144,10 @@ pub struct TrainConfig {
     pub max_rollbacks: usize,
     /// Stop (as if interrupted) after this step, leaving a checkpoint; not part of the schedule.
     pub stop_after: Option<usize>,
+    /// Steps whose loss is taken as NaN: drives the non-finite guard in tests. Never serialised,
+    /// so no plan or cache key sees it.
+    #[serde(skip)]
+    pub poison_steps: Vec<usize>,
 }
 
 impl Default for TrainConfig {
@@ -199,6 +203,7 @@ impl TrainConfig {
             rollback_lr_factor: 0.5,
             max_rollbacks: 10,
             stop_after: None,
+            poison_steps: Vec::new(),
         }
     }
 

@@ -284,6 +284,52 @@ fn guard_rolls_back_and_logs_on_divergence() {
     }
 }
 
+/// The weights of the checkpoint written at `step` in `run_dir`, by name.
+fn checkpoint_weights(run_dir: &Path, step: usize) -> Vec<(String, Vec<f32>)> {
+    let path = run_dir.join("checkpoints").join(format!("step-{step:08}")).join("weights.safetensors");
+    let mut w: Vec<(String, Vec<f32>)> = candle_core::safetensors::load(&path, &Device::Cpu)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .into_iter()
+        .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+        .collect();
+    w.sort_by(|a, b| a.0.cmp(&b.0));
+    w
+}
+
+/// A NaN loss at step 6 (snapshots every 4 steps): the guard skips the step, restores the weights
+/// of its snapshot (those after 4 steps, not the current ones after 6), lowers the learning rate
+/// by `rollback_lr_factor` for the steps after it, and logs the event.
+#[test]
+fn guard_restores_the_snapshot_lowers_the_lr_and_logs_the_event() {
+    let data = common::scene(3, 12, 8);
+    let mut base = TrainConfig { snapshot_every: 4, checkpoint_every: 1, keep_checkpoints: 100, log_every: 1, max_rollbacks: 5, ..smoke() };
+    base.kernel.lens_fit.steps = 0; // one run, so steps are this run's
+    let clean = tempfile::tempdir().unwrap();
+    let s = train(&data, &TrainConfig { stop_after: Some(8), ..base.clone() }, clean.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert_eq!(s.nonfinite_events, 0);
+    let hit = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig { poison_steps: vec![6], stop_after: Some(8), ..base };
+    let s = train(&data, &cfg, hit.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert_eq!(s.nonfinite_events, 1);
+    // Weights: the same as the clean run's up to step 6; after the poisoned step, its snapshot's.
+    assert_eq!(checkpoint_weights(hit.path(), 6), checkpoint_weights(clean.path(), 6));
+    assert_ne!(checkpoint_weights(clean.path(), 6), checkpoint_weights(clean.path(), 4), "steps 4 and 5 changed the weights");
+    assert_eq!(checkpoint_weights(hit.path(), 7), checkpoint_weights(clean.path(), 4), "the weights were not restored to the snapshot");
+    // The event, logged with the lowered lr.
+    let log = std::fs::read_to_string(hit.path().join(d2rf_models::LOG_FILE)).unwrap();
+    let records: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let events: Vec<&serde_json::Value> = records.iter().filter(|r| r["event"] == "nonfinite").collect();
+    assert_eq!(events.len(), 1, "{log}");
+    assert_eq!(events[0]["step"], 6);
+    assert_eq!(events[0]["what"], "loss NaN");
+    assert_eq!(events[0]["lr_scale"].as_f64(), Some(cfg.rollback_lr_factor));
+    assert_eq!(events[0]["rollbacks"], 1);
+    // The step after it (index 7, logged as step 8) ran at the lowered lr; the one before at the full lr.
+    let lr = |logged: u64| records.iter().find(|r| r["step"] == logged && r.get("lr").is_some()).unwrap()["lr"].as_f64().unwrap();
+    assert_eq!(lr(6), cfg.lr_at(5));
+    assert!((lr(8) - cfg.lr_at(7) * cfg.rollback_lr_factor).abs() < 1e-12 * cfg.lr_at(7), "lr {} vs {}", lr(8), cfg.lr_at(7));
+}
+
 #[test]
 fn plane_representation_trains_and_renders() {
     let data = common::scene(4, 16, 12);

@@ -143,7 +143,7 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         let batch = trainer.sample_batch(step, &mut rng);
         let t_fwd = Instant::now();
         let losses = trainer.losses(&batch, step, &mut rng)?;
-        let loss_v = losses.total.to_scalar::<f32>()?;
+        let loss_v = if cfg.poison_steps.contains(&step) { f32::NAN } else { losses.total.to_scalar::<f32>()? };
         let t_fwd = t_fwd.elapsed().as_secs_f64();
         let t_bwd = Instant::now();
         // The gradients and their norm, or what was not finite.
