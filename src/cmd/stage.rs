@@ -3,7 +3,7 @@
 use std::collections::BTreeSet;
 use std::process::ExitCode;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use d2rf_pipeline::{ProgressSet, RunRequest, WorkspaceLock};
 use serde_json::json;
 
