@@ -427,6 +427,10 @@ fn demo_end_to_end_smoke() {
     assert_eq!(outcome("render")["outcome"], "reused", "{v}");
     let masks_manifest: Value = serde_json::from_slice(&std::fs::read(PathBuf::from(outcome("masks")["artifact"].as_str().unwrap()).join("manifest.json")).unwrap()).unwrap();
     assert!(masks_manifest["run"]["seconds"].as_f64().unwrap() > 0.0, "{masks_manifest}");
+    let o = d2rf(&["stage", "run", "masks", "-w", ws_s, "--force"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    assert!(out.contains("dependants fresh: inputs unchanged after rebuild of masks"), "{out}");
     // One stage rerun with another method: only it runs; its dependants say why they are stale.
     let o = d2rf(&["stage", "run", "flow", "-w", ws_s, "--set", "flow.method=farneback", "--json"]);
     let (out, err) = text(&o);

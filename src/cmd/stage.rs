@@ -68,8 +68,11 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
             .filter(|s| graph.dependants(&a.stage).contains(&s.stage) && !s.freshness.is_fresh())
             .map(|s| format!("{} ({})", s.stage, s.freshness))
             .collect();
+        let rebuilt = matches!(report.get(&a.stage).map(|r| &r.outcome), Some(d2rf_pipeline::Outcome::Built { .. }));
         if !stale.is_empty() {
             println!("dependants now: {}", stale.join("; "));
+        } else if rebuilt && !graph.dependants(&a.stage).is_empty() {
+            println!("dependants fresh: inputs unchanged after rebuild of {}", a.stage);
         }
         if results.is_some() {
             println!("results: {}/", a.workspace.join("results").display());
