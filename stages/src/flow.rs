@@ -11,7 +11,8 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Deserializer, Serialize};
 use serde_json::Value;
 
-/// OpenCV DIS optical flow settings (OpenCV's names). Defaults are tuned (examples/bench/RESULTS.md, "Flow").
+/// OpenCV DIS optical flow settings (OpenCV's names), and an optional full-resolution variational
+/// refinement of DIS's result (OpenCV's `VariationalRefinement`, with DIS's `var_*` weights).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct DisParams {
@@ -30,6 +31,12 @@ pub struct DisParams {
     pub var_gamma: f64,
     pub mean_normalization: bool,
     pub spatial_propagation: bool,
+    /// Fixed-point iterations of the variational refinement run on DIS's flow at the frames' full
+    /// resolution (0 = off): DIS stops at `finest_scale`, the refinement then solves the
+    /// brightness/gradient-constancy energy where the patches could not.
+    pub refine_iters: u32,
+    /// SOR iterations per fixed-point iteration of that refinement.
+    pub refine_sor_iters: u32,
 }
 
 impl Default for DisParams {
@@ -46,16 +53,19 @@ impl Default for DisParams {
             var_gamma: 10.0,
             mean_normalization: true,
             spatial_propagation: true,
+            refine_iters: 0,
+            refine_sor_iters: 5,
         }
     }
 }
 
 impl DisParams {
-    /// The flow stage's DIS default (`vision_flow.FLOW_DIS_DEFAULTS`): the tuned default with patch
-    /// stride 5 and no variational refinement, about 1.1× DIS medium's time per direction; the stage's
-    /// edge-aware fill (`fill_max_error_px`) does the smoothing instead. Depth and masks keep `default()`.
+    /// The flow stage's default: OpenCV's DIS medium (half-resolution patches, stride 3, 25
+    /// gradient steps) followed by 10 × 5 iterations of the full-resolution variational refinement,
+    /// chosen on the benchmark suite's tuning half (`d2rf bench suite`). Depth and masks keep
+    /// `default()`.
     pub fn flow_default() -> Self {
-        DisParams { patch_stride: 5, var_iters: 0, ..DisParams::default() }
+        DisParams { finest_scale: 1, patch_stride: 3, grad_iters: 25, refine_iters: 10, ..DisParams::default() }
     }
 
     pub fn validate(&self, stage: &str) -> Result<(), StageError> {
@@ -250,7 +260,7 @@ impl Stage for Flow {
         "flow"
     }
     fn version(&self) -> u32 {
-        3
+        4
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames"]
@@ -297,9 +307,9 @@ mod tests {
         assert_eq!(p.dis, DisParams::flow_default());
         assert!(serde_json::from_value::<FlowParams>(json!({"dis": {"magic": 1}})).is_err());
         assert!(serde_json::from_value::<FlowParams>(json!({"dis": 3})).is_err());
-        // depth and masks keep the refined default
-        assert_eq!(DisParams::default().var_iters, 5);
-        assert_eq!(DisParams::flow_default().var_iters, 0);
+        // the flow stage refines DIS medium at full resolution; depth and masks keep plain DIS
+        assert_eq!((DisParams::flow_default().finest_scale, DisParams::flow_default().refine_iters), (1, 10));
+        assert_eq!(DisParams::default().refine_iters, 0);
     }
 
     #[test]

@@ -5,7 +5,7 @@ Request params (defaults in stages/src/flow.rs):
            "deepflow" | "rlof" | "tvl1"
   scale    compute classical flow at scale × the frames' size (vectors are rescaled back)
   dis      DIS settings (see vision_flow.DIS_DEFAULTS); the given keys override
-           vision_flow.FLOW_DIS_DEFAULTS (stride 5, no variational refinement)
+           vision_flow.FLOW_DIS_DEFAULTS (DIS medium + a full-resolution variational refinement)
   consistency_alpha, consistency_beta   NSFF's check |f + b(x+f)| < α(|f| + |b(x+f)|) + β
   onnx     {input_size, multiple_of, mean, std, scale, color, layout, output_name}: null = from the
            model's metadata, else RAFT-style defaults (see vision_onnx)

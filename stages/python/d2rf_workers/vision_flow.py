@@ -24,14 +24,13 @@ DIS_DEFAULTS = {
     "var_gamma": 10.0,           # gradient constancy weight
     "mean_normalization": True,
     "spatial_propagation": True,
+    "refine_iters": 0,           # fixed-point iterations of a full-resolution refinement after DIS (0 = off)
+    "refine_sor_iters": 5,       # SOR iterations per fixed-point iteration of it
 }
 
-# The flow stage's DIS default (stages/src/flow.rs DisParams::flow_default): DIS_DEFAULTS with patch
-# stride 5 and no variational refinement: about 1.1x the time of DIS medium per direction at 741x500.
-# The refinement's smoothing is left to the edge-aware fill, which the stage applies to the pixels
-# whose forward-backward error exceeds fill_max_error_px (see fill_inconsistent and the priors bench).
-# The depth and masks stages keep DIS_DEFAULTS.
-FLOW_DIS_DEFAULTS = dict(DIS_DEFAULTS, patch_stride=5, var_iters=0)
+# The flow stage's DIS default (stages/src/flow.rs DisParams::flow_default): DIS medium followed by a
+# 10 x 5-iteration variational refinement at full resolution. The depth and masks stages keep DIS_DEFAULTS.
+FLOW_DIS_DEFAULTS = dict(DIS_DEFAULTS, finest_scale=1, patch_stride=3, grad_iters=25, refine_iters=10)
 
 
 def _gray(rgb):
@@ -64,6 +63,21 @@ def make_dis(cfg):
     return d
 
 
+def make_refinement(cfg):
+    """OpenCV's variational refinement with DIS's weights, or None when ``refine_iters`` is 0."""
+    p = dict(DIS_DEFAULTS)
+    p.update({k: v for k, v in (cfg or {}).items() if v is not None})
+    if int(p["refine_iters"]) <= 0:
+        return None
+    v = cv2().VariationalRefinement_create()
+    v.setFixedPointIterations(int(p["refine_iters"]))
+    v.setSorIterations(int(p["refine_sor_iters"]))
+    v.setAlpha(float(p["var_alpha"]))
+    v.setDelta(float(p["var_delta"]))
+    v.setGamma(float(p["var_gamma"]))
+    return v
+
+
 class ClassicalFlow:
     """A reusable flow computer (one per thread: OpenCV's algorithm objects are not thread-safe)."""
 
@@ -75,8 +89,10 @@ class ClassicalFlow:
         if not (0.1 <= self.scale <= 4.0):
             raise WorkerError(f"flow: flow.scale must be in [0.1, 4], got {scale}")
         c = cv2()
+        self.refine = None
         if method == "dis":
             self.algo = make_dis(dis)
+            self.refine = make_refinement(dis)
         elif method == "deepflow":
             self.algo = c.optflow.createOptFlow_DeepFlow()
         elif method == "tvl1":
@@ -101,7 +117,10 @@ class ClassicalFlow:
             f = c.calcOpticalFlowFarneback(_gray(a), _gray(b), None, 0.5, 5, 15, 5, 7, 1.5,
                                            c.OPTFLOW_FARNEBACK_GAUSSIAN)
         else:
-            f = self.algo.calc(_gray(a), _gray(b), None)
+            ga, gb = _gray(a), _gray(b)
+            f = self.algo.calc(ga, gb, None)
+            if self.refine is not None:
+                f = self.refine.calc(ga, gb, np.ascontiguousarray(f, np.float32))
         f = np.asarray(f, np.float32)
         return resize_flow(f, w, h)
 
