@@ -205,7 +205,7 @@ pub struct BenchSuiteArgs {
     /// Only these scenes (repeatable).
     #[arg(long = "scene", value_name = "NAME")]
     pub scenes: Vec<String>,
-    /// The stages to measure: flow, depth, masks.
+    /// The stages to measure: flow, depth, masks, poses (the sfm stage's whole ladder: minutes a scene).
     #[arg(long, value_delimiter = ',', default_value = "flow,depth,masks")]
     pub stages: Vec<String>,
     /// Plan overrides for the measured stages (STAGE.KEY=VALUE), over the `fast` preset.

@@ -1,9 +1,10 @@
-//! `d2rf bench suite`: the prior stages (flow, depth, masks) over the benchmark suite
+//! `d2rf bench suite`: the prior stages (flow, depth, masks, poses) over the benchmark suite
 //! (`examples/bench/suite.json`), each stage's own worker with the stage's resolved default params
 //! scored against the scene's ground truth, beside the plain library baseline computed in the same
 //! run on the same frames: OpenCV DIS medium and DeepFlow for flow, per-pixel triangulation of DIS
 //! medium flow densified by the depth stage's fill for depth, a RANSAC homography's flow residual
-//! for masks. The report gives every scene, and per half the mean and the worst scene.
+//! for masks, pycolmap's defaults (sequential matching, incremental mapping) for poses. The report
+//! gives every scene, and per half the mean and the worst scene.
 
 use std::path::{Path, PathBuf};
 
@@ -13,7 +14,7 @@ use serde_json::{json, Value};
 use crate::synth::{self, BenchScene, BenchSuite, SuiteHalf};
 
 /// The stages `bench suite` measures.
-pub const STAGES: [&str; 3] = ["flow", "depth", "masks"];
+pub const STAGES: [&str; 4] = ["flow", "depth", "masks", "poses"];
 
 /// Where each suite scene is generated: `dir/scenes/<name>`, regenerated only when its options
 /// changed (the PNG frames and ground truth are all the benches read; no video is encoded).
@@ -54,8 +55,8 @@ pub fn select(suite: &BenchSuite, half: Option<SuiteHalf>, names: &[String]) -> 
         .collect())
 }
 
-/// Runs the `bench_priors` worker's suite bench: one row per (scene, stage). `params` holds the
-/// resolved params of the flow, depth and masks stages.
+/// Runs the suite bench: one row per (scene, stage). `params` holds the resolved params of the
+/// flow, depth, masks and sfm stages.
 pub fn run(
     env: &PythonEnv,
     scenes: &[BenchScene],
@@ -77,8 +78,50 @@ pub fn run(
         "inputs": {}, "files": {}, "out_dir": out_dir,
     });
     let log = out_dir.join("bench_suite.log");
-    let r = env.run_worker("bench_priors", &request, progress, Some(&log)).map_err(StageError::Worker)?;
-    Ok(r["rows"].as_array().cloned().unwrap_or_default())
+    let mut rows = Vec::new();
+    if stages.iter().any(|s| s != "poses") {
+        let r = env.run_worker("bench_priors", &request, progress, Some(&log)).map_err(StageError::Worker)?;
+        rows.extend(r["rows"].as_array().cloned().unwrap_or_default());
+    }
+    if stages.iter().any(|s| s == "poses") {
+        rows.extend(poses_rows(env, scenes, dirs, &params["sfm"], &list, out_dir, progress)?);
+    }
+    Ok(rows)
+}
+
+/// The sfm stage (its whole ladder) on every scene, and pycolmap's defaults on the same frames:
+/// ATE as a percentage of the true path, with the registered fraction where not every frame is.
+fn poses_rows(
+    env: &PythonEnv,
+    scenes: &[BenchScene],
+    dirs: &[PathBuf],
+    sfm: &Value,
+    list: &[Value],
+    out_dir: &Path,
+    progress: &Progress,
+) -> Result<Vec<Value>, StageError> {
+    let request = json!({"params": {"what": "poses_baseline", "scenes": list}, "inputs": {}, "files": {}, "out_dir": out_dir});
+    let base = env.run_worker("bench_priors", &request, progress, Some(&out_dir.join("bench_suite.log"))).map_err(StageError::Worker)?;
+    let base = base["rows"].as_array().cloned().unwrap_or_default();
+    let mut rows = Vec::new();
+    for ((sc, dir), b) in scenes.iter().zip(dirs).zip(&base) {
+        progress.set_message(format!("poses {}", sc.name));
+        let work = out_dir.join("work").join(&sc.name).join("sfm");
+        let ours = match crate::bench_poses::bench_one(dir, env, sfm, &work, progress) {
+            Ok(r) => r,
+            Err(e) => json!({"error": e.to_string(), "registered_fraction": 0.0, "time_s": null}),
+        };
+        let pct = |v: &Value| v.as_f64().map(|x| x * 100.0);
+        rows.push(json!({
+            "scene": sc.name, "half": sc.half, "stage": "poses", "metric": "ATE % of path",
+            "size": format!("{}x{}", sc.options.width, sc.options.height), "frames": sc.options.frames,
+            "ours": pct(&ours["ate_rel"]), "ours_s": ours["time_s"],
+            "ours_registered": ours["registered_fraction"], "ours_focal_rel": ours["focal_rel"], "ours_error": ours["error"],
+            "baselines": {"pycolmap defaults": {"value": pct(&b["ate_rel"]), "s": b["s"],
+                          "registered": b["registered_fraction"], "focal_rel": b["focal_rel"]}},
+        }));
+    }
+    Ok(rows)
 }
 
 fn higher_is_better(stage: &str) -> bool {
@@ -89,18 +132,31 @@ fn fmt(v: &Value, digits: usize) -> String {
     v.as_f64().map(|x| format!("{x:.digits$}")).unwrap_or_else(|| "—".into())
 }
 
-/// The markdown report: a table per stage (every scene), and per half the mean of d2rf and of each
-/// baseline, the worst scene, and the scenes where d2rf is more than 10 % worse than a baseline.
-pub fn report(rows: &[Value]) -> String {
-    let mut md = String::new();
+/// A value, with the registered fraction after it where not every frame was registered (poses).
+fn cell(v: &Value, registered: &Value, digits: usize) -> String {
+    match registered.as_f64() {
+        Some(r) if r < 1.0 => format!("{} ({:.0} % reg.)", fmt(v, digits), r * 100.0),
+        _ => fmt(v, digits),
+    }
+}
+
+/// The markdown report, one section per stage measured: a table of every scene, and per half the
+/// mean of d2rf and of each baseline, the worst scene, and the scenes where d2rf is more than 10 %
+/// worse than a baseline. `header` opens every section.
+pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
+    let mut sections = Vec::new();
     for stage in STAGES {
         let rs: Vec<&Value> = rows.iter().filter(|r| r["stage"] == stage).collect();
         let Some(first) = rs.first() else { continue };
+        let mut md = String::new();
         let names: Vec<String> = first["baselines"].as_object().map(|o| o.keys().cloned().collect()).unwrap_or_default();
         let metric = first["metric"].as_str().unwrap_or("");
         let better = if higher_is_better(stage) { "higher is better" } else { "lower is better" };
-        let digits = if stage == "flow" { 3 } else { 4 };
-        md.push_str(&format!("\n### {stage}: {metric} ({better})\n\n| scene | half | size×frames | d2rf | s |"));
+        let digits = match stage {
+            "flow" | "poses" => 3,
+            _ => 4,
+        };
+        md.push_str(&format!("### {stage}: {metric} ({better})\n\n{header}\n\n| scene | half | size×frames | d2rf | s |"));
         for n in &names {
             md.push_str(&format!(" {n} | s |"));
         }
@@ -114,11 +170,12 @@ pub fn report(rows: &[Value]) -> String {
                 r["half"].as_str().unwrap_or(""),
                 r["size"].as_str().unwrap_or(""),
                 r["frames"],
-                fmt(&r["ours"], digits),
+                cell(&r["ours"], &r["ours_registered"], digits),
                 fmt(&r["ours_s"], 3)
             ));
             for n in &names {
-                md.push_str(&format!(" {} | {} |", fmt(&r["baselines"][n]["value"], digits), fmt(&r["baselines"][n]["s"], 3)));
+                let b = &r["baselines"][n];
+                md.push_str(&format!(" {} | {} |", cell(&b["value"], &b["registered"], digits), fmt(&b["s"], 3)));
             }
             md.push_str(&format!(" {} |\n", ratio_to_best(stage, r, &names).map(|x| format!("{x:.2}")).unwrap_or("—".into())));
         }
@@ -155,8 +212,9 @@ pub fn report(rows: &[Value]) -> String {
                 if worse.is_empty() { String::new() } else { format!(" ({})", worse.join(", ")) }
             ));
         }
+        sections.push((stage, md));
     }
-    md
+    sections
 }
 
 /// How much worse d2rf is than baseline `n` on row `r`, as a fraction (negative = better).
@@ -176,18 +234,25 @@ fn ratio_to_best(stage: &str, r: &Value, names: &[String]) -> Option<f64> {
     (best.is_finite() && best != 0.0).then(|| o / best)
 }
 
-/// Replaces the text between `<!-- suite:begin -->` and `<!-- suite:end -->` in `path` (the markers
-/// are appended, under a heading, when missing).
-pub fn write_results(path: &Path, body: &str) -> std::io::Result<()> {
-    const BEGIN: &str = "<!-- suite:begin -->";
-    const END: &str = "<!-- suite:end -->";
-    let old = std::fs::read_to_string(path).unwrap_or_default();
-    let new = match (old.find(BEGIN), old.find(END)) {
-        (Some(b), Some(e)) if e > b => format!("{}{BEGIN}\n{body}\n{END}{}", &old[..b], &old[e + END.len()..]),
-        _ => format!("{old}\n## Held-out suite\n\n{BEGIN}\n{body}\n{END}\n"),
-    };
+/// Replaces each stage's section of `path` — the text between `<!-- suite:STAGE:begin -->` and
+/// `<!-- suite:STAGE:end -->` — leaving the other stages' sections as they are; a section not there
+/// yet is added at the end (under a "Held-out suite" heading when the file has none).
+pub fn write_results(path: &Path, sections: &[(&str, String)]) -> std::io::Result<()> {
+    let mut text = std::fs::read_to_string(path).unwrap_or_default();
+    for (stage, body) in sections {
+        let (begin, end) = (format!("<!-- suite:{stage}:begin -->"), format!("<!-- suite:{stage}:end -->"));
+        text = match (text.find(&begin), text.find(&end)) {
+            (Some(b), Some(e)) if e > b => format!("{}{begin}\n{body}{end}{}", &text[..b], &text[e + end.len()..]),
+            _ => {
+                if !text.contains("## Held-out suite") {
+                    text.push_str("\n## Held-out suite\n");
+                }
+                format!("{text}\n{begin}\n{body}{end}\n")
+            }
+        };
+    }
     let tmp = path.with_extension("md.tmp");
-    std::fs::write(&tmp, new)?;
+    std::fs::write(&tmp, text)?;
     std::fs::rename(&tmp, path)
 }
 
@@ -207,21 +272,21 @@ mod tests {
             row("b", "check", "flow", 3.0, 2.0), // 50 % worse than the baseline, and the worst
             row("c", "check", "masks", 0.5, 0.9), // masks: higher is better, so c is worse
         ];
-        let md = report(&rows);
+        let md: String = report(&rows, "header").into_iter().map(|(_, m)| m).collect();
         assert!(md.contains("d2rf mean 2.000, lib 2.000; worst scene b 3.000; more than 10 % worse than a baseline on 1 of 2 (b)"), "{md}");
         assert!(md.contains("worst scene c 0.5000; more than 10 % worse than a baseline on 1 of 1 (c)"), "{md}");
         assert!(md.contains("| a | check | 8x8×2 | 1.000 | 0.100 | 2.000 | 0.050 | 0.50 |"), "{md}");
     }
 
     #[test]
-    fn the_results_section_is_replaced_between_its_markers() {
+    fn each_stage_section_is_replaced_between_its_markers_and_the_others_kept() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("R.md");
-        std::fs::write(&p, "head\n<!-- suite:begin -->\nold\n<!-- suite:end -->\ntail\n").unwrap();
-        write_results(&p, "new").unwrap();
-        assert_eq!(std::fs::read_to_string(&p).unwrap(), "head\n<!-- suite:begin -->\nnew\n<!-- suite:end -->\ntail\n");
-        let q = dir.path().join("empty.md");
-        write_results(&q, "x").unwrap();
-        assert!(std::fs::read_to_string(&q).unwrap().contains("## Held-out suite\n\n<!-- suite:begin -->\nx\n<!-- suite:end -->"));
+        std::fs::write(&p, "head\n<!-- suite:flow:begin -->\nold\n<!-- suite:flow:end -->\n<!-- suite:masks:begin -->\nm\n<!-- suite:masks:end -->\ntail\n").unwrap();
+        write_results(&p, &[("flow", "new\n".into()), ("poses", "p\n".into())]).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            "head\n<!-- suite:flow:begin -->\nnew\n<!-- suite:flow:end -->\n<!-- suite:masks:begin -->\nm\n<!-- suite:masks:end -->\ntail\n\n## Held-out suite\n\n<!-- suite:poses:begin -->\np\n<!-- suite:poses:end -->\n"
+        );
     }
 }

@@ -493,6 +493,70 @@ def suite_scene(sd, name, p, work):
     return rows
 
 
+def _umeyama_ate(src, dst):
+    """RMSE of ``src`` camera centres Sim(3)-aligned to ``dst`` (Umeyama), and the path length of dst."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    var = (xs ** 2).sum() / len(src)
+    scale = np.trace(np.diag(D) @ S) / max(var, 1e-12)
+    aligned = scale * (R @ xs.T).T + mu_d
+    path = float(np.linalg.norm(np.diff(dst, axis=0), axis=1).sum())
+    return float(np.sqrt(((aligned - dst) ** 2).sum(1).mean())), path
+
+
+def pycolmap_defaults(p, out):
+    """The plain baseline for poses: pycolmap's defaults on the scene's frames — SIFT with one shared
+    camera, sequential matching (no loop detection: it needs a downloaded vocabulary), incremental
+    mapping, the largest model — scored like the sfm stage: registered fraction, ATE after Sim(3)
+    alignment as a fraction of the true path, focal error."""
+    import json
+    import shutil
+    import pycolmap
+    rows = []
+    for sc in p["scenes"]:
+        d = sc["dir"]
+        work = os.path.join(out, "work", sc["name"], "colmap-defaults")
+        shutil.rmtree(work, ignore_errors=True)
+        os.makedirs(work)
+        db = os.path.join(work, "database.db")
+        img_dir = os.path.join(d, "frames")
+        with open(os.path.join(d, "transforms.json")) as f:
+            gt = json.load(f)
+        names = [os.path.basename(fr["file_path"]) for fr in gt["frames"]]
+        t = time.perf_counter()
+        row = {"scene": sc["name"], "registered_fraction": 0.0, "ate_rel": None, "focal_rel": None}
+        try:
+            pycolmap.extract_features(db, img_dir, camera_mode=pycolmap.CameraMode.SINGLE, device=pycolmap.Device.cpu)
+            po = pycolmap.SequentialPairingOptions()
+            po.loop_detection = False
+            pycolmap.match_sequential(db, pairing_options=po, device=pycolmap.Device.cpu)
+            recs = pycolmap.incremental_mapping(db, img_dir, work)
+        except Exception as e:  # a failed reconstruction is a result of the baseline, not an error
+            recs, row["error"] = {}, f"{type(e).__name__}: {e}"
+        row["s"] = time.perf_counter() - t
+        rec = max(recs.values(), key=lambda r: r.num_reg_images()) if recs else None
+        if rec is not None:
+            reg = {img.name: img for img in rec.images.values() if img.has_pose}
+            row["registered_fraction"] = len(reg) / len(names)
+            both = [i for i, nm in enumerate(names) if nm in reg]
+            if len(both) >= 3:
+                est = np.array([reg[names[i]].projection_center().ravel() for i in both])
+                gtc = np.array([np.array(gt["frames"][i]["transform_matrix"])[:3, 3] for i in both])
+                ate, path = _umeyama_ate(est, gtc)
+                row["ate_rel"] = ate / max(path, 1e-12)
+                cam = next(iter(rec.cameras.values()))
+                row["focal_rel"] = float(cam.params[0]) * gt["w"] / cam.width / gt["fl_x"] - 1.0
+        rows.append(row)
+        log(f"bench suite: {sc['name']} pycolmap defaults: {row['registered_fraction']:.0%} registered, ATE {row['ate_rel']}")
+    return rows
+
+
 def bench_suite(p, out):
     rows = []
     scenes = p["scenes"]
@@ -524,11 +588,12 @@ def run(request):
         from .vision_synth import make_scene
         return make_scene(out, n=int(p.get("frames", 8)), w=int(p.get("w", 192)), h=int(p.get("h", 108)),
                           seed=int(p.get("seed", 0)), blur=float(p.get("blur", 1.5)))
-    fn = {"flow": bench_flow, "depth": bench_depth, "masks": bench_masks, "suite": bench_suite}.get(what)
+    fn = {"flow": bench_flow, "depth": bench_depth, "masks": bench_masks, "suite": bench_suite,
+          "poses_baseline": pycolmap_defaults}.get(what)
     if fn is None:
         raise WorkerError(f"bench: 'what' must be flow, depth, masks, suite or make_scene, got {what!r}")
     rows = fn(p, out)
-    if what == "suite":
+    if what in ("suite", "poses_baseline"):
         res = {"what": what, "rows": rows}
         write_json(os.path.join(out, "bench_suite.json"), res)
         return res
