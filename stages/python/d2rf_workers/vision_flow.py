@@ -38,15 +38,22 @@ def _gray(rgb):
     return c.cvtColor(rgb, c.COLOR_RGB2GRAY)
 
 
-def make_dis(cfg):
-    c = cv2()
-    presets = {"ultrafast": c.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": c.DISOPTICAL_FLOW_PRESET_FAST,
-               "medium": c.DISOPTICAL_FLOW_PRESET_MEDIUM}
+def dis_settings(cfg):
+    """DIS_DEFAULTS with the given settings over them (unknown keys are an error)."""
     p = dict(DIS_DEFAULTS)
     p.update({k: v for k, v in (cfg or {}).items() if v is not None})
     unknown = set(p) - set(DIS_DEFAULTS)
     if unknown:
         raise WorkerError(f"flow: unknown dis settings {sorted(unknown)} (known: {sorted(DIS_DEFAULTS)})")
+    return p
+
+
+def make_dis(cfg):
+    """(OpenCV's DIS, its variational refinement at full resolution or None when refine_iters is 0)."""
+    c = cv2()
+    presets = {"ultrafast": c.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": c.DISOPTICAL_FLOW_PRESET_FAST,
+               "medium": c.DISOPTICAL_FLOW_PRESET_MEDIUM}
+    p = dis_settings(cfg)
     if p["preset"] not in presets:
         raise WorkerError(f"flow: dis.preset must be one of {sorted(presets)}, got {p['preset']!r}")
     d = c.DISOpticalFlow_create(presets[p["preset"]])
@@ -60,22 +67,15 @@ def make_dis(cfg):
     d.setVariationalRefinementGamma(float(p["var_gamma"]))
     d.setUseMeanNormalization(bool(p["mean_normalization"]))
     d.setUseSpatialPropagation(bool(p["spatial_propagation"]))
-    return d
-
-
-def make_refinement(cfg):
-    """OpenCV's variational refinement with DIS's weights, or None when ``refine_iters`` is 0."""
-    p = dict(DIS_DEFAULTS)
-    p.update({k: v for k, v in (cfg or {}).items() if v is not None})
     if int(p["refine_iters"]) <= 0:
-        return None
-    v = cv2().VariationalRefinement_create()
+        return d, None
+    v = c.VariationalRefinement_create()
     v.setFixedPointIterations(int(p["refine_iters"]))
     v.setSorIterations(int(p["refine_sor_iters"]))
     v.setAlpha(float(p["var_alpha"]))
     v.setDelta(float(p["var_delta"]))
     v.setGamma(float(p["var_gamma"]))
-    return v
+    return d, v
 
 
 class ClassicalFlow:
@@ -91,8 +91,7 @@ class ClassicalFlow:
         c = cv2()
         self.refine = None
         if method == "dis":
-            self.algo = make_dis(dis)
-            self.refine = make_refinement(dis)
+            self.algo, self.refine = make_dis(dis)
         elif method == "deepflow":
             self.algo = c.optflow.createOptFlow_DeepFlow()
         elif method == "tvl1":
