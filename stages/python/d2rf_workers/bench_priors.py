@@ -557,8 +557,38 @@ def pycolmap_defaults(p, out):
     return rows
 
 
+def suite_motorcycle(p, out):
+    """The flow stage on real data in the same run: Middlebury Motorcycle as a two-frame clip
+    (rectified, so the true flow is u = −disparity, v = 0), beside DIS medium and DeepFlow."""
+    import shutil
+    l, r, d = motorcycle()
+    work = os.path.join(out, "work", "motorcycle")
+    shutil.rmtree(work, ignore_errors=True)
+    fd = os.path.join(work, "frames")
+    os.makedirs(fd)
+    for k, img in enumerate((l, r)):
+        save_png(os.path.join(fd, f"{k:06d}.png"), img)
+    h, w = d.shape
+    write_json(os.path.join(fd, "frames.json"), {"width": w, "height": h, "frames": [
+        {"file": f"{k:06d}.png", "source_index": k, "timestamp": 0, "time": k} for k in range(2)]})
+    _, tf = _run_worker("flow", p["flow"], {"frames": fd}, os.path.join(work, "flow"))
+    valid = np.isfinite(d)
+    gt = np.stack([-np.where(valid, d, 0), np.zeros_like(d)], -1).astype(np.float32)
+    ours = np.load(os.path.join(work, "flow", "flow", "000000_fwd.npy"))
+    epe = lambda f: float(np.sqrt(((f - gt) ** 2).sum(-1))[valid].mean())  # noqa: E731
+    base = {}
+    for k in ("dis-medium", "deepflow"):
+        t = time.perf_counter()
+        f = _flow_fn(k)(l, r)
+        base[k] = {"value": epe(f), "s": time.perf_counter() - t}
+    return dict(scene="motorcycle (Middlebury)", half="real", size=f"{w}x{h}", frames=2, stage="flow",
+                metric="EPE px", ours=epe(ours), ours_s=tf / 2, baselines=base)
+
+
 def bench_suite(p, out):
     rows = []
+    if "flow" in p["stages"] and p.get("motorcycle", True):
+        rows.append(suite_motorcycle(p, out))
     scenes = p["scenes"]
     for k, sc in enumerate(scenes):
         for r in suite_scene(sc["dir"], sc["name"], p, os.path.join(out, "work", sc["name"])):
