@@ -113,6 +113,9 @@ pub struct TrainConfig {
     pub density: DensityActivation,
     pub seed: u64,
     pub ablation: Ablation,
+    /// One static field and nothing else: no dynamic field, no blend, no cross-time rendering,
+    /// no scene-flow or optical-flow losses (for a scene where nothing moves).
+    pub static_only: bool,
     /// Which field representation: the paper's MLPs or factorised planes.
     pub representation: Representation,
     /// MLP sizes (representation `mlp`).
@@ -187,6 +190,7 @@ impl TrainConfig {
             density: DensityActivation::Relu,
             seed: 0,
             ablation: Ablation::Full,
+            static_only: false,
             representation: Representation::Mlp,
             planes: PlaneConfig::default(),
             static_field: MlpConfig::paper(),
@@ -344,6 +348,9 @@ impl TrainConfig {
         }
         if self.kernel.aperture == ApertureSampling::Dense && (self.kernel.patch == 0 || !(self.kernel.margin_px > 0.0 && self.kernel.margin_px.is_finite())) {
             return bad("kernel.aperture dense needs kernel.patch > 0 and a positive kernel.margin_px");
+        }
+        if self.static_only && !self.ablation.uses_static() {
+            return bad("static_only needs the static field (not the no-static ablation)");
         }
         if self.static_field.depth == 0 || self.dynamic_field.depth == 0 {
             return bad("field depth must be > 0");

@@ -1,21 +1,23 @@
 //! The scene model: static field, dynamic field and blur kernel, and their evaluation on rays.
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::VarMap;
 
 use crate::camera::{camera_rays, intervals, ndc_rays, ndc_to_world, points_along, view_dirs, Intrinsics, SceneNormalization};
 use crate::config::{Ablation, TrainConfig};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::field::{DynamicField, DynamicSample, Representation, StaticField};
 use crate::kernel::{BlurKernel, DiskKernel, KernelKind, SparseKernel, ThinLensKernel};
 use crate::params::ParamBuilder;
 use crate::render::{alpha_from_density, volume_render_blended, Composite};
 
-/// All trainable parts of D²RF.
+/// All trainable parts of D²RF. At least one field exists: without the static field
+/// (`no-static`) the dynamic one renders everything, without the dynamic field (`static_only`)
+/// the static one does.
 pub struct SceneModel {
     pub varmap: VarMap,
     pub statics: Option<StaticField>,
-    pub dynamic: DynamicField,
+    pub dynamic: Option<DynamicField>,
     pub kernel: Option<BlurKernel>,
 }
 
@@ -26,7 +28,11 @@ impl SceneModel {
             Some(f) => f.roughness()?,
             None => None,
         };
-        Ok(match (st, self.dynamic.roughness()?) {
+        let dy = match &self.dynamic {
+            Some(f) => f.roughness()?,
+            None => None,
+        };
+        Ok(match (st, dy) {
             (Some(a), Some(b)) => Some((a + b)?),
             (a, b) => a.or(b),
         })
@@ -43,7 +49,11 @@ impl SceneModel {
             (true, false) => Some(StaticField::mlp(pb.pp("static"), &cfg.static_field, cfg.density)?),
             (true, true) => Some(StaticField::planes(pb.pp("static"), &cfg.planes, res, cfg.density)?),
         };
-        let dynamic = if planes { DynamicField::planes(pb.pp("dynamic"), &cfg.planes, res, cfg.density)? } else { DynamicField::mlp(pb.pp("dynamic"), &cfg.dynamic_field, cfg.density)? };
+        let dynamic = match (cfg.static_only, planes) {
+            (true, _) => None,
+            (false, true) => Some(DynamicField::planes(pb.pp("dynamic"), &cfg.planes, res, cfg.density)?),
+            (false, false) => Some(DynamicField::mlp(pb.pp("dynamic"), &cfg.dynamic_field, cfg.density)?),
+        };
         let kernel = match cfg.ablation {
             Ablation::NoDefocus => None,
             Ablation::NoKernelOpt => Some(BlurKernel::Disk(DiskKernel::new(pb.pp("kernel"), &cfg.kernel, frames, width)?)),
@@ -111,12 +121,14 @@ pub fn to_world(pts: &Tensor, norm: &SceneNormalization) -> Result<Tensor> {
     }
 }
 
-/// Field outputs on a ray set, reshaped per ray.
+/// Field outputs on a ray set, reshaped per ray. With one field (`no-static` or `static_only`)
+/// its outputs are the `_dy` ones and there is no blend; a static-only model's scene flow and
+/// disocclusion weights are zero.
 #[derive(Debug, Clone)]
 pub struct Evaluated {
     pub rgb_st: Option<Tensor>, // (M, S, 3)
     pub alpha_st: Option<Tensor>, // (M, S)
-    pub blend: Tensor,          // (M, S) dynamic share (1 without a static field)
+    pub blend: Tensor,          // (M, S) dynamic share (1 with one field)
     pub rgb_dy: Tensor,         // (M, S, 3)
     pub alpha_dy: Tensor,       // (M, S)
     pub dy: DynamicSample,      // flat (M·S, …)
@@ -165,25 +177,51 @@ impl SceneModel {
         let (m, s) = (rays.rays(), rays.samples());
         let pts = rays.flat_pts()?;
         let dirs = rays.flat_dirs()?;
-        let dy = self.dynamic.forward(&pts, &dirs, &time_tensor(m * s, t, pts.device())?, noise)?;
+        let (Some(dynamic), statics) = (&self.dynamic, &self.statics) else {
+            return self.evaluate_static_only(rays, &pts, &dirs, noise);
+        };
+        let dy = dynamic.forward(&pts, &dirs, &time_tensor(m * s, t, pts.device())?, noise)?;
         let alpha_dy = alpha_from_density(&dy.sigma.reshape((m, s))?, &rays.dists)?;
         let rgb_dy = dy.rgb.reshape((m, s, 3))?;
-        let (rgb_st, alpha_st, blend) = match &self.statics {
+        let (rgb_st, alpha_st, blend) = match statics {
             Some(st) => {
                 let out = st.forward(&pts, &dirs, noise)?;
                 let a = alpha_from_density(&out.sigma.reshape((m, s))?, &rays.dists)?;
                 (Some(out.rgb.reshape((m, s, 3))?), Some(a), out.blend.reshape((m, s))?)
             }
-            None => (None, None, Tensor::ones((m, s), candle_core::DType::F32, pts.device())?),
+            None => (None, None, Tensor::ones((m, s), DType::F32, pts.device())?),
         };
         Ok(Evaluated { rgb_st, alpha_st, blend, rgb_dy, alpha_dy, dy })
+    }
+
+    /// The static field as the only one (`static_only`): still scene flow, nothing disoccluded.
+    fn evaluate_static_only(&self, rays: &RaySet, pts: &Tensor, dirs: &Tensor, noise: Option<&Tensor>) -> Result<Evaluated> {
+        let (m, s) = (rays.rays(), rays.samples());
+        let st = self.statics.as_ref().ok_or_else(|| Error::InvalidConfig("a scene model needs a field".into()))?;
+        let out = st.forward(pts, dirs, noise)?;
+        let alpha = alpha_from_density(&out.sigma.reshape((m, s))?, &rays.dists)?;
+        let still = Tensor::zeros((m * s, 3), DType::F32, pts.device())?;
+        let none = Tensor::zeros((m * s, 1), DType::F32, pts.device())?;
+        Ok(Evaluated {
+            rgb_st: None,
+            alpha_st: None,
+            blend: Tensor::ones((m, s), DType::F32, pts.device())?,
+            rgb_dy: out.rgb.reshape((m, s, 3))?,
+            alpha_dy: alpha,
+            dy: DynamicSample { rgb: out.rgb, sigma: out.sigma, sf_bwd: still.clone(), sf_fwd: still, prob_bwd: none.clone(), prob_fwd: none },
+        })
+    }
+
+    /// The dynamic field (an error for a static-only model, which has none to warp).
+    fn dynamic_field(&self) -> Result<&DynamicField> {
+        self.dynamic.as_ref().ok_or_else(|| Error::InvalidConfig("a static-only model has no dynamic field to evaluate at other times".into()))
     }
 
     /// The dynamic field at warped points `pts` (M·S, 3) at time `t`, with the intervals of `rays`.
     pub fn evaluate_warped(&self, rays: &RaySet, pts: &Tensor, t: f32, noise: Option<&Tensor>) -> Result<Warped> {
         let (m, s) = (rays.rays(), rays.samples());
         let dirs = rays.flat_dirs()?;
-        let dy = self.dynamic.forward(pts, &dirs, &time_tensor(m * s, t, pts.device())?, noise)?;
+        let dy = self.dynamic_field()?.forward(pts, &dirs, &time_tensor(m * s, t, pts.device())?, noise)?;
         let alpha = alpha_from_density(&dy.sigma.reshape((m, s))?, &rays.dists)?;
         Ok(Warped { rgb: dy.rgb.reshape((m, s, 3))?, alpha, dy })
     }
@@ -201,7 +239,7 @@ impl SceneModel {
             Some(z) => Some(Tensor::cat(&[z, z], 0)?),
             None => None,
         };
-        let dy = self.dynamic.forward(&Tensor::cat(&[pts_a, pts_b], 0)?, &Tensor::cat(&[&dirs, &dirs], 0)?, &time, noise.as_ref())?;
+        let dy = self.dynamic_field()?.forward(&Tensor::cat(&[pts_a, pts_b], 0)?, &Tensor::cat(&[&dirs, &dirs], 0)?, &time, noise.as_ref())?;
         let part = |i: usize| -> Result<Warped> {
             let cut = |x: &Tensor| x.narrow(0, i * n, n);
             let dy = DynamicSample {

@@ -116,10 +116,14 @@ impl TrainedModel {
             let ev = self.model.evaluate(&rays, t, None)?;
             let dy = volume_render(&ev.alpha_dy, &ev.rgb_dy)?;
             let Blended { rgb, weights, dynamic_share: wdy, .. } = ev.blended(&dy)?;
+            // A static-only model's one field is the static render, with no dynamic share.
+            let static_only = self.model.dynamic.is_none();
             let rgb_st = match (&ev.alpha_st, &ev.rgb_st) {
                 (Some(a), Some(c)) => volume_render(a, c)?.rgb,
+                _ if static_only => dy.rgb.clone(),
                 _ => dy.rgb.zeros_like()?,
             };
+            let (rgb_dy, wdy) = if static_only { (dy.rgb.zeros_like()?, wdy.zeros_like()?) } else { (dy.rgb.clone(), wdy) };
             // Depth: the expected sample point, back to the world, along the camera's −z axis.
             let acc = weights.sum_keepdim(1)?.affine(1.0, 1e-10)?;
             let p = weighted_sum(&weights, &rays.pts)?.broadcast_div(&acc)?; // (m, 3)
@@ -131,7 +135,7 @@ impl TrainedModel {
             out.rgb.extend(rgb.clamp(0f32, 1f32)?.flatten_all()?.to_vec1::<f32>()?);
             out.depth.extend(depth.flatten_all()?.to_vec1::<f32>()?);
             out.rgb_static.extend(rgb_st.clamp(0f32, 1f32)?.flatten_all()?.to_vec1::<f32>()?);
-            out.rgb_dynamic.extend(dy.rgb.clamp(0f32, 1f32)?.flatten_all()?.to_vec1::<f32>()?);
+            out.rgb_dynamic.extend(rgb_dy.clamp(0f32, 1f32)?.flatten_all()?.to_vec1::<f32>()?);
             out.dynamic_weight.extend(wdy.flatten_all()?.to_vec1::<f32>()?);
             start += m;
         }

@@ -7,6 +7,7 @@
 use d2rf_pipeline::{Graph, Preset, Progress, PythonEnv, PythonLayout, Stage, WorkerBundle, WorkerError};
 use serde_json::json;
 
+pub mod analyze;
 pub mod bench_poses;
 pub mod bench_priors;
 pub mod bench_suite;
@@ -64,6 +65,7 @@ pub fn all_stages() -> Vec<Box<dyn Stage>> {
         Box::new(depth::Depth),
         Box::new(masks::Masks),
         Box::new(poses::Poses),
+        Box::new(analyze::Analyze),
         Box::new(train::Train),
         Box::new(render::Render),
     ]

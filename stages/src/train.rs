@@ -2,8 +2,9 @@
 //!
 //! Inputs: `frames` (images), `poses` (cameras; only the frames it lists are used), `depth`
 //! (disparity), `flow` (forward/backward flow + consistency masks), `masks` (moving regions, for
-//! hard-mining rays early on). Params: every field of `d2rf_models::TrainConfig` (the preset
-//! sets them all; `--set train.iterations=…` overrides one) plus `device`.
+//! hard-mining rays early on), `analyze` (the decisions, applied to the config: see
+//! [`crate::analyze`]). Params: every field of `d2rf_models::TrainConfig` (the preset sets them
+//! all; `--set train.iterations=…` overrides one) plus `device`.
 //! Checkpoints go to the stage's scratch directory, so an interrupted run resumes.
 //! Artifact: `model/` (`model.safetensors`, `model.json`), `train_log.jsonl`, `summary.json`.
 
@@ -14,6 +15,7 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use ndarray::{Array2, Array3};
 use serde_json::Value;
 
+use crate::analyze::Decisions;
 use crate::cameras::Cameras;
 use crate::frames::FramesIndex;
 
@@ -40,10 +42,10 @@ impl Stage for Train {
         "train"
     }
     fn version(&self) -> u32 {
-        3
+        4
     }
     fn inputs(&self) -> &'static [&'static str] {
-        &["frames", "poses", "depth", "flow", "masks"]
+        &["frames", "poses", "depth", "flow", "masks", "analyze"]
     }
     fn default_params(&self) -> Value {
         default_params("fast")
@@ -55,7 +57,10 @@ impl Stage for Train {
         "D²RF training (candle): static/dynamic fields, sparse blur kernel, layered DoF rendering"
     }
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
-        let (cfg, device_name) = config(ctx.params).map_err(StageError::Params)?;
+        let (mut cfg, device_name) = config(ctx.params).map_err(StageError::Params)?;
+        let decisions = Decisions::read(ctx.input("analyze")?)?;
+        let applied = decisions.apply(&mut cfg);
+        cfg.validate().map_err(|e| StageError::Params(format!("train with the analyze decisions: {e}")))?;
         let device = device(&device_name)?;
         let dataset = load_dataset(ctx)?;
         // With `kernel.lens_fit`, the lens's own run counts too.
@@ -80,6 +85,8 @@ impl Stage for Train {
         }
         let mut s = serde_json::to_value(&summary).expect("summaries serialise");
         s["frames"] = Value::from(dataset.frames.len());
+        s["decisions"] = serde_json::to_value(&decisions.all).expect("decisions serialise");
+        s["applied"] = serde_json::to_value(&applied).expect("strings serialise");
         s["device"] = Value::String(device_name);
         // How this build went (timings, resumes, memory) is not the model's content.
         let mut run = serde_json::Map::new();

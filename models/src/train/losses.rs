@@ -1,6 +1,7 @@
 //! The D²RF loss of one step (method-notes §3): the photometric terms (blended, dynamic,
 //! cross-time and the chain), the scene-flow priors (disocclusion, cycle consistency, L1,
-//! smoothness), the blend priors and the data terms (depth, optical flow), summed in that order.
+//! smoothness), the blend priors and the data terms (depth, optical flow), summed in that order;
+//! a static-only model's loss is its colour, depth, opacity and TV.
 
 use candle_core::Tensor;
 use rand::rngs::StdRng;
@@ -105,6 +106,9 @@ struct PhotometricRenders {
 impl Trainer<'_> {
     /// The total loss of one step and its named terms.
     pub(super) fn losses(&self, b: &Batch, step: usize, rng: &mut StdRng) -> Result<StepLoss> {
+        if self.model.dynamic.is_none() {
+            return self.static_only_losses(b, step, rng);
+        }
         let c = self.centre_renders(b, rng)?;
         let ph = self.photometric_renders(b, step, &c, rng)?;
         let (mut sum, mse) = self.photometric_terms(b, step, &c, &ph)?;
@@ -114,6 +118,49 @@ impl Trainer<'_> {
         if let Some(a) = ph.align {
             if (step as f64) < self.cfg.weights.align_end * self.cfg.iterations as f64 {
                 sum.add_weighted("align", a, self.cfg.weights.align)?;
+            }
+        }
+        Ok(StepLoss { total: sum.total, terms: sum.terms, mse })
+    }
+
+    /// A static-only model's loss: its colour (through the blur kernel once it is on), depth,
+    /// opacity and the planes' TV; nothing moves, so no scene-flow, cross-time or flow term.
+    fn static_only_losses(&self, b: &Batch, step: usize, rng: &mut StdRng) -> Result<StepLoss> {
+        let (cfg, dev) = (self.cfg, &self.device);
+        let (r, s) = (b.len(), cfg.samples);
+        let pf = &self.frames[b.frame];
+        let gt = Tensor::from_vec(b.rgb.clone(), (r, 3), dev)?;
+        let pix = Tensor::from_vec(b.pix.clone(), (r, 2), dev)?;
+        let (near, far) = self.norm.sample_range();
+        let z = sample_depths(r, s, near, far, Some(&uniform(rng, r * s)), dev)?;
+        let rays = ray_set(&pix, None, self.intr, &pf.c2w, &self.norm, &z)?;
+        let noise = self.noise(rng, r * s)?;
+        let ev = self.model.evaluate(&rays, pf.t, noise.as_ref())?;
+        let centre = volume_render(&ev.alpha_dy, &ev.rgb_dy)?;
+        let kernel_on = cfg.kernel_active(step) && self.model.kernel.is_some();
+        let (rendered, n_rand, align) = match (&b.patches, &self.model.kernel) {
+            (Some(layout), Some(BlurKernel::ThinLens(lens))) => {
+                let (full, _) = self.dense_renders(b, layout, lens, &rays, (&centre.rgb, &centre.weights), &centre, rng)?;
+                (Render::One(full), layout.supervised.len(), None)
+            }
+            (_, Some(kernel)) if kernel_on => {
+                let (full, _, _, _, align) = self.kernel_renders(kernel, b.frame, &pix, &z, rng, false)?;
+                (full, b.n_rand.min(r), align)
+            }
+            _ => (Render::One(centre.rgb.clone()), b.n_rand.min(r), None),
+        };
+        let (rgb, gt_rand) = (rendered.head(n_rand)?, gt.narrow(0, 0, n_rand)?);
+        let full = rgb.loss(&gt_rand, None)?;
+        let mse = match rgb {
+            Render::One(_) => full.clone(),
+            Render::Pair(..) => masked_mse(&rgb.mean()?, &gt_rand, None)?.detach(),
+        };
+        let mut sum = LossSum::new("full", full);
+        self.opacity_and_tv(&mut sum, &centre.acc)?;
+        self.depth_term(&mut sum, b, step, &centre.weights, &z)?;
+        if let Some(a) = align {
+            if (step as f64) < cfg.weights.align_end * cfg.iterations as f64 {
+                sum.add_weighted("align", a, cfg.weights.align)?;
             }
         }
         Ok(StepLoss { total: sum.total, terms: sum.terms, mse })
@@ -267,8 +314,14 @@ impl Trainer<'_> {
             let l = masked_mean(&c.dynamic_share.neg()?.affine(1.0, 1.0)?, Some(&m.neg()?.affine(1.0, 1.0)?))?;
             sum.add_if_weighted("moving", l, w.moving)?;
         }
+        self.opacity_and_tv(sum, &c.acc)
+    }
+
+    /// (1 − opacity)² of the centre rays (`acc`, (R, 1)) and the planes' total variation.
+    fn opacity_and_tv(&self, sum: &mut LossSum, acc: &Tensor) -> Result<()> {
+        let w = &self.cfg.weights;
         if w.opacity > 0.0 {
-            sum.add_weighted("opacity", c.acc.neg()?.affine(1.0, 1.0)?.sqr()?.mean_all()?, w.opacity)?;
+            sum.add_weighted("opacity", acc.neg()?.affine(1.0, 1.0)?.sqr()?.mean_all()?, w.opacity)?;
         }
         if w.tv > 0.0 {
             if let Some(l) = self.model.roughness()? {
@@ -278,18 +331,24 @@ impl Trainer<'_> {
         Ok(())
     }
 
+    /// Scale-shift-invariant depth of the renders with weights (R, S) at depths `z` (R, S)
+    /// against the batch's disparity, decayed by 10 every `decay_iter` steps.
+    fn depth_term(&self, sum: &mut LossSum, b: &Batch, step: usize, weights: &Tensor, z: &Tensor) -> Result<()> {
+        let Some(d) = &b.disparity else { return Ok(()) };
+        let decay = 10f64.powi((step / self.cfg.decay_iter) as i32);
+        let rows = b.depth_rows();
+        let disp = Tensor::from_vec(d[rows.clone()].to_vec(), (rows.len(), 1), &self.device)?;
+        let depth = weights.mul(z)?.sum_keepdim(1)?.narrow(0, rows.start, rows.len())?;
+        sum.add_weighted("depth", ssi_depth_loss(&depth, &disp)?, self.cfg.weights.depth / decay)
+    }
+
     /// The priors from the data: scale-shift-invariant depth and optical flow through the
     /// projected scene flow, decayed by 10 every `decay_iter` steps.
     fn data_terms(&self, sum: &mut LossSum, b: &Batch, step: usize, c: &CentreRenders) -> Result<()> {
         let (w, dev) = (&self.cfg.weights, &self.device);
         let (r, s) = (b.len(), self.cfg.samples);
         let decay = 10f64.powi((step / self.cfg.decay_iter) as i32);
-        if let Some(d) = &b.disparity {
-            let rows = b.depth_rows();
-            let disp = Tensor::from_vec(d[rows.clone()].to_vec(), (rows.len(), 1), dev)?;
-            let depth = c.dyn_c.weights.mul(&c.rays.z)?.sum_keepdim(1)?.narrow(0, rows.start, rows.len())?;
-            sum.add_weighted("depth", ssi_depth_loss(&depth, &disp)?, w.depth / decay)?;
-        }
+        self.depth_term(sum, b, step, &c.dyn_c.weights, &c.rays.z)?;
         let mut flow_terms = Vec::new();
         for (target, nbr, sf) in [(&b.flow_fwd, b.frame + 1, &c.sf_fwd), (&b.flow_bwd, b.frame.wrapping_sub(1), &c.sf_bwd)] {
             let Some((tgt, mask)) = target else { continue };

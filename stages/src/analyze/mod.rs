@@ -1,0 +1,282 @@
+//! `analyze`: measures the clip and decides what its training does not need.
+//!
+//! Inputs: `frames` (the defocus estimate, [`blur`]), `flow` (mover speed, near-duplicate
+//! neighbours), `sfm` (parallax; its rotation-only check) and `masks` (the moving fraction).
+//! Artifact: `decisions.json` ([`DecisionsFile`]): every measurement, every decision with its
+//! setting (`auto`, or the user's `--set analyze.<decision>=on|off`) and its reason in one
+//! sentence. `train` reads it through [`Decisions`] and applies it to its config:
+//! - `blur` off (a sharp clip): no blur kernel and no lens fit, pinhole training (`no-defocus`);
+//! - `dynamic` off (nothing moves): one static field, no blend, no cross-time rendering, no
+//!   scene-flow or optical-flow losses (`static_only`);
+//! - `parallax` low: nothing is switched off; a warning says what to expect and what to do.
+//! - `redundancy` is reported (near-duplicate neighbours); nothing is dropped.
+
+pub mod blur;
+pub mod measure;
+
+use std::path::Path;
+
+use d2rf_models::{Ablation, TrainConfig};
+use d2rf_pipeline::{Stage, StageContext, StageError};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::frames::FramesIndex;
+use measure::{Camera, Defocus, Motion, Redundancy};
+
+pub struct Analyze;
+
+/// A decision's setting: `auto` follows the measurement, `on`/`off` override it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Switch {
+    #[default]
+    Auto,
+    On,
+    Off,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AnalyzeParams {
+    /// The blur model (kernel and lens fit); auto: off when the frames measure sharp.
+    pub blur: Switch,
+    /// The dynamic field with its cross-time and flow losses; auto: off when nothing moves.
+    pub dynamic: Switch,
+    /// A clip whose blur (CoC radius, px) is below this is sharp.
+    pub sharp_below_px: f64,
+    /// A clip whose mean moving fraction is below this, and no frame's above
+    /// `static_frame_below`, is static.
+    pub static_below: f64,
+    pub static_frame_below: f64,
+    /// A baseline ratio (path extent / scene depth) below this is low parallax.
+    pub low_parallax_below: f64,
+    /// Neighbours whose median flow is below this (px) are near-duplicates.
+    pub duplicate_below_px: f64,
+    /// A blur that changes by more than max(`focus_pull_px`, 35 % of the blur) over the clip is a
+    /// focus pull.
+    pub focus_pull_px: f64,
+    /// Frames measured for the defocus estimate (evenly spaced).
+    pub max_frames: usize,
+}
+
+impl Default for AnalyzeParams {
+    fn default() -> Self {
+        AnalyzeParams {
+            blur: Switch::Auto,
+            dynamic: Switch::Auto,
+            sharp_below_px: 1.25,
+            static_below: 0.005,
+            static_frame_below: 0.02,
+            low_parallax_below: 0.05,
+            duplicate_below_px: 0.25,
+            focus_pull_px: 1.5,
+            max_frames: 32,
+        }
+    }
+}
+
+impl AnalyzeParams {
+    pub fn validate(&self) -> Result<(), StageError> {
+        let positive = [
+            ("sharp_below_px", self.sharp_below_px),
+            ("static_below", self.static_below),
+            ("static_frame_below", self.static_frame_below),
+            ("low_parallax_below", self.low_parallax_below),
+            ("duplicate_below_px", self.duplicate_below_px),
+            ("focus_pull_px", self.focus_pull_px),
+        ];
+        for (k, v) in positive {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(StageError::Params(format!("analyze: {k} must be ≥ 0, got {v}")));
+            }
+        }
+        if self.max_frames == 0 {
+            return Err(StageError::Params("analyze: max_frames must be > 0".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Every measurement of the clip.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Measurements {
+    pub defocus: Defocus,
+    /// Whether the blur changes over the clip (a focus pull).
+    pub focus_pull: bool,
+    pub motion: Motion,
+    pub camera: Camera,
+    pub redundancy: Redundancy,
+}
+
+/// One decision: its name, what it came to, how it was set and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Decision {
+    pub name: String,
+    /// `on`/`off` for a switch, `ok`/`low` for parallax, `ok`/`redundant` for redundancy.
+    pub value: String,
+    /// `auto`, or `set` where the user's `--set analyze.<name>=…` decided.
+    pub setting: String,
+    pub reason: String,
+}
+
+/// `decisions.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecisionsFile {
+    pub measurements: Measurements,
+    pub decisions: Vec<Decision>,
+}
+
+/// What `train` takes from the analyze artifact.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decisions {
+    pub blur: bool,
+    pub dynamic: bool,
+    pub low_parallax: bool,
+    pub all: Vec<Decision>,
+}
+
+impl Decisions {
+    pub const FILE: &'static str = "decisions.json";
+
+    /// Reads the analyze artifact's `decisions.json`.
+    pub fn read(artifact: &Path) -> Result<Self, StageError> {
+        let path = artifact.join(Self::FILE);
+        let text = std::fs::read_to_string(&path).map_err(|e| StageError::io(format!("reading {}", path.display()), e))?;
+        let file: DecisionsFile = serde_json::from_str(&text).map_err(|e| StageError::input(&path, format!("invalid decisions.json: {e}")))?;
+        Ok(Self::from_file(file))
+    }
+
+    pub fn from_file(file: DecisionsFile) -> Self {
+        let value = |name: &str| file.decisions.iter().find(|d| d.name == name).map(|d| d.value.as_str());
+        Decisions {
+            blur: value("blur") != Some("off"),
+            dynamic: value("dynamic") != Some("off"),
+            low_parallax: value("parallax") == Some("low"),
+            all: file.decisions,
+        }
+    }
+
+    /// Applies the decisions to a training config; returns one line per change (or per decision
+    /// that a config setting keeps from applying).
+    pub fn apply(&self, cfg: &mut TrainConfig) -> Vec<String> {
+        let mut notes = Vec::new();
+        if !self.blur {
+            match cfg.ablation {
+                Ablation::Full => {
+                    cfg.ablation = Ablation::NoDefocus;
+                    notes.push("blur off: pinhole training, no blur kernel, no lens fit (ablation no-defocus)".into());
+                }
+                Ablation::NoDefocus => {}
+                other => notes.push(format!("blur off not applied: the config's ablation {other:?} keeps its kernel")),
+            }
+        }
+        if !self.dynamic {
+            if cfg.ablation == Ablation::NoStatic {
+                notes.push("dynamic off not applied: the config's ablation no-static has no static field".into());
+            } else if !cfg.static_only {
+                cfg.static_only = true;
+                notes.push("dynamic off: one static field, no blend, no cross-time rendering, no scene-flow or flow losses".into());
+            }
+        }
+        notes
+    }
+}
+
+/// The decisions the measurements lead to under `p`.
+pub fn decide(m: &Measurements, p: &AnalyzeParams) -> Vec<Decision> {
+    let switch = |name: &str, setting: Switch, auto_on: bool, why: String, set_why: &str| -> Decision {
+        let (on, setting_name, reason) = match setting {
+            Switch::Auto => (auto_on, "auto", why),
+            Switch::On => (true, "set", format!("set on by analyze.{name}=on ({set_why})")),
+            Switch::Off => (false, "set", format!("set off by analyze.{name}=off ({set_why})")),
+        };
+        Decision { name: name.into(), value: if on { "on" } else { "off" }.into(), setting: setting_name.into(), reason }
+    };
+    let d = &m.defocus;
+    let sharp = d.blur_px < p.sharp_below_px;
+    let blur_why = if sharp {
+        format!("the frames measure sharp (blur {:.2} px CoC < {} px): no blur kernel, no lens fit, pinhole training", d.blur_px, p.sharp_below_px)
+    } else if m.focus_pull {
+        format!("the frames are defocused (blur {:.2} px CoC) and the focus changes over the clip (by {:.2} px): the blur kernel and the lens fit are kept", d.blur_px, d.variation_px)
+    } else {
+        format!("the frames are defocused (blur {:.2} px CoC, constant focus): the blur kernel and the lens fit are kept", d.blur_px)
+    };
+    let blur = switch("blur", p.blur, !sharp, blur_why, &format!("measured {:.2} px", d.blur_px));
+    let mo = &m.motion;
+    let still = mo.moving_fraction < p.static_below && mo.max_frame_moving_fraction < p.static_frame_below;
+    let dyn_why = if still {
+        format!(
+            "nothing moves ({:.2} % moving pixels on average, at most {:.2} % in a frame): one static field, no dynamic field, cross-time rendering or flow losses",
+            100.0 * mo.moving_fraction,
+            100.0 * mo.max_frame_moving_fraction
+        )
+    } else {
+        format!("{:.2} % of the pixels move on average (at most {:.2} % in a frame): the dynamic field is kept", 100.0 * mo.moving_fraction, 100.0 * mo.max_frame_moving_fraction)
+    };
+    let dynamic = switch("dynamic", p.dynamic, !still, dyn_why, &format!("measured {:.2} % moving", 100.0 * mo.moving_fraction));
+    let c = &m.camera;
+    let low = c.baseline_ratio.is_some_and(|r| r < p.low_parallax_below);
+    let parallax = Decision {
+        name: "parallax".into(),
+        value: if low { "low" } else { "ok" }.into(),
+        setting: "auto".into(),
+        reason: match c.baseline_ratio {
+            Some(r) if low => format!(
+                "warning: the camera moves little for the scene's depth (baseline/depth {r:.3} < {}): novel views far from the camera path will be poor; film with a sideways move of at least a tenth of the subject's distance, or render near the path",
+                p.low_parallax_below
+            ),
+            Some(r) => format!("the camera path gives parallax (baseline/depth {r:.3} ≥ {})", p.low_parallax_below),
+            None => "no baseline could be measured from the cameras".into(),
+        },
+    };
+    let r = &m.redundancy;
+    let redundancy = Decision {
+        name: "redundancy".into(),
+        value: if r.near_duplicate_pairs > 0 { "redundant" } else { "ok" }.into(),
+        setting: "auto".into(),
+        reason: format!("{} of {} neighbouring pairs move less than {} px (near-duplicates); every frame is kept", r.near_duplicate_pairs, r.pair_flow_px.len(), p.duplicate_below_px),
+    };
+    vec![blur, dynamic, parallax, redundancy]
+}
+
+/// Measures the clip of the artifacts in `frames`, `flow`, `sfm` and `masks`.
+pub fn measure(frames: &Path, flow: &Path, sfm: &Path, masks: &Path, p: &AnalyzeParams) -> Result<Measurements, StageError> {
+    let index = FramesIndex::read(frames)?;
+    let defocus = measure::defocus(frames, &index, p.max_frames)?;
+    let focus_pull = defocus.variation_px > p.focus_pull_px.max(0.35 * defocus.blur_px) && defocus.blur_px >= p.sharp_below_px;
+    let (motion, redundancy) = measure::motion_and_redundancy(&index, flow, masks, p.duplicate_below_px)?;
+    Ok(Measurements { defocus, focus_pull, motion, camera: measure::camera(sfm)?, redundancy })
+}
+
+impl Stage for Analyze {
+    fn name(&self) -> &'static str {
+        "analyze"
+    }
+    fn version(&self) -> u32 {
+        1
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        &["frames", "flow", "sfm", "masks"]
+    }
+    fn default_params(&self) -> Value {
+        serde_json::to_value(AnalyzeParams::default()).expect("params serialise")
+    }
+    fn check_params(&self, params: &Value) -> Result<(), String> {
+        crate::check_params(self.name(), params, AnalyzeParams::validate)
+    }
+    fn about(&self) -> &'static str {
+        "measures blur, motion, parallax and redundancy; decides what training skips (decisions.json)"
+    }
+    fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
+        let p: AnalyzeParams = ctx.params()?;
+        p.validate()?;
+        ctx.progress.set_message("measuring");
+        let m = measure(ctx.input("frames")?, ctx.input("flow")?, ctx.input("sfm")?, ctx.input("masks")?, &p)?;
+        let file = DecisionsFile { decisions: decide(&m, &p), measurements: m };
+        let mut text = serde_json::to_string_pretty(&file).expect("decisions serialise");
+        text.push('\n');
+        let path = ctx.out_dir.join(Decisions::FILE);
+        std::fs::write(&path, text).map_err(|e| StageError::io(format!("writing {}", path.display()), e))
+    }
+}
