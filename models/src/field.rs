@@ -61,12 +61,21 @@ impl MlpConfig {
     }
 }
 
+/// The auxiliary head's output, or (N, 0) without one.
+fn aux_channels(head: Option<&Linear>, h: &Tensor) -> Result<Tensor> {
+    Ok(match head {
+        Some(l) => l.forward(h)?,
+        None => Tensor::zeros((h.dim(0)?, 0), h.dtype(), h.device())?,
+    })
+}
+
 pub struct MlpField {
     cfg: MlpConfig,
     with_time: bool,
     layers: Vec<Linear>,
     sigma: Linear,
-    aux: Linear,
+    /// None for no auxiliary channels.
+    aux: Option<Linear>,
     feature: Linear,
     rgb_hidden: Linear,
     rgb_out: Linear,
@@ -93,7 +102,7 @@ impl MlpField {
             with_time,
             layers,
             sigma: Linear::new(pb.pp("sigma"), w, 1)?,
-            aux: Linear::new(pb.pp("aux"), w, n_aux)?,
+            aux: if n_aux > 0 { Some(Linear::new(pb.pp("aux"), w, n_aux)?) } else { None },
             feature: Linear::new(pb.pp("feature"), w, w)?,
             rgb_hidden: Linear::new(pb.pp("rgb_hidden"), w + dir_dim, (w / 2).max(8))?,
             rgb_out: Linear::new(pb.pp("rgb_out"), (w / 2).max(8), 3)?,
@@ -116,7 +125,7 @@ impl Field for MlpField {
             h = layer.forward(&h)?.relu()?; // (N, W)
         }
         let sigma = self.sigma.forward(&h)?;
-        let aux = self.aux.forward(&h)?;
+        let aux = aux_channels(self.aux.as_ref(), &h)?;
         let feat = self.feature.forward(&h)?;
         let d = positional_encoding(dirs, self.cfg.dir_freqs)?;
         let h2 = self.rgb_hidden.forward(&Tensor::cat(&[feat, d], 1)?)?.relu()?;
@@ -170,23 +179,25 @@ impl DensityActivation {
     }
 }
 
-/// The time-invariant field G_st (eq. 12).
+/// The time-invariant field G_st (eq. 12), with its blend weight head when it shares the scene
+/// with a dynamic field (`blend`); alone (a static-only model) it has none.
 pub struct StaticField {
     field: Box<dyn Field>,
     activation: DensityActivation,
+    blend: bool,
 }
 
 impl StaticField {
-    pub fn new(field: Box<dyn Field>, activation: DensityActivation) -> Self {
-        Self { field, activation }
+    pub fn new(field: Box<dyn Field>, activation: DensityActivation, blend: bool) -> Self {
+        Self { field, activation, blend }
     }
 
-    pub fn mlp(pb: ParamBuilder, cfg: &MlpConfig, activation: DensityActivation) -> Result<Self> {
-        Ok(Self::new(Box::new(MlpField::new(pb, cfg, false, 1)?), activation))
+    pub fn mlp(pb: ParamBuilder, cfg: &MlpConfig, activation: DensityActivation, blend: bool) -> Result<Self> {
+        Ok(Self::new(Box::new(MlpField::new(pb, cfg, false, usize::from(blend))?), activation, blend))
     }
 
-    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig, res: [usize; 4], activation: DensityActivation) -> Result<Self> {
-        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, res, false, 1)?), activation))
+    pub fn planes(pb: ParamBuilder, cfg: &PlaneConfig, res: [usize; 4], activation: DensityActivation, blend: bool) -> Result<Self> {
+        Ok(Self::new(Box::new(PlaneField::new(pb, cfg, res, false, usize::from(blend))?), activation, blend))
     }
 
     pub fn roughness(&self) -> Result<Option<Tensor>> {
@@ -199,7 +210,7 @@ impl StaticField {
         Ok(StaticSample {
             rgb: candle_nn::ops::sigmoid(&raw.rgb)?,
             sigma: self.activation.apply(&raw.sigma, noise)?,
-            blend: candle_nn::ops::sigmoid(&raw.aux)?,
+            blend: if self.blend { candle_nn::ops::sigmoid(&raw.aux)? } else { raw.sigma.zeros_like()? },
         })
     }
 }
@@ -317,7 +328,8 @@ pub struct PlaneField {
     scales: Vec<Vec<Grid>>,
     decode: Linear,
     sigma: Linear,
-    aux: Linear,
+    /// None for no auxiliary channels.
+    aux: Option<Linear>,
     rgb_hidden: Linear,
     rgb_out: Linear,
 }
@@ -358,7 +370,7 @@ impl PlaneField {
             scales,
             decode: Linear::new(pb.pp("decode"), c, h)?,
             sigma: Linear::new(pb.pp("sigma"), h, 1)?,
-            aux: Linear::new(pb.pp("aux"), h, n_aux)?,
+            aux: if n_aux > 0 { Some(Linear::new(pb.pp("aux"), h, n_aux)?) } else { None },
             rgb_hidden: Linear::new(pb.pp("rgb_hidden"), h + dir_dim, h / 2)?,
             rgb_out: Linear::new(pb.pp("rgb_out"), h / 2, 3)?,
         })
@@ -386,7 +398,7 @@ impl Field for PlaneField {
         let feat = if feats.len() == 1 { feats.pop().expect("one scale") } else { Tensor::cat(&feats, 1)? };
         let h = self.decode.forward(&feat)?.relu()?;
         let sigma = self.sigma.forward(&h)?;
-        let aux = self.aux.forward(&h)?;
+        let aux = aux_channels(self.aux.as_ref(), &h)?;
         let d = positional_encoding(dirs, self.cfg.dir_freqs)?;
         let h2 = self.rgb_hidden.forward(&Tensor::cat(&[h, d], 1)?)?.relu()?;
         Ok(FieldRaw { rgb: self.rgb_out.forward(&h2)?, sigma, aux })

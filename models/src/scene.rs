@@ -46,8 +46,8 @@ impl SceneModel {
         let res = cfg.planes.resolution(width, height, frames);
         let statics = match (cfg.ablation.uses_static(), planes) {
             (false, _) => None,
-            (true, false) => Some(StaticField::mlp(pb.pp("static"), &cfg.static_field, cfg.density)?),
-            (true, true) => Some(StaticField::planes(pb.pp("static"), &cfg.planes, res, cfg.density)?),
+            (true, false) => Some(StaticField::mlp(pb.pp("static"), &cfg.static_field, cfg.density, !cfg.static_only)?),
+            (true, true) => Some(StaticField::planes(pb.pp("static"), &cfg.planes, res, cfg.density, !cfg.static_only)?),
         };
         let dynamic = match (cfg.static_only, planes) {
             (true, _) => None,

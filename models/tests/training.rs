@@ -89,6 +89,40 @@ fn every_trainable_variable_receives_a_gradient() {
     }
 }
 
+/// A static-only model (one static field, no dynamic one): every variable learns through the
+/// sparse kernel, the thin lens on patches and pinhole training; it trains, saves and renders
+/// with no dynamic share.
+#[test]
+fn a_static_only_model_learns_every_variable_and_renders_static() {
+    let cfg = TrainConfig { static_only: true, ..smoke() };
+    check_all_vars_get_gradient(&cfg, cfg.decay_iter, None);
+    check_all_vars_get_gradient(&cfg, 0, Some("kernel."));
+    check_all_vars_get_gradient(&TrainConfig { ablation: Ablation::NoDefocus, ..cfg.clone() }, cfg.decay_iter, None);
+    let mut planes = TrainConfig { representation: d2rf_models::Representation::Planes, ..cfg.clone() };
+    planes.weights.tv = 1e-3;
+    planes.kernel.kind = d2rf_models::KernelKind::ThinLens;
+    planes.kernel.aperture = d2rf_models::kernel::ApertureSampling::Dense;
+    planes.kernel.patch = 4;
+    planes.kernel.margin_px = 200.0;
+    planes.kernel.radius_px = 200.0;
+    planes.kernel_start = Some(0);
+    planes.weights.opacity = 0.1;
+    check_all_vars_get_gradient(&planes, 0, None);
+    let norms = gradient_norms(&common::scene(4, 16, 12), &cfg, 0, &Device::Cpu).unwrap();
+    assert!(norms.iter().all(|(n, _)| !n.starts_with("dynamic.")), "a static-only model has no dynamic field");
+    assert!(TrainConfig { ablation: Ablation::NoStatic, ..cfg.clone() }.validate().is_err());
+
+    let dir = tempfile::tempdir().unwrap();
+    let data = common::scene(4, 16, 12);
+    let summary = train(&data, &cfg, dir.path(), &Device::Cpu, &mut quiet()).unwrap();
+    assert!(summary.completed);
+    let model = TrainedModel::load(dir.path(), &Device::Cpu).unwrap();
+    let (cam, t) = model.training_view(0).unwrap();
+    let out = model.render(&cam, t, 64).unwrap();
+    assert!(out.dynamic_weight.iter().all(|&w| w == 0.0) && out.rgb_dynamic.iter().all(|&c| c == 0.0));
+    assert_eq!(out.rgb, out.rgb_static);
+}
+
 /// `kernel.lens_fit`: the lens is fitted by a run of its own (paired-centre, from its own
 /// radius), then held fixed by the run that trains the fields, which stores it in its model;
 /// interrupted inside either run, training resumes to the same weights. Without a learned

@@ -65,7 +65,7 @@ impl Default for AnalyzeParams {
         AnalyzeParams {
             blur: Switch::Auto,
             dynamic: Switch::Auto,
-            sharp_below_px: 1.25,
+            sharp_below_px: 1.5,
             static_below: 0.005,
             static_frame_below: 0.02,
             low_parallax_below: 0.05,
