@@ -64,12 +64,23 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
             println!("{}", serde_json::to_string_pretty(&plan)?);
         }
         print_report(&report, &ws, false);
+        print_decisions(&ws);
         if results.is_some() {
             // As the user named the workspace (relative stays relative).
             println!("results: {}/", workspace.join("results").display());
         }
     }
     Ok(if report.failed() { ExitCode::from(crate::EXIT_FAILED) } else { ExitCode::SUCCESS })
+}
+
+/// The analyze stage's decisions of the workspace's current artifact, one line each.
+fn print_decisions(ws: &Workspace) {
+    let Some(dir) = ws.pointer("analyze").map(|p| ws.artifact_dir(&p)) else { return };
+    if let Ok(d) = d2rf_stages::analyze::Decisions::read(&dir) {
+        for d in &d.all {
+            println!("decision {} {} ({}): {}", d.name, d.value, d.setting, d.reason);
+        }
+    }
 }
 
 pub fn status(a: StatusArgs) -> Result<ExitCode> {
@@ -83,6 +94,7 @@ pub fn status(a: StatusArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&json!({"workspace": ws.root, "report": report}))?);
     } else {
         print_report(&report, &ws, true);
+        print_decisions(&ws);
     }
     Ok(ExitCode::SUCCESS)
 }
