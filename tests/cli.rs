@@ -384,8 +384,9 @@ fn demo_end_to_end_smoke() {
     assert!(o.status.success(), "{out}\n{err}");
     let v: Value = serde_json::from_str(&out).unwrap();
     let stages: Vec<(&str, &str)> = v["report"]["stages"].as_array().unwrap().iter().map(|s| (s["stage"].as_str().unwrap(), s["outcome"].as_str().unwrap())).collect();
-    assert_eq!(stages, vec![("frames", "built"), ("sfm", "built"), ("flow", "built"), ("depth", "built"), ("masks", "built"), ("poses", "built"), ("train", "built"), ("render", "built")]);
-    let render = PathBuf::from(v["report"]["stages"][7]["artifact"].as_str().unwrap());
+    assert_eq!(stages, vec![("frames", "built"), ("sfm", "built"), ("flow", "built"), ("depth", "built"), ("masks", "built"), ("poses", "built"), ("analyze", "built"), ("train", "built"), ("render", "built")]);
+    let render_row = v["report"]["stages"].as_array().unwrap().iter().find(|s| s["stage"] == "render").unwrap();
+    let render = PathBuf::from(render_row["artifact"].as_str().unwrap());
     for f in ["renders/000000.png", "renders/000023.png", "depth/000000.png", "static/000000.png", "dynamic/000000.png", "summary.json"] {
         assert!(render.join(f).exists(), "render artifact lacks {f}");
     }

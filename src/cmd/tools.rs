@@ -203,7 +203,7 @@ pub fn import(a: ImportArgs) -> Result<ExitCode> {
     }
     let _ = std::fs::remove_dir_all(&staging);
     ws.write_plan(&plan)?;
-    println!("next: d2rf stage run train -w {ws} && d2rf stage run render -w {ws}", ws = a.workspace.display());
+    println!("next: d2rf stage run analyze -w {ws} && d2rf stage run train -w {ws} && d2rf stage run render -w {ws}", ws = a.workspace.display());
     Ok(ExitCode::SUCCESS)
 }
 
