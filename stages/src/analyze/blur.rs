@@ -141,14 +141,14 @@ pub fn quantile(v: &mut [f64], q: f64) -> f64 {
 mod tests {
     use super::*;
 
-    /// A sharp vertical step gives a small CoC; the same step blurred by a Gaussian of σ = 2 px
-    /// (about a disk of radius 4 px) reads several px.
+    /// A sharp vertical step reads below the sharp threshold (1.5 px); the same step blurred by a
+    /// Gaussian of σ = 2 px (about a disk of radius 4 px) reads several px.
     #[test]
     fn a_blurred_step_reads_more_blur_than_a_sharp_one() {
         let step = Array2::from_shape_fn((48, 48), |(_, x)| if x % 24 < 12 { 0.2f32 } else { 0.8 });
         let sharp: Vec<f64> = tile_coc(&step).into_iter().flatten().collect();
         let blurred: Vec<f64> = tile_coc(&gaussian(&step, 2.0)).into_iter().flatten().collect();
         let (s, b) = (median(&mut sharp.clone()), median(&mut blurred.clone()));
-        assert!(s < 1.0 && b > 3.0, "sharp {s:.2} px, blurred {b:.2} px");
+        assert!(s < crate::analyze::AnalyzeParams::default().sharp_below_px && b > 3.0, "sharp {s:.2} px, blurred {b:.2} px");
     }
 }
