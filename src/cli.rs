@@ -38,6 +38,29 @@ pub enum Command {
     Bench(BenchCmd),
     /// Check the installation: Python environment, packages, devices.
     Doctor(DoctorArgs),
+    /// Write a workspace's run report: one self-contained HTML page (renders, cameras, priors,
+    /// training curves, the lens, decisions, scores, stage times).
+    Report(ReportArgs),
+    /// Print a shell completion script: `d2rf completions bash > ~/.local/share/bash-completion/completions/d2rf`.
+    Completions(CompletionsArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    #[arg(long, short = 'w')]
+    pub workspace: PathBuf,
+    /// Where the page goes (default: <workspace>/results/report.html).
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
+    /// Machine-readable output on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct CompletionsArgs {
+    /// bash, zsh, fish, elvish or powershell.
+    pub shell: clap_complete::Shell,
 }
 
 #[derive(Debug, Args)]

@@ -6,6 +6,7 @@ use clap::Parser;
 
 mod cli;
 mod cmd;
+mod report;
 mod results;
 
 // glibc malloc costs 15–25 % on the large, short-lived tensors of training (measured in candle).

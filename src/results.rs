@@ -7,6 +7,7 @@
 //!   depth/ static/ dynamic/  depth preview and the static/dynamic decomposition
 //!   spiral.mp4 time_sweep.mp4   (or spiral_frames/, time_sweep_frames/ when no ffmpeg was found)
 //!   cameras/transforms.json  cameras/poses_bounds.npy  cameras/points.ply   (poses artifact)
+//!   report.html            the run report (`crate::report`), written into the set before it is published
 //! ```
 //!
 //! Each entry is a relative symlink into the artifact that the workspace's `current/` pointer
@@ -18,7 +19,7 @@ use std::fs;
 use std::path::{Component, Path, PathBuf};
 
 use anyhow::{Context, Result};
-use d2rf_pipeline::Workspace;
+use d2rf_pipeline::{RunReport, Workspace};
 
 /// (name under `results/`, stage, path inside that stage's artifact). Missing files are skipped.
 const ENTRIES: &[(&str, &str, &str)] = &[
@@ -34,12 +35,16 @@ const ENTRIES: &[(&str, &str, &str)] = &[
     ("cameras/points.ply", "poses", "points.ply"),
 ];
 
+/// The run report's name inside `results/`.
+pub const REPORT: &str = "report.html";
+
 /// Used when the render stage wrote PNG frames instead of an MP4.
 const VIDEO_FALLBACKS: &[(&str, &str)] = &[("spiral.mp4", "spiral_frames"), ("time_sweep.mp4", "time_sweep_frames")];
 
-/// Rebuilds `<workspace>/results/` from the current artifacts. Returns its path, or `None` when
-/// no stage has produced anything to show yet.
-pub fn publish(ws: &Workspace) -> Result<Option<PathBuf>> {
+/// Rebuilds `<workspace>/results/` from the current artifacts, with the run report
+/// (`report.html`, see `crate::report`) of `run`, the outcomes of the run that just ended.
+/// Returns its path, or `None` when no stage has produced anything to show yet.
+pub fn publish(ws: &Workspace, run: Option<&RunReport>) -> Result<Option<PathBuf>> {
     let artifact = |stage: &str| {
         let p = ws.pointer(stage).or_else(|| if stage == "poses" { ws.pointer("sfm") } else { None })?;
         Some(ws.artifact_dir(&p))
@@ -78,6 +83,12 @@ pub fn publish(ws: &Workspace) -> Result<Option<PathBuf>> {
             copy_all(target, &at).with_context(|| format!("copying {} to {}", target.display(), at.display()))?;
         }
     }
+    // The report is part of the set; a report that cannot be written costs the run nothing.
+    let stages: Vec<String> = d2rf_stages::graph().stages().map(|s| s.name().to_string()).collect();
+    let sources = crate::report::Sources { ws, stages, run, is_run: true, page_dir: staged.clone(), results_dir: staged.clone() };
+    if let Err(e) = crate::report::write(&sources, &staged.join(REPORT)) {
+        eprintln!("warning: the run report was not written: {e:#}");
+    }
 
     let results = ws.root.join("results");
     let link = state.join(format!("{stamp}.link"));
@@ -110,7 +121,7 @@ fn remove_old_sets(state: &Path, keep: &str) {
 
 /// `target` as seen from directory `from`: relative when both share a prefix, so a workspace can
 /// be moved with its results; absolute otherwise (a shared `--cache` on another tree).
-fn relative_to(from: &Path, target: &Path) -> PathBuf {
+pub(crate) fn relative_to(from: &Path, target: &Path) -> PathBuf {
     let from: Vec<Component> = from.components().collect();
     let to: Vec<Component> = target.components().collect();
     let common = from.iter().zip(&to).take_while(|(a, b)| a == b).count();

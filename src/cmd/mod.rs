@@ -11,8 +11,10 @@ use crate::cli::{BenchCmd, CacheCmd, Cli, Command, PipelineCmd, PlanArgs, StageC
 
 mod bench;
 mod cache;
+mod completions;
 mod doctor;
 mod pipeline;
+mod report;
 mod stage;
 mod tools;
 
@@ -43,6 +45,8 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Bench(BenchCmd::Model(a)) => bench::model(a),
         Command::Bench(BenchCmd::Suite(a)) => bench::suite(a),
         Command::Doctor(a) => doctor::run(a),
+        Command::Report(a) => report::run(a),
+        Command::Completions(a) => completions::run(a),
     }
 }
 

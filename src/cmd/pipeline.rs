@@ -55,7 +55,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         ws.write_plan(&plan)?;
     }
     let report = runner(&graph, &ws, &python, &progress).run(&plan, &req);
-    let results = if a.dry_run { None } else { crate::results::publish(&ws).context("publishing results/")? };
+    let results = if a.dry_run { None } else { crate::results::publish(&ws, Some(&report)).context("publishing results/")? };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({"workspace": ws.root, "plan": plan, "report": report, "results": results}))?);
     } else {
@@ -68,6 +68,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         if results.is_some() {
             // As the user named the workspace (relative stays relative).
             println!("results: {}/", workspace.join("results").display());
+            println!("report:  {}", workspace.join("results").join(crate::results::REPORT).display());
         }
     }
     Ok(if report.failed() { ExitCode::from(crate::EXIT_FAILED) } else { ExitCode::SUCCESS })
@@ -171,7 +172,7 @@ pub fn batch(a: BatchArgs) -> Result<ExitCode> {
                     ws.write_plan(&plan)?;
                     let req = RunRequest { until: a.until.clone(), jobs: 1, ..Default::default() };
                     let report = runner(&graph, &ws, &python, &progress).run(&plan, &req);
-                    crate::results::publish(&ws).context("publishing results/")?;
+                    crate::results::publish(&ws, Some(&report)).context("publishing results/")?;
                     let errors: Vec<String> = report
                         .stages
                         .iter()

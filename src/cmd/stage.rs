@@ -57,7 +57,7 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
     let r = runner(&graph, &ws, &python, &progress);
     let report = r.run(&plan, &req);
     let status = r.status(&plan);
-    let results = crate::results::publish(&ws).context("publishing results/")?;
+    let results = crate::results::publish(&ws, Some(&report)).context("publishing results/")?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({"run": report, "status": status, "results": results}))?);
     } else {
@@ -76,6 +76,7 @@ pub fn run(a: StageRunArgs) -> Result<ExitCode> {
         }
         if results.is_some() {
             println!("results: {}/", a.workspace.join("results").display());
+            println!("report:  {}", a.workspace.join("results").join(crate::results::REPORT).display());
         }
     }
     Ok(if report.failed() { ExitCode::from(crate::EXIT_FAILED) } else { ExitCode::SUCCESS })

@@ -137,8 +137,18 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     };
     let report = d2rf_stages::eval::evaluate_renders(&renders, &gt, masks.as_deref())?;
     let warning = (preset.as_deref() == Some("smoke")).then_some(SMOKE_WARNING);
+    let doc = json!({"renders": report, "run": run_scores, "preset": preset, "warning": warning});
+    if let Some(ws) = &a.workspace {
+        // Kept in the workspace, and shown by its run report.
+        let path = crate::report::eval_metrics_path(ws);
+        std::fs::create_dir_all(path.parent().expect("a parent")).with_context(|| format!("creating {}", path.display()))?;
+        std::fs::write(&path, serde_json::to_vec_pretty(&doc)?).with_context(|| format!("writing {}", path.display()))?;
+        if let Err(e) = super::report::write(ws, None) {
+            eprintln!("warning: the run report was not updated: {e:#}");
+        }
+    }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json!({"renders": report, "run": run_scores, "preset": preset, "warning": warning}))?);
+        println!("{}", serde_json::to_string_pretty(&doc)?);
     } else {
         print!("{}", report.to_table());
         if let Some(r) = &run_scores {
