@@ -407,7 +407,8 @@ fn demo_end_to_end_smoke() {
     let o = d2rf(&human);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{out}\n{err}");
-    assert_eq!(out.lines().last(), Some(format!("results: {ws_s}/results/").as_str()), "{out}");
+    let tail: Vec<&str> = out.lines().rev().take(2).collect();
+    assert_eq!(tail, [format!("report:  {ws_s}/results/report.html"), format!("results: {ws_s}/results/")], "{out}");
     // Only render was rebuilt: results/ now points at its new artifact, and has no videos.
     results_links(&ws);
     assert!(!ws.join("results/spiral.mp4").exists() && !ws.join("results/spiral_frames").exists());
