@@ -78,6 +78,9 @@ pub struct RenderArgs {
     /// cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
+    /// Machine-readable output on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -89,6 +92,9 @@ pub struct ImportArgs {
     /// The preset the workspace's plan starts from (for the later train and render stages).
     #[arg(long, default_value = "fast")]
     pub preset: String,
+    /// Machine-readable output on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -97,6 +103,9 @@ pub struct ExportArgs {
     pub workspace: PathBuf,
     #[arg(long)]
     pub out: PathBuf,
+    /// Machine-readable output on stdout.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

@@ -8,6 +8,7 @@ mod cli;
 mod cmd;
 mod report;
 mod results;
+mod suggest;
 
 // glibc malloc costs 15–25 % on the large, short-lived tensors of training (measured in candle).
 #[global_allocator]
@@ -21,6 +22,16 @@ pub const EXIT_USAGE: u8 = 2;
 pub const EXIT_LOCKED: u8 = 3;
 
 fn main() -> ExitCode {
+    // `println!` panics when stdout is a closed pipe (`d2rf stage list | head -1`): that is the
+    // reader's choice, not an error, so such a panic ends the program quietly and successfully.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let msg = info.payload().downcast_ref::<String>().map(String::as_str).or_else(|| info.payload().downcast_ref::<&str>().copied()).unwrap_or("");
+        if msg.contains("failed printing to stdout") && msg.contains("Broken pipe") {
+            std::process::exit(0);
+        }
+        default_hook(info);
+    }));
     let args = cli::Cli::parse();
     match cmd::dispatch(args) {
         Ok(code) => code,
@@ -30,9 +41,12 @@ fn main() -> ExitCode {
                 return ExitCode::SUCCESS;
             }
             eprintln!("error: {e:#}");
+            if let Some(h) = suggest::hint(&e) {
+                eprintln!("hint: {h}");
+            }
             let code = if matches!(e.downcast_ref::<d2rf_pipeline::LockError>(), Some(d2rf_pipeline::LockError::Held { .. })) {
                 EXIT_LOCKED
-            } else if e.downcast_ref::<cmd::UsageError>().is_some() || e.downcast_ref::<d2rf_pipeline::PlanError>().is_some() {
+            } else if e.downcast_ref::<cmd::UsageError>().is_some() || e.downcast_ref::<d2rf_pipeline::PlanError>().is_some() || e.downcast_ref::<d2rf_pipeline::runner::GraphError>().is_some() {
                 EXIT_USAGE
             } else {
                 EXIT_FAILED

@@ -43,7 +43,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
     let workspace = a.workspace.clone().unwrap_or_else(|| PathBuf::from("runs").join(stem(&input)));
     let graph = d2rf_stages::graph();
     for s in a.force.iter().chain(a.until.iter()) {
-        graph.get(s).map_err(|e| UsageError(e.to_string()))?;
+        graph.get(s)?;
     }
     let plan = resolve_plan(&input, &a.plan)?;
     let _lock = if a.dry_run { None } else { Some(WorkspaceLock::acquire(&workspace, a.wait, &format!("d2rf pipeline run {}", input.display()))?) };

@@ -29,7 +29,7 @@ pub fn list(a: JsonFlag) -> Result<ExitCode> {
 
 pub fn run(a: StageRunArgs) -> Result<ExitCode> {
     let graph = d2rf_stages::graph();
-    graph.get(&a.stage).map_err(|e| UsageError(e.to_string()))?;
+    graph.get(&a.stage)?;
     open_workspace(&a.workspace)?;
     let _lock = WorkspaceLock::acquire(&a.workspace, a.wait, &format!("d2rf stage run {}", a.stage))?;
     let ws = open_workspace(&a.workspace)?;

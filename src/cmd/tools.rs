@@ -20,7 +20,7 @@ pub(crate) fn current_artifact(workspace: &Path, stage: &str) -> Result<PathBuf>
 
 pub fn render(a: RenderArgs) -> Result<ExitCode> {
     let train = current_artifact(&a.workspace, "train")?;
-    let progress = ProgressSet::new(true);
+    let progress = ProgressSet::new(!a.json);
     let bar = progress.stage("render");
     let cameras = match &a.cameras {
         Some(c) => c.clone(),
@@ -28,7 +28,11 @@ pub fn render(a: RenderArgs) -> Result<ExitCode> {
     };
     let n = d2rf_stages::render::render_cameras(&train, &cameras, &a.out, a.chunk, &a.device, &bar)?;
     bar.finish();
-    println!("rendered {n} views into {}", a.out.display());
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&json!({"views": n, "out": a.out, "cameras": cameras}))?);
+    } else {
+        println!("rendered {n} views into {}", a.out.display());
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -164,8 +168,13 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
 
 pub fn export(a: ExportArgs) -> Result<ExitCode> {
     let poses = current_artifact(&a.workspace, "poses").or_else(|_| current_artifact(&a.workspace, "sfm"))?;
-    for f in d2rf_stages::poses::export_poses(&poses, &a.out)? {
-        println!("{}", f.display());
+    let files = d2rf_stages::poses::export_poses(&poses, &a.out)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&json!({"files": files}))?);
+    } else {
+        for f in files {
+            println!("{}", f.display());
+        }
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -181,7 +190,7 @@ pub fn import(a: ImportArgs) -> Result<ExitCode> {
     let stages: Vec<_> = graph.stages().collect();
     let plan = Plan::resolve(&stages, &d2rf_stages::presets(), &a.preset, &[], Default::default())?;
     let env = d2rf_stages::open_python(true)?;
-    let progress = ProgressSet::new(true);
+    let progress = ProgressSet::new(!a.json);
     let bar = progress.stage("import");
     let staging = ws.store.tmp_path("import");
     let _ = std::fs::remove_dir_all(&staging);
@@ -193,9 +202,13 @@ pub fn import(a: ImportArgs) -> Result<ExitCode> {
     let poses_copy = staging.join("poses");
     copy_dir(&imported.sfm, &poses_copy)?;
     parts.push(("poses", Some(poses_copy)));
+    let (mut imported_stages, mut missing) = (Vec::new(), Vec::new());
     for (stage, dir) in parts {
         let Some(dir) = dir else {
-            println!("{stage:<8} not in the scene folder: run `d2rf stage run {stage} -w {}`", a.workspace.display());
+            if !a.json {
+                println!("{stage:<8} not in the scene folder: run `d2rf stage run {stage} -w {}`", a.workspace.display());
+            }
+            missing.push(stage);
             continue;
         };
         let s = graph.get(stage)?;
@@ -209,11 +222,19 @@ pub fn import(a: ImportArgs) -> Result<ExitCode> {
         };
         let m = ws.store.commit(&dir, key_inputs, cache::now_s(), super::tool_versions(), imported.report.clone())?;
         ws.set_pointer(&d2rf_pipeline::workspace::Pointer { stage: stage.to_string(), version: s.version(), key: m.key })?;
-        println!("{stage:<8} imported");
+        if !a.json {
+            println!("{stage:<8} imported");
+        }
+        imported_stages.push(stage);
     }
     let _ = std::fs::remove_dir_all(&staging);
     ws.write_plan(&plan)?;
-    println!("next: d2rf stage run analyze -w {ws} && d2rf stage run train -w {ws} && d2rf stage run render -w {ws}", ws = a.workspace.display());
+    let next = format!("d2rf stage run analyze -w {ws} && d2rf stage run train -w {ws} && d2rf stage run render -w {ws}", ws = a.workspace.display());
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&json!({"workspace": ws.root, "imported": imported_stages, "missing": missing, "next": next}))?);
+    } else {
+        println!("next: {next}");
+    }
     Ok(ExitCode::SUCCESS)
 }
 
