@@ -145,6 +145,69 @@ fn unknown_keys_and_presets_are_usage_errors_listing_valid_ones() {
     assert!(err.contains("unknown preset 'turbo'; valid presets: fast, smoke, paper"), "{err}");
 }
 
+/// A mistyped preset, stage, param key or ablation: a usage error, and the name meant.
+#[test]
+fn typos_get_a_did_you_mean() {
+    let tmp = tempfile::tempdir().unwrap();
+    let f = tmp.path().join("x.mp4");
+    std::fs::write(&f, b"x").unwrap();
+    let ws = tmp.path().join("ws");
+    let run = |extra: &[&str]| {
+        let mut args = vec!["pipeline", "run", f.to_str().unwrap(), "-w", ws.to_str().unwrap(), "--dry-run"];
+        args.extend_from_slice(extra);
+        let o = d2rf(&args);
+        assert_eq!(o.status.code(), Some(2), "{:?}: {}", extra, text(&o).1);
+        text(&o).1
+    };
+    for (extra, meant) in [
+        (&["--preset", "fsat"][..], "fast"),
+        (&["--set", "train.iteratons=3"][..], "train.iterations"),
+        (&["--set", "trian.seed=3"][..], "train.seed"),
+        (&["--set", "train.lens_fit.steps=3"][..], "train.kernel.lens_fit.steps"),
+        (&["--until", "rendr"][..], "render"),
+        (&["--ablation", "no-defocs"][..], "no-defocus"),
+    ] {
+        let err = run(extra);
+        assert!(err.lines().any(|l| l == format!("hint: did you mean `{meant}`?")), "{extra:?}: {err}");
+    }
+    // A name near nothing gets no guess.
+    assert!(!run(&["--preset", "turbo"]).contains("did you mean"));
+    let o = d2rf(&["stage", "run", "flwo", "-w", ws.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).1.contains("hint: did you mean `flow`?"), "{}", text(&o).1);
+    assert!(!ws.exists(), "nothing was written");
+}
+
+/// Regression: `d2rf stage list | head -1` panicked ("failed printing to stdout: Broken pipe").
+#[test]
+fn a_closed_stdout_is_not_an_error() {
+    for args in [&["stage", "list"][..], &["stage", "list", "--json"][..], &["completions", "bash"][..]] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_d2rf")).args(args).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
+        // The reader goes away before the binary has written anything.
+        drop(child.stdout.take());
+        let o = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{args:?}: {:?} {err}", o.status);
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn completions_for_each_shell_name_the_commands() {
+    for (shell, marker) in [("bash", "_d2rf()"), ("zsh", "#compdef d2rf"), ("fish", "complete -c d2rf")] {
+        let o = d2rf(&["completions", shell]);
+        let (out, err) = text(&o);
+        assert!(o.status.success(), "{shell}: {err}");
+        assert!(out.contains(marker), "{shell}: {}", &out[..out.len().min(200)]);
+        // fish names long flags as `-l preset`.
+        for word in ["pipeline", "report", "preset", "workspace"] {
+            assert!(out.contains(word), "{shell} completions lack {word}");
+        }
+    }
+    let o = d2rf(&["completions", "tcsh"]);
+    assert_eq!(o.status.code(), Some(2));
+}
+
 /// Each bad input: a clear error naming the file, a non-zero exit, nothing cached.
 #[test]
 fn bad_inputs_name_the_file_and_cache_nothing() {
@@ -460,6 +523,21 @@ fn demo_end_to_end_smoke() {
     assert!(err.contains("warning: this run used --preset smoke"), "{err}");
     assert_eq!(v["run"]["poses"]["registered"], 24);
     assert!(v["run"]["poses"]["ate_fraction"].as_f64().unwrap() < 1e-4, "imported cameras are the ground truth");
+    // render and export speak JSON too.
+    let views = tmp.path().join("views");
+    let o = d2rf(&["render", "-w", ws_s, "--cameras", demo.join("test_cameras.json").to_str().unwrap(), "--out", views.to_str().unwrap(), "--json"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["views"], 24);
+    assert!(views.join("000000.png").is_file());
+    let cams = tmp.path().join("cams");
+    let o = d2rf(&["export", "-w", ws_s, "--out", cams.to_str().unwrap(), "--json"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let files: Vec<PathBuf> = v["files"].as_array().unwrap().iter().map(|f| PathBuf::from(f.as_str().unwrap())).collect();
+    assert!(files.iter().any(|f| f.ends_with("transforms.json")) && files.iter().all(|f| f.is_file()), "{v}");
 }
 
 /// `d2rf bench model` end to end on the smoke preset: the defocused and the sharp scene are
