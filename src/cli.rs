@@ -346,8 +346,9 @@ pub struct JsonFlag {
 /// What a run is made of: preset, config, overrides and input files.
 #[derive(Debug, Args, Clone, Default)]
 pub struct PlanArgs {
-    /// Named param set: fast (the CPU default), paper (the published setup, for a GPU), smoke
-    /// (for tests only: every stage in seconds, a meaningless image).
+    /// Named param set: fast (the CPU default), preview (a first look in minutes, softer), paper
+    /// (the published setup, for a GPU), smoke (for tests only: every stage in seconds, a
+    /// meaningless image).
     #[arg(long, default_value = "fast")]
     pub preset: String,
     /// A JSON file of overrides: {"stage.key": value, …}; applied before --set.

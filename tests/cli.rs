@@ -142,7 +142,7 @@ fn unknown_keys_and_presets_are_usage_errors_listing_valid_ones() {
     let o = d2rf(&["pipeline", "run", f.to_str().unwrap(), "--preset", "turbo", "--dry-run"]);
     let (_, err) = text(&o);
     assert_eq!(o.status.code(), Some(2));
-    assert!(err.contains("unknown preset 'turbo'; valid presets: fast, smoke, paper"), "{err}");
+    assert!(err.contains("unknown preset 'turbo'; valid presets: fast, preview, smoke, paper"), "{err}");
 }
 
 /// A mistyped preset, stage, param key or ablation: a usage error, and the name meant.
