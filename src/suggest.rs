@@ -62,7 +62,8 @@ pub fn hint(e: &anyhow::Error) -> Option<String> {
                     Some(format!("did you mean `{}`?", key.replacen(stage.as_str(), c, 1)))
                 }
                 PlanError::UnknownKey { key, valid, .. } => closest_key(key, &list(valid)).map(|c| format!("did you mean `{c}`?")),
-                _ => None,
+                // A stage refusing a value: serde's "unknown variant" names the valid ones.
+                other => serde_variants(&other.to_string()).and_then(|(w, names)| found(&w, names.iter().map(String::as_str).collect())),
             };
         }
         if let Some(d2rf_pipeline::runner::GraphError::UnknownStage { name, valid }) = cause.downcast_ref::<d2rf_pipeline::runner::GraphError>() {

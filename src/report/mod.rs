@@ -104,7 +104,8 @@ pub fn write(src: &Sources, out: &Path) -> Result<Written> {
 /// "built 3.2 s" / "reused" / "fresh" for the stage table.
 pub(crate) fn outcome_text(o: &Outcome) -> String {
     match o {
-        Outcome::Reused => "reused (cache hit)".into(),
+        Outcome::Reused { after_rebuild_of } if !after_rebuild_of.is_empty() => format!("reused (cache hit: {} rebuilt, same content)", after_rebuild_of.join(", ")),
+        Outcome::Reused { .. } => "reused (cache hit)".into(),
         Outcome::WouldBuild => "would build".into(),
         Outcome::Built { seconds } => format!("built in {seconds:.1} s"),
         Outcome::Failed { error } => format!("FAILED: {error}"),

@@ -425,7 +425,7 @@ fn stages(src: &Sources) -> Option<String> {
         let (state, outcome) = match report {
             Some(r) => {
                 match r.outcome {
-                    d2rf_pipeline::Outcome::Reused => hits += 1,
+                    d2rf_pipeline::Outcome::Reused { .. } => hits += 1,
                     d2rf_pipeline::Outcome::Built { .. } => built += 1,
                     _ => {}
                 }
@@ -435,7 +435,7 @@ fn stages(src: &Sources) -> Option<String> {
         };
         if let Some(d) = duration {
             let note = match report.map(|r| &r.outcome) {
-                Some(d2rf_pipeline::Outcome::Reused) if src.is_run => "(reused)".to_string(),
+                Some(d2rf_pipeline::Outcome::Reused { .. }) if src.is_run => "(reused)".to_string(),
                 _ => String::new(),
             };
             bars.push((stage.clone(), d, note));
