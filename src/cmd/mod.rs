@@ -75,8 +75,6 @@ fn overrides(plan: &PlanArgs) -> Result<Vec<(String, serde_json::Value)>> {
         }
     }
     if let Some(a) = &plan.ablation {
-        // Checked here, before any stage runs, so a typo is a usage error with a suggestion.
-        serde_json::from_value::<d2rf_models::Ablation>(serde_json::Value::String(a.clone())).map_err(|e| UsageError(format!("--ablation {a}: {e}")))?;
         out.push(("train.ablation".into(), serde_json::Value::String(a.clone())));
     }
     for s in &plan.set {
