@@ -96,7 +96,8 @@ fn scalar(v: &Value) -> Option<String> {
         Value::Bool(b) => Some(if *b { "yes" } else { "no" }.into()),
         Value::Number(n) => Some(n.as_f64().map(number).unwrap_or_else(|| n.to_string())),
         Value::String(s) => Some(escape(s)),
-        Value::Array(a) if a.iter().all(|x| matches!(x, Value::Number(_) | Value::String(_) | Value::Bool(_))) && a.len() <= 12 => {
+        // A list of plain values (per-frame numbers) reads best inline, however long.
+        Value::Array(a) if a.iter().all(|x| matches!(x, Value::Number(_) | Value::String(_) | Value::Bool(_))) => {
             Some(a.iter().map(|x| scalar(x).unwrap_or_default()).collect::<Vec<_>>().join(", "))
         }
         _ => None,
