@@ -105,6 +105,18 @@ pub struct SfmParams {
     pub min_baseline_ratio: f64,
     /// Growth of the moving-region masks (pixels) before features are dropped there.
     pub mask_dilate: u32,
+    /// Quality gate of a rung's reconstruction (a video's camera moves smoothly, and its lens is a
+    /// plausible one): at most this fraction of the registered frames may jump off the camera path
+    /// (those few are dropped; more fail the rung)…
+    pub max_path_outliers: f64,
+    /// …the focal must lie in [min_focal_factor, max_focal_factor] × the longer image side, and the
+    /// radial distortion |k1| (SIMPLE_RADIAL, normalised coordinates) at most `max_abs_k1` (both
+    /// unchecked with known `intrinsics`).
+    pub min_focal_factor: f64,
+    pub max_focal_factor: f64,
+    pub max_abs_k1: f64,
+    /// No further rung starts after this many seconds of the ladder (None: no limit).
+    pub time_budget_s: Option<f64>,
     /// Threads of pycolmap (-1: all).
     pub num_threads: i32,
     /// Time limit of one mapping run (None: none).
@@ -131,6 +143,11 @@ impl Default for SfmParams {
             min_registered: 0.9,
             min_baseline_ratio: 0.01,
             mask_dilate: 2,
+            max_path_outliers: 0.1,
+            min_focal_factor: 0.4,
+            max_focal_factor: 3.0,
+            max_abs_k1: 0.5,
+            time_budget_s: Some(300.0),
             num_threads: -1,
             max_runtime_s: None,
             ladder: Vec::new(),
@@ -150,6 +167,20 @@ impl SfmParams {
         }
         if !(self.focal_factor.is_finite() && self.focal_factor > 0.05 && self.focal_factor < 20.0) {
             return bad(format!("focal_factor {} must be in (0.05, 20)", self.focal_factor));
+        }
+        if !(0.0..1.0).contains(&self.max_path_outliers) {
+            return bad(format!("max_path_outliers {} must be in [0, 1)", self.max_path_outliers));
+        }
+        if !(self.min_focal_factor >= 0.0 && self.min_focal_factor < self.max_focal_factor) {
+            return bad(format!("min_focal_factor {} must be ≥ 0 and below max_focal_factor {}", self.min_focal_factor, self.max_focal_factor));
+        }
+        if !(self.max_abs_k1 >= 0.0) {
+            return bad(format!("max_abs_k1 {} must be ≥ 0", self.max_abs_k1));
+        }
+        if let Some(t) = self.time_budget_s {
+            if !(t.is_finite() && t > 0.0) {
+                return bad(format!("time_budget_s {t} must be a positive number of seconds"));
+            }
         }
         if let Some(i) = self.intrinsics {
             if i.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
@@ -238,7 +269,7 @@ impl Stage for Sfm {
         "sfm"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames"]
@@ -274,7 +305,7 @@ impl Stage for Poses {
         "poses"
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "sfm", "masks"]
@@ -325,8 +356,20 @@ impl Stage for Poses {
             None => SfmParams::default(),
         };
         let frames = FramesMeta::read(ctx.input("frames")?)?;
+        let registered = |s: &Value| s.get("registered").and_then(Value::as_u64).unwrap_or(0);
         match run_sfm_pass(ctx, &frames, &sp, true, json!({"pass": "masked", "moving_fraction": mf})) {
-            Ok(()) => Ok(()),
+            Ok(()) => {
+                // The masked pass must not end worse than the unmasked one.
+                let masked = registered(&read_json(&ctx.out_dir.join("summary.json"))?);
+                let unmasked = registered(&sfm_summary);
+                if masked >= unmasked {
+                    return Ok(());
+                }
+                for f in POSE_FILES {
+                    let _ = std::fs::remove_file(ctx.out_dir.join(f));
+                }
+                reuse(&format!("the masked pass registered fewer frames ({masked}, unmasked {unmasked})"), json!({"masked_registered": masked}))
+            }
             Err(StageError::Worker(e)) if p.fall_back_to_unmasked => {
                 for f in POSE_FILES {
                     let _ = std::fs::remove_file(ctx.out_dir.join(f));

@@ -112,6 +112,47 @@ fn import_skips_sfm_and_mismatch_is_rejected() {
     assert!(msg.contains("5 cameras") && msg.contains("8 frames"), "{msg}");
 }
 
+/// A reconstruction that registers every frame but fails the quality gate is a clear failure, not a
+/// result: here the focal (the prior, 0.9 × the longer side, kept by the first rung) lies above a
+/// lowered `max_focal_factor`.
+#[test]
+fn an_implausible_reconstruction_is_not_trusted() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 8, "width": 128, "height": 72}));
+    let params = json!({"ladder": [{"name": "sequential"}], "max_focal_factor": 0.8, "num_threads": 1});
+    let err = run_stage(e, &Sfm, params, &[("frames", &sc)], &[], &dir.path().join("sfm")).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, StageError::Worker(_)), "{msg}");
+    assert!(msg.contains("not trusted") && msg.contains("implausible focal (0.90"), "{msg}");
+    assert!(msg.contains("sfm.focal_factor"), "the advice names the setting: {msg}");
+    // The same clip with the default gate is trusted.
+    run_stage(e, &Sfm, json!({"ladder": [{"name": "sequential"}], "num_threads": 1}), &[("frames", &sc)], &[], &dir.path().join("ok")).expect("sfm");
+    assert_eq!(summary(&dir.path().join("ok"))["focal_factor"].as_f64().map(|f| (f * 100.0).round()), Some(90.0));
+}
+
+/// A frame registered far off the camera path (here frame 2 is a copy of the last frame, so COLMAP
+/// puts it at the path's far end) is dropped as unregistered; the rest of the path stays.
+#[test]
+fn a_frame_off_the_camera_path_is_dropped() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 20, "width": 128, "height": 72}));
+    std::fs::copy(sc.join("frames/000019.png"), sc.join("frames/000002.png")).unwrap();
+    let out = dir.path().join("sfm");
+    run_stage(e, &Sfm, json!({"num_threads": 1}), &[("frames", &sc)], &[], &out).expect("sfm");
+    let s = summary(&out);
+    assert_eq!(s["path_outliers"], json!(["000002.png"]), "{s}");
+    assert_eq!(s["dropped"], json!(["frames/000002.png"]), "{s}");
+    let est = Cameras::read_transforms(&out.join("transforms.json")).unwrap();
+    assert!(est.frames.iter().all(|f| !f.file_path.ends_with("000002.png")));
+    let gt = Cameras::read_transforms(&sc.join("transforms.json")).unwrap();
+    let err = pose_errors(&est, &gt).unwrap();
+    assert!(err.ate_rel < 0.03, "ATE/path {:.4} ({err:?})", err.ate_rel);
+}
+
 #[test]
 fn rotation_only_clip_fails_with_advice() {
     let Some(e) = env() else { return };

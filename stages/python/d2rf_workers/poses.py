@@ -373,15 +373,21 @@ def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, num_threads, m
     return _largest(pycolmap.incremental_mapping(db_path, img_dir, out, o))
 
 
-def _evaluate(rec, names):
-    """Registered count, reprojection error and the baseline/depth ratio of a reconstruction."""
+def _evaluate(rec, names, long_side, gate):
+    """Registered count, reprojection error, the baseline/depth ratio and the quality signals of a
+    reconstruction: the focal as a factor of the frames' longer side (`long_side`, px at the SIFT
+    scale) and the camera path's outlier frames (see `_path_outliers`). `gate` holds the limits
+    (max_path_outliers, min/max_focal_factor, max_abs_k1); "quality" lists what fails them (empty:
+    trusted)."""
     if rec is None:
-        return {"registered": 0, "reproj_error": None, "baseline_ratio": None, "points": 0}
+        return {"registered": 0, "reproj_error": None, "baseline_ratio": None, "points": 0,
+                "path_outliers": [], "quality": ["nothing registered"]}
     reg = {}
     for img in rec.images.values():
         if img.has_pose:
             reg[img.name] = img
-    centres = np.array([reg[nm].projection_center().ravel() for nm in names if nm in reg])
+    ordered = [nm for nm in names if nm in reg]
+    centres = np.array([reg[nm].projection_center().ravel() for nm in ordered])
     depths = []
     for img in reg.values():
         P = img.cam_from_world().matrix()
@@ -394,8 +400,47 @@ def _evaluate(rec, names):
         spread = float(np.max(np.linalg.norm(centres - centres.mean(0), axis=1))) * 2
         ratio = spread / max(float(np.median(depths)), 1e-12)
     err = rec.compute_mean_reprojection_error() if rec.num_points3D() else None
-    return {"registered": len(reg), "reproj_error": err, "baseline_ratio": ratio,
-            "points": rec.num_points3D()}
+    cam = _camera_dict(next(iter(rec.cameras.values())), 1)
+    focal = cam["fx"] / long_side
+    outliers = [ordered[i] for i in _path_outliers(centres, [names.index(nm) for nm in ordered])]
+    quality = []
+    if not gate["min_focal_factor"] <= focal <= gate["max_focal_factor"]:
+        quality.append(f"implausible focal ({focal:.2f} x the longer side, expected "
+                       f"{gate['min_focal_factor']:g}-{gate['max_focal_factor']:g})")
+    if cam["k1"] is not None and abs(cam["k1"]) > gate["max_abs_k1"]:
+        quality.append(f"implausible lens distortion (k1 = {cam['k1']:.2f}, expected within "
+                       f"±{gate['max_abs_k1']:g})")
+    if len(outliers) > gate["max_path_outliers"] * max(len(ordered), 1):
+        quality.append(f"broken camera path ({len(outliers)} of {len(ordered)} frames jump off it)")
+    return {"registered": len(reg) - len(outliers), "reproj_error": err, "baseline_ratio": ratio,
+            "points": rec.num_points3D(), "focal_factor": focal, "path_outliers": outliers,
+            "quality": quality}
+
+
+def _path_outliers(centres, index, jump=8.0):
+    """Frames that jump off a video's camera path. A video camera moves smoothly: each centre lies
+    near the line through its registered neighbours (interpolated at its frame index). A frame
+    farther from it than `jump` typical steps is an outlier; the worst is removed and the test
+    repeated. A typical step is the median distance between neighbouring frames per frame, but at
+    least a fifth of the path's mean step (a camera that stands still for part of the clip).
+    Returns positions into `centres` (the frames in time order, `index` their frame numbers)."""
+    keep = list(range(len(centres)))
+    out = []
+    while len(keep) >= 4:
+        c = centres[keep]
+        t = np.asarray([index[k] for k in keep], float)
+        steps = np.linalg.norm(np.diff(c, axis=0), axis=1) / np.maximum(np.diff(t), 1.0)
+        typical = max(float(np.median(steps)), 0.2 * float(steps.mean()), 1e-12)
+        dev = np.zeros(len(keep))
+        for i in range(len(keep)):
+            a, b = (i - 1, i + 1) if 0 < i < len(keep) - 1 else ((1, 2) if i == 0 else (i - 2, i - 1))
+            w = (t[i] - t[a]) / (t[b] - t[a])
+            dev[i] = np.linalg.norm(c[i] - (c[a] + w * (c[b] - c[a]))) / typical
+        worst = int(np.argmax(dev))
+        if dev[worst] <= jump:
+            break
+        out.append(keep.pop(worst))
+    return sorted(out)
 
 
 def _diagnose(pycolmap, db_path, scale):
@@ -472,6 +517,9 @@ def _run_sfm(request, pycolmap):
     min_ratio = float(params.get("min_baseline_ratio", 0.01))
     max_runtime = params.get("max_runtime_s")
     ladder = params.get("ladder") or DEFAULT_LADDER
+    gate = {k: float(params[k]) for k in ("max_path_outliers", "min_focal_factor", "max_focal_factor",
+                                          "max_abs_k1")}
+    budget = params["time_budget_s"]
     t0 = time.monotonic()
     pycolmap.set_random_seed(seed)
 
@@ -487,6 +535,13 @@ def _run_sfm(request, pycolmap):
         for ai, rung in enumerate(ladder):
             s = _rung_settings(rung, params)
             ta = time.monotonic()
+            if budget is not None and ai > 0 and ta - t0 > float(budget):
+                log(f"poses: time budget of {float(budget):g} s spent after {ai} attempts; "
+                    "no further attempts")
+                attempts.append({"name": s["name"], "registered": 0, "of": n, "ok": False,
+                                 "failure": "time budget spent"})
+                attempt_s.append(0.0)
+                break
             scale = max(1, int(math.ceil(float(s["feature_min_size"]) / max(w0, h0))))
             if scale not in prepared:
                 sub = os.path.join(work, f"s{scale}")
@@ -537,32 +592,40 @@ def _run_sfm(request, pycolmap):
                 raise
             except Exception as e:  # a mapper failure is a failed attempt, not a crash
                 rec, failure = None, f"{type(e).__name__}: {e}"
-            ev = _evaluate(rec, names)
-            ok = ev["registered"] >= min_reg * n and (ev["baseline_ratio"] or 0.0) >= min_ratio
+            # Known intrinsics are the user's word: no focal plausibility check.
+            ev = _evaluate(rec, names, max(w0, h0) * scale,
+                           dict(gate, min_focal_factor=0.0, max_focal_factor=math.inf, max_abs_k1=math.inf)
+                           if fixed else gate)
+            ok = (ev["registered"] >= min_reg * n and (ev["baseline_ratio"] or 0.0) >= min_ratio
+                  and not ev["quality"])
             att = {"name": s["name"], "settings": {k: s[k] for k in sorted(s) if k != "name"},
                    "registered": ev["registered"], "of": n,
                    "registered_fraction": ev["registered"] / n,
                    "reproj_error": ev["reproj_error"], "baseline_ratio": ev["baseline_ratio"],
-                   "points": ev["points"], "ok": ok}
+                   "points": ev["points"], "focal_factor": ev.get("focal_factor"),
+                   "path_outliers": ev["path_outliers"], "quality": ev["quality"], "ok": ok}
             attempt_s.append(round(time.monotonic() - ta, 3))
             if failure:
                 att["failure"] = failure
             attempts.append(att)
             log(f"poses: attempt {ai + 1}/{len(ladder)} '{s['name']}': {ev['registered']}/{n} frames "
                 f"registered, reprojection error {_fmt(ev['reproj_error'])} px, baseline/depth "
-                f"{_fmt(ev['baseline_ratio'])}" + (" -> ok" if ok else " -> not good enough")
+                f"{_fmt(ev['baseline_ratio'])}, focal {_fmt(ev.get('focal_factor'))} x the longer side, "
+                f"{len(ev['path_outliers'])} off the camera path"
+                + (" -> ok" if ok else " -> not good enough")
+                + (f" ({'; '.join(ev['quality'])})" if ev["quality"] and rec is not None else "")
                 + (f" ({failure})" if failure else ""))
             cand = (ok, ev["registered"], -(ev["reproj_error"] or 1e9))
             if rec is not None and (best is None or cand > best[0]):
-                best = (cand, rec, scale, ai, db)
+                best = (cand, rec, scale, ai, set(ev["path_outliers"]))
             if ok:
                 break
         progress(len(ladder), len(ladder), "poses done", force=True)
         if best is None or not best[0][0]:
             raise WorkerError(_failure_message(n, attempts, parallax or {}, min_reg, min_ratio,
                                                min_parallax))
-        _, rec, scale, ai, _ = best
-        result = _result_from_reconstruction(rec, frames, scale, out_dir, params)
+        _, rec, scale, ai, outliers = best
+        result = _result_from_reconstruction(rec, frames, scale, out_dir, params, drop=outliers)
         result["summary"].update({
             "source": "colmap",
             "masked": mask_dir is not None,
@@ -571,6 +634,8 @@ def _run_sfm(request, pycolmap):
             "feature_scale": scale,
             "seed": seed,
             "baseline_ratio": attempts[ai]["baseline_ratio"],
+            "focal_factor": attempts[ai]["focal_factor"],
+            "path_outliers": sorted(outliers),
             "parallax": parallax,
         })
         # Timings: for the manifest, not the artifact's content.
@@ -587,9 +652,25 @@ def _fmt(v):
 def _failure_message(n, attempts, diag, min_reg, min_ratio, min_parallax):
     best = max(attempts, key=lambda a: a["registered"]) if attempts else None
     got = best["registered"] if best else 0
-    tried = ", ".join(f"{a['name']}: {a['registered']}/{n}" for a in attempts)
+    def said(a):
+        if a.get("failure") in ("time budget spent", "no parallax"):
+            return f"{a['name']}: not run ({a['failure']})"
+        off = len(a.get("path_outliers", []))
+        return f"{a['name']}: {a['registered'] + off}/{n}" + (f" ({off} off the path)" if off else "")
+
+    tried = ", ".join(said(a) for a in attempts)
     lines = [f"camera poses failed: at best {got} of {n} frames registered "
              f"(need {math.ceil(min_reg * n)}; attempts: {tried})."]
+    untrusted = [a for a in attempts if a.get("quality")
+                 and a["registered"] + len(a["path_outliers"]) >= min_reg * n]
+    if untrusted:
+        lines.append("Attempts that registered enough frames were not trusted: "
+                     + "; ".join(f"{a['name']}: {', '.join(a['quality'])}" for a in untrusted)
+                     + ". The frames match, but not as one rigid scene seen by one smooth camera: "
+                     "repetitive texture, strong blur or a large moving object can cause this.")
+        if any("focal" in q for a in untrusted for q in a["quality"]):
+            lines.append("If the lens really is that long or that wide, say so with "
+                         "sfm.focal_factor (focal / longer side) or sfm.intrinsics.")
     motion = diag.get("median_motion_px")
     resid = diag.get("rotation_residual_px")
     ratio = best.get("baseline_ratio") if best else None
@@ -654,9 +735,11 @@ def _bounds(rec, image, all_depths):
     return [float(np.percentile(z, 5)), float(np.percentile(z, 95))]  # as NSFF's save_poses_nerf.py
 
 
-def _result_from_reconstruction(rec, frames, scale, out_dir, params):
+def _result_from_reconstruction(rec, frames, scale, out_dir, params, drop=()):
+    """The worker's result from a reconstruction; frames named in `drop` (off the camera path)
+    count as unregistered."""
     cams = list(rec.cameras.values())
-    by_name = {img.name: img for img in rec.images.values() if img.has_pose}
+    by_name = {img.name: img for img in rec.images.values() if img.has_pose and img.name not in drop}
     camera = _camera_dict(cams[0], scale)
     all_depths = []
     for img in by_name.values():
@@ -767,11 +850,10 @@ def _run_triangulate(request, pycolmap):
         out = os.path.join(work, "tri")
         os.makedirs(out)
         rec = pycolmap.triangulate_points(rec, db_path, img_dir, out, clear_points=True)
-        ev = _evaluate(rec, names)
         res = _result_from_reconstruction(rec, [{"file": f["file_path"], "time": f.get("time", 0.0)}
                                                 for f in frames], scale, out_dir, params)
         bounds = [fr["bounds"] for fr in res["frames"]]
-        return {"bounds": bounds, "points": ev["points"],
+        return {"bounds": bounds, "points": rec.num_points3D(),
                 "mean_reprojection_error_px": res["summary"]["mean_reprojection_error_px"],
                 "time_s": round(time.monotonic() - t0, 3)}
     finally:
