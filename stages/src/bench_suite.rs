@@ -212,9 +212,43 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
                 if worse.is_empty() { String::new() } else { format!(" ({})", worse.join(", ")) }
             ));
         }
+        if stage == "poses" {
+            md.push_str(&pose_outcomes(&rs, &names));
+        }
         sections.push((stage, md));
     }
     sections
+}
+
+/// What became of each scene's poses, per half: right (≥ 95 % registered, ATE ≤ 1 % of the path),
+/// rough (ATE ≤ 5 %), wrong (a result with ATE > 5 %: worse than a failure, it would be trained on)
+/// or failed (no result: the stage stopped with advice).
+fn pose_outcomes(rs: &[&Value], names: &[String]) -> String {
+    let outcome = |v: &Value, reg: &Value| match (v.as_f64(), reg.as_f64().unwrap_or(0.0)) {
+        (None, _) => 3,
+        (Some(a), r) if a <= 1.0 && r >= 0.95 => 0,
+        (Some(a), _) if a <= 5.0 => 1,
+        _ => 2,
+    };
+    let count = |half: &str, f: &dyn Fn(&Value) -> usize| {
+        let mut n = [0; 4];
+        for r in rs.iter().filter(|r| r["half"] == half) {
+            n[f(r)] += 1;
+        }
+        format!("{} right, {} rough, {} wrong, {} failed", n[0], n[1], n[2], n[3])
+    };
+    let mut md = String::new();
+    for half in ["tuning", "check"] {
+        if !rs.iter().any(|r| r["half"] == half) {
+            continue;
+        }
+        md.push_str(&format!("\n**{half} half, outcomes** (right: ≥ 95 % registered and ATE ≤ 1 %; rough: ATE ≤ 5 %; wrong: ATE > 5 %; failed: no result): d2rf {}", count(half, &|r| outcome(&r["ours"], &r["ours_registered"]))));
+        for n in names {
+            md.push_str(&format!("; {n} {}", count(half, &|r| outcome(&r["baselines"][n]["value"], &r["baselines"][n]["registered"]))));
+        }
+        md.push('\n');
+    }
+    md
 }
 
 /// How much worse d2rf is than baseline `n` on row `r`, as a fraction (negative = better).
@@ -276,6 +310,17 @@ mod tests {
         assert!(md.contains("d2rf mean 2.000, lib 2.000; worst scene b 3.000; more than 10 % worse than a baseline on 1 of 2 (b)"), "{md}");
         assert!(md.contains("worst scene c 0.5000; more than 10 % worse than a baseline on 1 of 1 (c)"), "{md}");
         assert!(md.contains("| a | check | 8x8×2 | 1.000 | 0.100 | 2.000 | 0.050 | 0.50 |"), "{md}");
+    }
+
+    #[test]
+    fn pose_outcomes_count_right_rough_wrong_and_failed() {
+        let pose = |ours: Value, reg: f64, base: Value| {
+            json!({"scene": "s", "half": "check", "stage": "poses", "ours": ours, "ours_registered": reg,
+                   "baselines": {"lib": {"value": base, "registered": 1.0}}})
+        };
+        let rows = [pose(json!(0.5), 1.0, json!(0.5)), pose(json!(0.5), 0.9, json!(12.0)), pose(json!(30.0), 1.0, Value::Null), pose(Value::Null, 0.0, json!(3.0))];
+        let md = pose_outcomes(&rows.iter().collect::<Vec<_>>(), &["lib".to_string()]);
+        assert!(md.contains("d2rf 1 right, 1 rough, 1 wrong, 1 failed; lib 1 right, 1 rough, 1 wrong, 1 failed"), "{md}");
     }
 
     #[test]
