@@ -237,7 +237,7 @@ pub struct BenchSuiteArgs {
     /// Only these scenes (repeatable).
     #[arg(long = "scene", value_name = "NAME")]
     pub scenes: Vec<String>,
-    /// The stages to measure: flow, depth, masks, poses (the sfm stage's whole ladder: minutes a scene).
+    /// The stages to measure: flow, depth, masks, poses (the sfm stage's whole ladder: minutes a scene), analyze (its measurements and decisions from ground-truth inputs).
     #[arg(long, value_delimiter = ',', default_value = "flow,depth,masks")]
     pub stages: Vec<String>,
     /// Plan overrides for the measured stages (STAGE.KEY=VALUE), over the `fast` preset.

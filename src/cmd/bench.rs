@@ -124,7 +124,7 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     let stages: Vec<_> = graph.stages().collect();
     let plan = d2rf_pipeline::Plan::resolve(&stages, &d2rf_stages::presets(), "fast", &overrides, Default::default())
         .map_err(|e| UsageError(e.to_string()))?;
-    let params = json!({"flow": plan.stage_params("flow"), "depth": plan.stage_params("depth"), "masks": plan.stage_params("masks"), "sfm": plan.stage_params("sfm")});
+    let params = json!({"flow": plan.stage_params("flow"), "depth": plan.stage_params("depth"), "masks": plan.stage_params("masks"), "sfm": plan.stage_params("sfm"), "analyze": plan.stage_params("analyze")});
     let env = d2rf_stages::open_python(true)?;
     let progress = d2rf_pipeline::ProgressSet::new(!a.json);
     let bar = progress.stage("synth");

@@ -1,10 +1,11 @@
-//! `d2rf bench suite`: the prior stages (flow, depth, masks, poses) over the benchmark suite
+//! `d2rf bench suite`: the prior stages (flow, depth, masks, poses) and analyze over the benchmark suite
 //! (`examples/bench/suite.json`), each stage's own worker with the stage's resolved default params
 //! scored against the scene's ground truth, beside the plain library baseline computed in the same
 //! run on the same frames: OpenCV DIS medium and DeepFlow for flow, per-pixel triangulation of DIS
 //! medium flow densified by the depth stage's fill for depth, a RANSAC homography's flow residual
-//! for masks, pycolmap's defaults (sequential matching, incremental mapping) for poses. The report
-//! gives every scene, and per half the mean and the worst scene.
+//! for masks, pycolmap's defaults (sequential matching, incremental mapping) for poses; analyze
+//! against each scene's truth ([`crate::bench_analyze`]). The report gives every scene, and per half
+//! the mean and the worst scene.
 
 use std::path::{Path, PathBuf};
 
@@ -14,7 +15,7 @@ use serde_json::{json, Value};
 use crate::synth::{self, BenchScene, BenchSuite, SuiteHalf};
 
 /// The stages `bench suite` measures.
-pub const STAGES: [&str; 4] = ["flow", "depth", "masks", "poses"];
+pub const STAGES: [&str; 5] = ["flow", "depth", "masks", "poses", "analyze"];
 
 /// Where each suite scene is generated: `dir/scenes/<name>`, regenerated only when its options
 /// changed (the PNG frames and ground truth are all the benches read; no video is encoded).
@@ -56,7 +57,7 @@ pub fn select(suite: &BenchSuite, half: Option<SuiteHalf>, names: &[String]) -> 
 }
 
 /// Runs the suite bench: one row per (scene, stage). `params` holds the resolved params of the
-/// flow, depth, masks and sfm stages.
+/// flow, depth, masks, sfm and analyze stages.
 pub fn run(
     env: &PythonEnv,
     scenes: &[BenchScene],
@@ -79,12 +80,17 @@ pub fn run(
     });
     let log = out_dir.join("bench_suite.log");
     let mut rows = Vec::new();
-    if stages.iter().any(|s| s != "poses") {
+    if stages.iter().any(|s| matches!(s.as_str(), "flow" | "depth" | "masks")) {
         let r = env.run_worker("bench_priors", &request, progress, Some(&log)).map_err(StageError::Worker)?;
         rows.extend(r["rows"].as_array().cloned().unwrap_or_default());
     }
     if stages.iter().any(|s| s == "poses") {
         rows.extend(poses_rows(env, scenes, dirs, &params["sfm"], &list, out_dir, progress)?);
+    }
+    if stages.iter().any(|s| s == "analyze") {
+        progress.set_message("analyze");
+        let p: crate::analyze::AnalyzeParams = serde_json::from_value(params["analyze"].clone()).map_err(|e| StageError::Params(format!("analyze: {e}")))?;
+        rows.extend(crate::bench_analyze::rows(scenes, dirs, &p, out_dir)?);
     }
     Ok(rows)
 }
@@ -148,6 +154,10 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
     for stage in STAGES {
         let rs: Vec<&Value> = rows.iter().filter(|r| r["stage"] == stage).collect();
         let Some(first) = rs.first() else { continue };
+        if stage == "analyze" {
+            sections.push((stage, crate::bench_analyze::report(&rs, header)));
+            continue;
+        }
         let mut md = String::new();
         let names: Vec<String> = first["baselines"].as_object().map(|o| o.keys().cloned().collect()).unwrap_or_default();
         let metric = first["metric"].as_str().unwrap_or("");

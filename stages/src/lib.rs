@@ -8,6 +8,7 @@ use d2rf_pipeline::{Graph, Preset, Progress, PythonEnv, PythonLayout, Stage, Wor
 use serde_json::json;
 
 pub mod analyze;
+pub mod bench_analyze;
 pub mod bench_poses;
 pub mod bench_priors;
 pub mod bench_suite;

@@ -5,47 +5,17 @@
 
 use std::path::Path;
 
-use d2rf_stages::analyze::{self, blur, AnalyzeParams, Decisions};
+use d2rf_stages::analyze::{self, AnalyzeParams, Decisions};
+use d2rf_stages::bench_analyze;
 use d2rf_stages::synth::{self, Motion, SynthOptions};
-use ndarray::{Array2, Array3};
-use serde_json::{json, Value};
 
 fn scene(dir: &Path, seed: u64, blur_px: f32, sharp: bool, motion: Motion, frames: usize) {
     let opts = SynthOptions { seed, frames, blur_px, sharp, motion, video: false, ..SynthOptions::default() };
     synth::generate(&opts, dir, &|_, _| {}).expect("synth scene");
 }
 
-fn gray(path: &Path) -> Array2<f32> {
-    let img = image::open(path).unwrap().to_luma32f();
-    let (w, h) = img.dimensions();
-    Array2::from_shape_vec((h as usize, w as usize), img.into_raw()).unwrap()
-}
-
-fn quantile(mut v: Vec<f64>, q: f64) -> f64 {
-    blur::quantile(&mut v, q)
-}
-
-/// The estimate (90th percentile of the tiles' CoC) and the truth on the same tiles (each
-/// tile's median of aperture · focal · |1/z − 1/z_f| from the scene's depth and focus).
 fn estimate_and_truth(dir: &Path) -> (f64, f64) {
-    let sc: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("scene.json")).unwrap()).unwrap();
-    let (aperture, focal) = (sc["aperture"].as_f64().unwrap(), sc["focal_px"].as_f64().unwrap());
-    let focus: Vec<f64> = sc["focus_distance"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
-    let (mut est, mut truth) = (Vec::new(), Vec::new());
-    for (i, zf) in focus.iter().enumerate() {
-        let tiles = blur::tile_coc(&gray(&dir.join(format!("frames/{i:06}.png"))));
-        let depth: Array2<f32> = ndarray_npy::read_npy(dir.join(format!("gt/depth/{i:06}.npy"))).unwrap();
-        let tiles_x = depth.dim().1 / blur::TILE;
-        for (j, t) in tiles.iter().enumerate() {
-            let Some(c) = t else { continue };
-            let (y0, x0) = ((j / tiles_x) * blur::TILE, (j % tiles_x) * blur::TILE);
-            let tile = depth.slice(ndarray::s![y0..y0 + blur::TILE, x0..x0 + blur::TILE]);
-            let coc: Vec<f64> = tile.iter().map(|&z| aperture * focal * (1.0 / z as f64 - 1.0 / zf).abs()).collect();
-            est.push(*c);
-            truth.push(quantile(coc, 0.5));
-        }
-    }
-    (quantile(est, 0.9), quantile(truth, 0.9))
+    bench_analyze::estimate_and_truth(dir).expect("estimate and truth")
 }
 
 /// Seeds 3–5 (the constants were fitted on seeds 1 and 2): the estimate is within 30 % of the
@@ -73,34 +43,9 @@ fn the_blur_estimate_is_within_30_percent_of_the_true_coc() {
     assert!(worst < 0.3, "worst relative error {:.0} %", 100.0 * worst);
 }
 
-/// The analyze stage's inputs from a synth scene's ground truth: frames (with frames.json),
-/// flow (`gt/flow_fwd`), masks (`gt/masks_left`) and the cameras with the scene's depth range
-/// as bounds.
+/// The analyze stage's inputs from a synth scene's ground truth.
 fn artifacts(scene: &Path, out: &Path) {
-    let (frames, flow, sfm, masks) = (out.join("frames"), out.join("flow"), out.join("sfm"), out.join("masks"));
-    for d in [frames.join("frames"), flow.join("flow"), sfm.clone(), masks.join("masks")] {
-        std::fs::create_dir_all(d).unwrap();
-    }
-    let mut tf: Value = serde_json::from_str(&std::fs::read_to_string(scene.join("transforms.json")).unwrap()).unwrap();
-    let sc: Value = serde_json::from_str(&std::fs::read_to_string(scene.join("scene.json")).unwrap()).unwrap();
-    let n = tf["frames"].as_array().unwrap().len();
-    let mut records = Vec::new();
-    for (i, f) in tf["frames"].as_array_mut().unwrap().iter_mut().enumerate() {
-        let name = format!("{i:06}");
-        std::fs::copy(scene.join(format!("frames/{name}.png")), frames.join(format!("frames/{name}.png"))).unwrap();
-        std::fs::copy(scene.join(format!("gt/masks_left/{name}.png")), masks.join(format!("masks/{name}.png"))).unwrap();
-        let fwd = scene.join(format!("gt/flow_fwd/{name}.npy"));
-        if fwd.exists() {
-            let a: Array3<f32> = ndarray_npy::read_npy(&fwd).unwrap();
-            ndarray_npy::write_npy(flow.join(format!("flow/{name}_fwd.npy")), &a).unwrap();
-        }
-        f["bounds"] = sc["depth_range"].clone();
-        let t = i as f64 / (n - 1) as f64;
-        records.push(json!({"file": format!("frames/{name}.png"), "source_index": i, "timestamp": t, "time": t}));
-    }
-    let (w, h) = (sc["intrinsics"]["width"].clone(), sc["intrinsics"]["height"].clone());
-    std::fs::write(frames.join("frames.json"), json!({"width": w, "height": h, "frames": records}).to_string()).unwrap();
-    std::fs::write(sfm.join("transforms.json"), tf.to_string()).unwrap();
+    bench_analyze::ground_truth_inputs(scene, out).expect("ground-truth inputs");
 }
 
 fn decisions_of(dir: &Path) -> Decisions {
