@@ -103,6 +103,11 @@ pub struct SfmParams {
     /// Camera path extent / median scene depth below which a reconstruction counts as degenerate
     /// (rotation-only or static camera).
     pub min_baseline_ratio: f64,
+    /// Before any mapping: a clip whose feature motion a pure camera rotation explains to below this
+    /// (px, median over the matches of the frames farthest apart) has no parallax, and the stage
+    /// fails at once with advice. A rotating camera measures ~0.2 px; a sideways pan over a far
+    /// wall with a few near objects can measure under 0.5 px.
+    pub min_parallax_px: f64,
     /// Growth of the moving-region masks (pixels) before features are dropped there.
     pub mask_dilate: u32,
     /// Quality gate of a rung's reconstruction (a video's camera moves smoothly, and its lens is a
@@ -142,6 +147,7 @@ impl Default for SfmParams {
             feature_min_size: 320,
             min_registered: 0.9,
             min_baseline_ratio: 0.01,
+            min_parallax_px: 0.3,
             mask_dilate: 2,
             max_path_outliers: 0.1,
             min_focal_factor: 0.4,
@@ -173,6 +179,9 @@ impl SfmParams {
         }
         if !(self.min_focal_factor >= 0.0 && self.min_focal_factor < self.max_focal_factor) {
             return bad(format!("min_focal_factor {} must be ≥ 0 and below max_focal_factor {}", self.min_focal_factor, self.max_focal_factor));
+        }
+        if !(self.min_parallax_px >= 0.0) {
+            return bad(format!("min_parallax_px {} must be ≥ 0", self.min_parallax_px));
         }
         if !(self.max_abs_k1 >= 0.0) {
             return bad(format!("max_abs_k1 {} must be ≥ 0", self.max_abs_k1));

@@ -531,7 +531,7 @@ def _run_sfm(request, pycolmap):
         extracted = {}  # (scale, features, peak) -> db path
         matched = {}  # (extraction key, matching, overlap, min matches) -> db path
         attempts, attempt_s, best, parallax = [], [], None, None
-        min_parallax = float(params.get("min_parallax_px", 0.5))
+        min_parallax = float(params["min_parallax_px"])
         for ai, rung in enumerate(ladder):
             s = _rung_settings(rung, params)
             ta = time.monotonic()
