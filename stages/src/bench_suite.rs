@@ -166,7 +166,9 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
             "flow" | "poses" => 3,
             _ => 4,
         };
-        md.push_str(&format!("### {stage}: {metric} ({better})\n\n{header}\n\n| scene | half | size×frames | d2rf | s |"));
+        md.push_str(&format!(
+            "### {stage}: {metric} ({better})\n\n{header} The d2rf column is the stage's own worker with its resolved params; the baselines are computed in the same run on the same frames; s = seconds per flow field, per frame, or per scene (poses).\n\n| scene | half | size×frames | d2rf | s |"
+        ));
         for n in &names {
             md.push_str(&format!(" {n} | s |"));
         }
