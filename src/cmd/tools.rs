@@ -168,7 +168,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
 
 pub fn export(a: ExportArgs) -> Result<ExitCode> {
     let poses = current_artifact(&a.workspace, "poses").or_else(|_| current_artifact(&a.workspace, "sfm"))?;
-    let files = d2rf_stages::poses::export_poses(&poses, &a.out)?;
+    let files = d2rf_stages::sfm::export_poses(&poses, &a.out)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({"files": files}))?);
     } else {
@@ -194,7 +194,7 @@ pub fn import(a: ImportArgs) -> Result<ExitCode> {
     let bar = progress.stage("import");
     let staging = ws.store.tmp_path("import");
     let _ = std::fs::remove_dir_all(&staging);
-    let imported = d2rf_stages::poses::import_nsff(&env, &scene, &staging, &bar)?;
+    let imported = d2rf_stages::sfm::import_nsff(&env, &scene, &staging, &bar)?;
     bar.finish();
     let digest = cache::digest_path(&scene)?;
     let mut parts = vec![("frames", Some(imported.frames.clone())), ("sfm", Some(imported.sfm.clone())), ("depth", imported.depth.clone()), ("flow", imported.flow.clone()), ("masks", imported.masks.clone())];

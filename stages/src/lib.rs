@@ -11,23 +11,26 @@ pub mod analyze;
 pub mod bench_poses;
 pub mod bench_priors;
 pub mod bench_suite;
-pub mod cameras;
+pub mod common;
 pub mod depth;
 pub mod eval;
 pub mod flow;
 pub mod frames;
 pub mod masks;
-pub mod poses;
 pub mod render;
+pub mod sfm;
 pub mod synth;
 pub mod train;
-pub mod video;
 
 /// The Python worker package and its pinned requirements, embedded (see build.rs).
 pub const WORKERS: WorkerBundle = WorkerBundle {
     requirements: include_str!("../python/requirements.txt"),
     files: include!(concat!(env!("OUT_DIR"), "/workers.rs")),
 };
+
+/// Where each embedded worker file comes from in this checkout (see build.rs).
+#[cfg(test)]
+pub(crate) const WORKER_SOURCES: &[(&str, &str)] = include!(concat!(env!("OUT_DIR"), "/worker_sources.rs"));
 
 /// Where the workers run, as `D2RF_HOME` and `D2RF_PYTHON` say (no process is started).
 pub fn python_layout() -> PythonLayout {
@@ -60,11 +63,11 @@ pub fn write_run_facts(out_dir: &std::path::Path, facts: &serde_json::Value) -> 
 pub fn all_stages() -> Vec<Box<dyn Stage>> {
     vec![
         Box::new(frames::Frames),
-        Box::new(poses::Sfm),
+        Box::new(sfm::Sfm),
         Box::new(flow::Flow),
         Box::new(depth::Depth),
         Box::new(masks::Masks),
-        Box::new(poses::Poses),
+        Box::new(sfm::Poses),
         Box::new(analyze::Analyze),
         Box::new(train::Train),
         Box::new(render::Render),

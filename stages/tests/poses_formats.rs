@@ -4,8 +4,8 @@
 
 use std::path::Path;
 
-use d2rf_stages::cameras::{CameraFrame, Cameras};
-use d2rf_stages::poses::{export_poses, match_cameras_to_frames, FramesMeta};
+use d2rf_stages::common::cameras::{CameraFrame, Cameras};
+use d2rf_stages::sfm::{export_poses, match_cameras_to_frames, FramesMeta};
 use ndarray::Array2;
 use serde_json::json;
 

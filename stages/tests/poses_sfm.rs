@@ -8,8 +8,8 @@ use std::sync::OnceLock;
 
 use d2rf_pipeline::{Progress, PythonEnv, Stage, StageError};
 use d2rf_stages::bench_poses::pose_errors;
-use d2rf_stages::cameras::Cameras;
-use d2rf_stages::poses::{import_nsff, Poses, Sfm};
+use d2rf_stages::common::cameras::Cameras;
+use d2rf_stages::sfm::{import_nsff, Poses, Sfm};
 use serde_json::{json, Value};
 
 mod common;
@@ -30,7 +30,7 @@ fn run_stage(e: &Env, stage: &dyn Stage, params: Value, inputs: &[(&str, &Path)]
 /// A test scene (frames/, frames.json, GT transforms.json; masks/ when moving).
 fn scene(e: &Env, dir: &Path, scene: Value) {
     let req = json!({"params": {"mode": "make_test_scene", "scene": scene}, "inputs": {}, "files": {}, "out_dir": dir});
-    e.env.run_worker("poses", &req, &Progress::hidden(), None).expect("make scene");
+    e.env.run_worker("sfm", &req, &Progress::hidden(), None).expect("make scene");
 }
 
 fn summary(dir: &Path) -> Value {
@@ -227,7 +227,7 @@ for i in range(6):
     assert!(ms["moving_fraction"].as_f64().unwrap() > 0.01);
     // Export of the imported poses reproduces the LLFF rows (bounds from the file).
     let ex = dir.path().join("export");
-    d2rf_stages::poses::export_poses(&r.sfm, &ex).unwrap();
+    d2rf_stages::sfm::export_poses(&r.sfm, &ex).unwrap();
     let a = Cameras::read_poses_bounds(&ex.join("poses_bounds.npy")).unwrap();
     assert_eq!(a.bounds, big.bounds);
 }

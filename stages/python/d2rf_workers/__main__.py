@@ -6,7 +6,7 @@ import traceback
 from .protocol import WorkerError, read_request, write_result
 
 # Each worker is a module exposing run(request) -> dict. Keep this list in step with the files.
-WORKERS = {"env", "frames", "poses", "depth", "flow", "masks", "metrics", "bench_priors", "synth_photos"}
+WORKERS = {"env", "frames", "sfm", "depth", "flow", "masks", "metrics", "bench_priors", "synth_photos"}
 
 
 def main(argv):

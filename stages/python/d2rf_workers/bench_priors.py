@@ -3,7 +3,7 @@
 Request params:
   what     "flow" | "depth" | "masks" | "make_scene"
   scenes   synthetic scene dirs in the ``d2rf synth`` layout (frames/, frames.json, transforms.json,
-           gt/...); when empty, scenes are generated with vision_synth into out_dir/scenes
+           gt/...); when empty, scenes are generated with common.synth into out_dir/scenes
   sizes    [[w, h], …] of generated scenes (default [[192,108],[480,270]])
   frames   frames per generated scene (default 8)
   methods  flow configs to compare (default: see FLOW_CONFIGS)
@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_io import Cameras, cv2, load_cameras, load_frames, write_json, save_png, flow_to_rgb
+from .common.io import Cameras, cv2, load_cameras, load_frames, write_json, save_png, flow_to_rgb
 
 MEDIUM = {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride": 3, "grad_iters": 25,
           "var_iters": 5}
@@ -29,7 +29,7 @@ MEDIUM = {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride"
 FILL = (5.0, 8.0, 0.5, 256)
 # the previous default's fill: pixels failing NSFF's check only, solved at the frames' size
 FILL_NSFF = (5.0, 8.0, None, 0)
-# name: (method, dis settings (None = vision_flow.FLOW_DIS_DEFAULTS), scale, fill (None = no fill))
+# name: (method, dis settings (None = common.flow.FLOW_DIS_DEFAULTS), scale, fill (None = no fill))
 FLOW_CONFIGS = {
     "dis-medium": ("dis", MEDIUM, 1.0, None),
     "dis-medium + fill": ("dis", MEDIUM, 1.0, FILL),
@@ -68,9 +68,9 @@ def _timeit_vs(fn, base, reps=5):
 
 def _flow_fn(name):
     """fn(a, b) -> flow a→b. With a fill, fn does what the flow stage does per pair: forward and
-    backward flow, both consistency masks and both fills (vision_flow.check_and_fill), and returns the
+    backward flow, both consistency masks and both fills (common.flow.check_and_fill), and returns the
     filled forward flow: its time is the stage's time per pair for both directions."""
-    from .vision_flow import DIS_DEFAULTS, FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
+    from .common.flow import DIS_DEFAULTS, FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
     if name not in FLOW_CONFIGS:
         raise WorkerError(f"bench: unknown flow config {name!r} (known: {sorted(FLOW_CONFIGS)})")
     method, dis, scale, fill = FLOW_CONFIGS[name]
@@ -93,7 +93,7 @@ def motorcycle():
 
 
 def scene_dirs(p, out):
-    from .vision_synth import make_scene
+    from .common.synth import make_scene
     if p.get("scenes"):
         return list(p["scenes"])
     dirs = []
@@ -397,7 +397,7 @@ def triangulated_depth(imgs, cams):
     triangulated per pixel with the cameras, kept where it is well conditioned (leverage ≥ 0.5 px per
     unit inverse depth, epipolar residual < 1.5 px, in front) and densified by the same edge-aware
     fill the depth stage uses."""
-    from .vision_geom import fill_edge_aware, triangulate
+    from .common.geom import fill_edge_aware, triangulate
     medium = _flow_fn("dis-medium")
     out = []
     for i in range(len(imgs)):
@@ -615,7 +615,7 @@ def run(request):
     what = p.get("what")
     cv2().setNumThreads(0)
     if what == "make_scene":
-        from .vision_synth import make_scene
+        from .common.synth import make_scene
         return make_scene(out, n=int(p.get("frames", 8)), w=int(p.get("w", 192)), h=int(p.get("h", 108)),
                           seed=int(p.get("seed", 0)), blur=float(p.get("blur", 1.5)))
     fn = {"flow": bench_flow, "depth": bench_depth, "masks": bench_masks, "suite": bench_suite,

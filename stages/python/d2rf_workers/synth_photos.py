@@ -9,7 +9,7 @@ import os
 import numpy as np
 
 from .protocol import WorkerError
-from .vision_io import cv2
+from .common.io import cv2
 
 
 def run(request):

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::blur::{self, quantile};
-use crate::cameras::Cameras;
+use crate::common::cameras::Cameras;
 use crate::frames::FramesIndex;
 
 /// How blurred the frames are, as a CoC radius (px).

@@ -10,7 +10,7 @@ use ndarray::Array2;
 use serde::Serialize;
 
 use super::{depth_absrel_scale_shift, flow_epe, mask_iou, read_mask, read_npy2, read_npy3, ate_sim3, Result};
-use crate::cameras::Cameras;
+use crate::common::cameras::Cameras;
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct RunScores {

@@ -13,7 +13,7 @@ use d2rf_pipeline::{Progress, Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
-use crate::cameras::Cameras;
+use crate::common::cameras::Cameras;
 
 pub struct Render;
 
@@ -80,7 +80,7 @@ impl Stage for Render {
                 let dir = ctx.out_dir.join(format!("{name}_frames"));
                 render_views(&model, &views, &dir, None, p.chunk, ctx.progress)?;
                 let mp4 = ctx.out_dir.join(format!("{name}.mp4"));
-                videos[name] = match crate::video::find_ffmpeg().and_then(|ff| crate::video::encode_mp4(&ff, &dir, p.fps, &mp4)) {
+                videos[name] = match crate::common::video::find_ffmpeg().and_then(|ff| crate::common::video::encode_mp4(&ff, &dir, p.fps, &mp4)) {
                     Ok(()) => json!(format!("{name}.mp4")),
                     Err(e) => json!(format!("no mp4 ({e}); frames in {name}_frames/")),
                 };

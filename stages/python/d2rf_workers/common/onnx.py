@@ -28,8 +28,8 @@ import os
 
 import numpy as np
 
-from .protocol import WorkerError, log
-from .vision_io import cv2
+from ..protocol import WorkerError, log
+from .io import cv2
 
 IMAGENET_MEAN = [0.485, 0.456, 0.406]
 IMAGENET_STD = [0.229, 0.224, 0.225]
@@ -319,7 +319,7 @@ class OnnxModel:
 
     def flow(self, rgb_a, rgb_b, what):
         """Flow a→b (H×W×2 float32 pixels at frame size)."""
-        from .vision_io import resize_flow
+        from .io import resize_flow
         h, w = rgb_a.shape[:2]
         size = self.input_size(w, h)
         a, b = self.preprocess(rgb_a, size), self.preprocess(rgb_b, size)

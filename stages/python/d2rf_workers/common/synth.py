@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-from .vision_io import GL_TO_CV, cv2, save_npy, save_png, write_json
+from .io import GL_TO_CV, cv2, save_npy, save_png, write_json
 
 
 def _texture(rng, size=512):

@@ -9,7 +9,7 @@ Modes (``params["mode"]``):
   255 = moving; features there are dropped).
 - ``"triangulate"``: cameras are known (``params["cameras"]``, as in the result below); only the points
   are triangulated, for ``points.ply`` and the per-frame depth bounds of ``poses_bounds.npy``.
-- ``"import_nsff"``: converts an NSFF/D²RF scene folder (see poses_nsff.py).
+- ``"import_nsff"``: converts an NSFF/D²RF scene folder (see nsff.py).
 
 Result (stdout): ``{"camera": {...}, "frames": [{"file_path", "c2w", "time", "bounds"}],
 "unregistered": [...], "summary": {...}}``; cameras are camera-to-world with OpenGL axes in the world
@@ -105,13 +105,13 @@ def run(request):
     params = request.get("params", {})
     mode = params.get("mode", "sfm")
     if mode == "import_nsff":
-        from . import poses_nsff
+        from . import sfm_nsff
 
-        return poses_nsff.run(request)
-    if mode == "make_test_scene":  # for tests and benches: poses_testscene.make(**params["scene"])
-        from . import poses_testscene
+        return sfm_nsff.run(request)
+    if mode == "make_test_scene":  # for tests and benches: sfm_testscene.make(**params["scene"])
+        from . import sfm_testscene
 
-        poses_testscene.make(request["out_dir"], **params.get("scene", {}))
+        sfm_testscene.make(request["out_dir"], **params.get("scene", {}))
         return {"out_dir": request["out_dir"]}
     import pycolmap
 

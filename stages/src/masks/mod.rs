@@ -9,7 +9,7 @@
 //! flows itself with DIS): the flow to each neighbour is triangulated against the poses and a static
 //! point must give one inverse depth from all of them; motion along the epipolar lines (a sideways
 //! object and a sideways camera), which the two-frame checks cannot see, shows up at the far
-//! neighbours (see `vision_multiview.py`). The score map is smoothed edge-aware with the frame as the
+//! neighbours (see `common/multiview.py`). The score map is smoothed edge-aware with the frame as the
 //! guide (`refine_lambda`, fast global smoother) before the threshold, which snaps the masks to edges.
 //! Writes `masks/000000.png` (255 = moving), `colmap_masks/<frame file>.png` (COLMAP's convention:
 //! 0 = ignore features, so moving = 0), `preview/000000.png`, `summary.json` (`moving_fraction` = mean

@@ -286,7 +286,7 @@ mod tests {
     /// Every scalar default the Python worker reads with `params.get("key", default)` equals the Rust one.
     #[test]
     fn python_defaults_agree() {
-        let py = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/python/d2rf_workers/depth.py")).unwrap();
+        let py = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/src/depth/worker.py")).unwrap();
         let rust = serde_json::to_value(DepthParams::default()).unwrap();
         let mut checked = 0;
         for (k, v) in rust.as_object().unwrap() {
@@ -315,14 +315,15 @@ mod tests {
     /// other version of depth.py computes, unlike a bench run from the sources.
     #[test]
     fn embedded_workers_are_this_checkouts() {
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("python");
+        let root = env!("CARGO_MANIFEST_DIR");
         let mut stale = vec![];
         for (rel, text) in crate::WORKERS.files {
-            let disk = std::fs::read_to_string(root.join(rel)).unwrap_or_default();
-            if disk != *text {
+            let source = crate::WORKER_SOURCES.iter().find(|(r, _)| r == rel).map(|(_, s)| *s).unwrap_or_default();
+            let disk = std::fs::read_to_string(source).unwrap_or_default();
+            if !source.starts_with(root) || disk != *text {
                 stale.push(*rel);
             }
         }
-        assert!(stale.is_empty(), "the embedded {stale:?} differ from {} (stale build script output: `cargo clean -p d2rf-stages`)", root.display());
+        assert!(stale.is_empty(), "the embedded {stale:?} differ from {root} (stale build script output: `cargo clean -p d2rf-stages`)");
     }
 }

@@ -1,7 +1,7 @@
 """Multi-view evidence from dense flow against known poses, shared by the depth and masks workers.
 
 For a reference frame i and neighbours j = i ± k (k in ``offsets``, e.g. 1, 2, 4, 8), the flow i→j
-is triangulated into inverse depth ρ_j along the epipolar line (vision_geom.triangulate). A static
+is triangulated into inverse depth ρ_j along the epipolar line (common.geom.triangulate). A static
 point gives the same ρ from every neighbour; a moving one does not, and — the case two-frame
 epipolar checks are blind to, motion along the epipolar lines (a sideways object seen by a sideways
 camera) — its disagreement grows with the baseline, so the far neighbours carry the evidence.
@@ -20,9 +20,9 @@ import threading
 
 import numpy as np
 
-from .vision_flow import ClassicalFlow
-from .vision_geom import fill_edge_aware, triangulate
-from .vision_io import consistency_mask, pixel_grid
+from .flow import ClassicalFlow
+from .geom import fill_edge_aware, triangulate
+from .io import consistency_mask, pixel_grid
 
 DEFAULT_OFFSETS = (1, 2, 4, 8)
 

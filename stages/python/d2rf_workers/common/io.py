@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from .protocol import WorkerError, log, progress
+from ..protocol import WorkerError, log, progress
 
 
 def cv2():

@@ -1,7 +1,7 @@
 """depth worker: per-frame disparity (relative inverse depth) at training resolution.
 
 Two paths:
-- ``onnx``: a user's monocular depth model (MiDaS / DPT / Depth-Anything exports; see vision_onnx for
+- ``onnx``: a user's monocular depth model (MiDaS / DPT / Depth-Anything exports; see common.onnx for
   the I/O contract and pre-processing). Confidence = 1.
 - ``classical`` (no model): multi-view triangulation from dense flow and the SfM poses. For each frame and
   each neighbour at the offsets ±``offsets`` (default 1, 2, 4, 8) it computes flow both ways, keeps
@@ -10,12 +10,12 @@ Two paths:
   fuses the neighbours (after a gate around the weighted median, their weighted ``fuse_quantile``-th
   quantile, default 0.1: next to a depth edge the background's flow is pulled towards the foreground's,
   so there the neighbours' values are biased near; < 0 = the weighted mean). Pixels that the
-  multi-view check (vision_multiview.motion_score) finds moving are left out and filled from their
+  multi-view check (common.multiview.motion_score) finds moving are left out and filled from their
   surroundings (``fill_lambda_moving``); with ``moving_fill = ring`` (default) each connected moving
   region is then blended (``moving_ring_weight`` 0.5) towards one value, the ``moving_ring_percentile``-th
   percentile of the disparity on the static ring around it (a mover occludes its surroundings and stands on the ground it touches: its nearest
   static neighbours share its depth). For sideways baselines with a median parallax ≥
-  ``stereo_min_disparity_px``, SGBM on the pair rectified with the relative pose (vision_geom.stereo_rho:
+  ``stereo_min_disparity_px``, SGBM on the pair rectified with the relative pose (common.geom.stereo_rho:
   3-way, colour, block ``stereo_block``, padded so the left border is matched, values below
   ``stereo_min_disparity_frac`` × the flow's 0.5th-percentile disparity dropped) replaces the
   triangulation where it has a value; its holes (occlusions, no texture) are filled along the rectified
@@ -36,10 +36,10 @@ import warnings
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_geom import fill_edge_aware, median_filter, sideways, stereo_rho
-from .vision_multiview import (FlowCache, motion_score, neighbours, observe, refine_score, weighted_median,
+from .common.geom import fill_edge_aware, median_filter, sideways, stereo_rho
+from .common.multiview import (FlowCache, motion_score, neighbours, observe, refine_score, weighted_median,
                                weighted_quantile)
-from .vision_io import (check_finite, consistency_mask, disparity_to_rgb, load_bounds, load_cameras,
+from .common.io import (check_finite, consistency_mask, disparity_to_rgb, load_bounds, load_cameras,
                         load_frames, n_threads, parallel_map, save_npy, save_png, set_cv_threads, stem,
                         write_json, write_run_facts)
 
@@ -50,7 +50,7 @@ def ring_fill(filled, moving, ring_px, pct, weight=1.0):
     """Each connected moving region is blended (weight) towards one value: the pct-th percentile of the
     disparity on the static ring around it (ring_px wide). A moving object occludes its surroundings and touches the ground it
     stands on, so the nearest of its static neighbours (high disparity percentile) is its own depth."""
-    from .vision_io import cv2
+    from .common.io import cv2
     c = cv2()
     n, lab = c.connectedComponents(moving.astype(np.uint8), connectivity=8)
     out = filled.copy()
@@ -72,7 +72,7 @@ def temporal_fuse(disps, movings, keeps, cams, offsets, tol):
     pixels of frame j are not used; pixels of frame i in ``keeps`` (moving, or from SGBM) keep their own
     value. The fused flow's errors differ from frame to frame (other neighbours, other defocus), the
     scene does not."""
-    from .vision_io import cv2, pixel_grid
+    from .common.io import cv2, pixel_grid
     c = cv2()
     n = len(disps)
     h, w = disps[0].shape
@@ -292,7 +292,7 @@ def run(request):
     if method == "onnx":
         if not model:
             raise WorkerError(f"{STAGE}: depth.method=onnx needs a model (--depth-model FILE.onnx)")
-        from .vision_onnx import OnnxModel
+        from .common.onnx import OnnxModel
         m = OnnxModel(model, "depth", STAGE, p.get("onnx") or {}, p.get("providers"), threads=n_threads(threads))
         log(f"{STAGE}: ONNX model {m.describe()}")
         summary["model"] = m.describe()

@@ -4,18 +4,18 @@ Request params (defaults in stages/src/flow.rs):
   method   "auto" (ONNX when a flow model is given, else "dis") | "onnx" | "dis" | "farneback" |
            "deepflow" | "rlof" | "tvl1"
   scale    compute classical flow at scale × the frames' size (vectors are rescaled back)
-  dis      DIS settings (see vision_flow.DIS_DEFAULTS); the given keys override
-           vision_flow.FLOW_DIS_DEFAULTS (DIS medium + a full-resolution variational refinement)
+  dis      DIS settings (see common.flow.DIS_DEFAULTS); the given keys override
+           common.flow.FLOW_DIS_DEFAULTS (DIS medium + a full-resolution variational refinement)
   consistency_alpha, consistency_beta   NSFF's check |f + b(x+f)| < α(|f| + |b(x+f)|) + β
   onnx     {input_size, multiple_of, mean, std, scale, color, layout, output_name}: null = from the
-           model's metadata, else RAFT-style defaults (see vision_onnx)
+           model's metadata, else RAFT-style defaults (see common.onnx)
   providers   onnxruntime execution providers, in order of preference
   threads  worker threads (0 = all cores)
   previews write colour-wheel PNGs
   fill_inconsistent, fill_lambda, fill_sigma, fill_max_error_px, fill_width   replace the flow of the
            pixels whose forward-backward error |f + b(x+f)| is ≥ fill_max_error_px (or that leave the
            view) by an edge-aware fill of the kept flow, solved on a grid ≤ fill_width px wide
-           (vision_flow.fill_inconsistent); the saved masks are still NSFF's check
+           (common.flow.fill_inconsistent); the saved masks are still NSFF's check
 Output (out_dir):
   flow/000000_fwd.npy  (frame 0→1), flow/000001_bwd.npy (frame 1→0): H×W×2 float32 pixels
   flow/000000_fwd_mask.png, flow/000001_bwd_mask.png: 255 = forward-backward consistent
@@ -28,8 +28,8 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_flow import FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
-from .vision_io import (check_finite, flow_to_rgb, load_frames, save_npy, save_png,
+from .common.flow import FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
+from .common.io import (check_finite, flow_to_rgb, load_frames, save_npy, save_png,
                         set_cv_threads, parallel_map, stem, write_json, write_run_facts, n_threads)
 
 STAGE = "flow"
@@ -44,7 +44,7 @@ def make_flow_fn(params, files, threads):
     if method == "onnx":
         if not model:
             raise WorkerError(f"{STAGE}: flow.method=onnx needs a model (--flow-model FILE.onnx)")
-        from .vision_onnx import OnnxModel
+        from .common.onnx import OnnxModel
         m = OnnxModel(model, "flow", STAGE, params.get("onnx") or {}, params.get("providers"),
                       threads=n_threads(threads))
         log(f"{STAGE}: ONNX model {m.describe()}")

@@ -15,7 +15,7 @@ For frame i and each neighbour j = i±1 with a flow (flow artifact) and a pose (
    passed the forward-backward check; the scores of both neighbours are max-combined (as NSFF does).
    Multi-view evidence (``multiview_offsets``, default ±1, 2, 4, 8; flows computed here with DIS):
    the flow to every such neighbour is triangulated against the poses; a static point gives one
-   inverse depth from all of them (vision_multiview.motion_score: disagreement with the weighted
+   inverse depth from all of them (common.multiview.motion_score: disagreement with the weighted
    median, min over past/future sides, fused depth behind the camera). It sees motion along the
    epipolar lines that the two-frame checks cannot; max-combined with them (``pair_evidence``).
    The score map is smoothed edge-aware with the frame as guide (``refine_lambda``, FGS).
@@ -34,9 +34,9 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_geom import fundamental, project, sampson, triangulate
-from .vision_multiview import FlowCache, motion_score, neighbours, observe, refine_score
-from .vision_io import (cv2, load_bounds, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
+from .common.geom import fundamental, project, sampson, triangulate
+from .common.multiview import FlowCache, motion_score, neighbours, observe, refine_score
+from .common.io import (cv2, load_bounds, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
                         write_json, write_run_facts, n_threads)
 
 STAGE = "masks"
@@ -230,7 +230,7 @@ def run(request):
         p["_rho_max"] = float(1.0 / (0.5 * b[:, 0].min())) if b is not None and b[:, 0].min() > 0 else None
     seg = None
     if files.get("seg_model"):
-        from .vision_onnx import OnnxModel
+        from .common.onnx import OnnxModel
         seg = OnnxModel(files["seg_model"], "seg", STAGE, p.get("seg") or {}, p.get("providers"),
                         threads=n_threads(threads))
         log(f"{STAGE}: segmentation model {seg.describe()}")

@@ -6,8 +6,8 @@ at another resolution and rescales the vectors (u·W/w, v·H/h).
 """
 import numpy as np
 
-from .protocol import WorkerError
-from .vision_io import cv2, resize_flow
+from ..protocol import WorkerError
+from .io import cv2, resize_flow
 
 METHODS = ("dis", "farneback", "deepflow", "rlof", "tvl1")
 
@@ -140,7 +140,7 @@ def _grid2(h, w):
 
 def consistency_masks(f, b, alpha=0.5, beta=0.5, max_error=None):
     """Forward-backward check of ``f`` (i→j) given ``b`` (j→i) with one warp (OpenCV ops), returning
-    ``(ok, strict)``: ``ok`` is vision_io.consistency_mask (NSFF's ``|f + b(x+f)| < α(|f| + |b(x+f)|) + β``,
+    ``(ok, strict)``: ``ok`` is common.io.consistency_mask (NSFF's ``|f + b(x+f)| < α(|f| + |b(x+f)|) + β``,
     false out of view), ``strict`` is ``|f + b(x+f)| < max_error`` in view (None when max_error is None)."""
     c = cv2()
     h, w = f.shape[:2]

@@ -16,7 +16,7 @@ use ndarray::{Array2, Array3};
 use serde_json::Value;
 
 use crate::analyze::Decisions;
-use crate::cameras::Cameras;
+use crate::common::cameras::Cameras;
 use crate::frames::FramesIndex;
 
 pub struct Train;

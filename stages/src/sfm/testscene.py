@@ -5,7 +5,7 @@ one only needs exact cameras, so each plane is an exact homography of a texture.
 layout as `d2rf synth`: ``OUT/frames/000000.png…``, ``OUT/frames.json`` and ``OUT/transforms.json``
 (ground-truth cameras, nerfstudio convention: camera-to-world, OpenGL axes).
 
-    python -c "from d2rf_workers.poses_testscene import make; make('/tmp/scene', 24, 192, 108)"
+    python -c "from d2rf_workers.sfm_testscene import make; make('/tmp/scene', 24, 192, 108)"
 
 Kinds: ``"parallax"`` (sideways motion, the normal case), ``"rotation"`` (camera turns in place),
 ``"static"`` (camera does not move). ``moving=True`` adds an object that moves across the scene and

@@ -9,7 +9,7 @@ and |b_xy − q·b_z| / r_z is the parallax in pixels per unit of ρ (the triang
 """
 import numpy as np
 
-from .vision_io import pixel_grid
+from .io import pixel_grid
 
 
 def rays(K_i, K_j, R, h, w):
@@ -79,7 +79,7 @@ def sampson(flow, F):
 
 def fill_edge_aware(guide_rgb, value, weight, lam=200.0, sigma=12.0):
     """Confidence-weighted, edge-aware smoothing/hole filling: FGS(v·w) / FGS(w) guided by the image."""
-    from .vision_io import cv2
+    from .io import cv2
     c = cv2()
     v = np.nan_to_num(value).astype(np.float32)
     wt = np.clip(np.nan_to_num(weight), 0, None).astype(np.float32)
@@ -100,7 +100,7 @@ def median_filter(d, radius):
     """Median of a positive map over (2·radius+1)² windows. OpenCV's median has large windows only for
     8-bit images, so the map is quantised to 256 levels of its log range first (steps of
     log(max/min)/255, e.g. 0.6 % for a 5:1 range); the result is exact up to that step."""
-    from .vision_io import cv2
+    from .io import cv2
     c = cv2()
     d = np.asarray(d, np.float32)
     ok = np.isfinite(d) & (d > 0)
@@ -130,7 +130,7 @@ def sgbm_pair(left, right, max_disp_px, block=3, uniqueness=15, lr_tol=-1.0, min
     consistency check (the right image's disparity from the matching right matcher) also drops pixels
     whose two disparities differ by more than lr_tol px. Returns (d with NaN holes, d with its holes
     filled by scanline_fill)."""
-    from .vision_io import cv2
+    from .io import cv2
     c = cv2()
     h, w = left.shape[:2]
     nd = int(16 * np.ceil(max(16.0, 1.25 * float(max_disp_px) + 8) / 16))
@@ -171,7 +171,7 @@ def stereo_rho(img_i, img_j, K_i, K_j, R, t, max_disp_px, block=3, uniqueness=15
     """Inverse depth of frame i (camera-i units of t) from OpenCV SGBM (sgbm_pair) on the pair rectified
     with the relative pose (cv2.stereoRectify; X_j = R X_i + t), for sideways baselines. Returns
     (ρ with NaN where SGBM has no value, ρ with those holes filled from the background side), or None."""
-    from .vision_io import cv2
+    from .io import cv2
     c = cv2()
     h, w = img_i.shape[:2]
     z5 = np.zeros(5)

@@ -22,7 +22,7 @@ use d2rf_pipeline::{PythonEnv, Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
-use crate::cameras::{CameraFrame, Cameras};
+use crate::common::cameras::{CameraFrame, Cameras};
 
 /// The files of a poses artifact.
 pub const POSE_FILES: &[&str] = &["transforms.json", "poses_bounds.npy", "points.ply", "summary.json"];
@@ -227,7 +227,7 @@ impl FramesMeta {
             serde_json::from_str(&text).map_err(|e| StageError::Internal(format!("{}: not a frames.json: {e}", path.display())))?;
         let n = m.frames.len();
         for (i, f) in m.frames.iter_mut().enumerate() {
-            f.time.get_or_insert(crate::cameras::default_time(i, n));
+            f.time.get_or_insert(crate::common::cameras::default_time(i, n));
         }
         Ok(m)
     }
@@ -350,7 +350,7 @@ fn moving_fraction(masks_dir: &Path) -> Result<Option<f64>, StageError> {
 /// Runs the SfM worker and writes the artifact.
 fn run_sfm_pass(ctx: &StageContext, frames: &FramesMeta, p: &SfmParams, masked: bool, extra: Value) -> Result<(), StageError> {
     let t0 = std::time::Instant::now();
-    let result = ctx.run_worker("poses", &p.worker_params(masked))?;
+    let result = ctx.run_worker("sfm", &p.worker_params(masked))?;
     let cams = cameras_from_worker(&result, frames)?;
     let mut summary = result.get("summary").cloned().unwrap_or_else(|| json!({}));
     summary["params"] = serde_json::to_value(p).expect("params serialise");
@@ -403,7 +403,7 @@ pub fn write_pose_files(dir: &Path, cams: &Cameras, summary: &Value) -> Result<(
     write_json(&dir.join("summary.json"), summary)
 }
 
-fn internal(e: crate::cameras::CamerasError) -> StageError {
+fn internal(e: crate::common::cameras::CamerasError) -> StageError {
     StageError::Internal(e.to_string())
 }
 
@@ -426,7 +426,7 @@ fn import_poses(ctx: &StageContext, file: &Path, frames: &FramesMeta, p: &SfmPar
                          "feature_min_size": p.feature_min_size, "peak_threshold": p.peak_threshold,
                          "max_num_features": p.max_num_features, "overlap": p.overlap,
                          "num_threads": p.num_threads});
-        match ctx.run_worker("poses", &req) {
+        match ctx.run_worker("sfm", &req) {
             Ok(r) => {
                 let b: Option<Vec<Option<[f64; 2]>>> = r.get("bounds").and_then(|b| serde_json::from_value(b.clone()).ok());
                 if let Some(b) = b.filter(|b| b.len() == cams.frames.len() && b.iter().all(Option::is_some)) {
@@ -557,7 +557,7 @@ pub fn import_nsff(env: &PythonEnv, scene_dir: &Path, out_root: &Path, progress:
         return Err(StageError::input(&pb, "no such file: an NSFF scene folder has poses_bounds.npy"));
     }
     let req = json!({"params": {"mode": "import_nsff", "scene_dir": scene_dir}, "inputs": {}, "files": {}, "out_dir": out_root});
-    let report = env.run_worker("poses", &req, progress, None)?;
+    let report = env.run_worker("sfm", &req, progress, None)?;
     let frames_dir = out_root.join("frames");
     let frames = FramesMeta::read(&frames_dir)?;
     // The worker wrote the rows of the imported frames (D²RF interleaves left/right views).

@@ -1,0 +1,4 @@
+//! Helpers more than one stage uses; a stage never imports another stage's module for them.
+
+pub mod cameras;
+pub mod video;
