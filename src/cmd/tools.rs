@@ -168,7 +168,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
 
 pub fn export(a: ExportArgs) -> Result<ExitCode> {
     let poses = current_artifact(&a.workspace, "poses").or_else(|_| current_artifact(&a.workspace, "sfm"))?;
-    let files = d2rf_stages::sfm::export_poses(&poses, &a.out)?;
+    let files = d2rf_stages::common::pose_files::export_poses(&poses, &a.out)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({"files": files}))?);
     } else {

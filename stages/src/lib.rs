@@ -1,26 +1,44 @@
-//! d2rf's concrete stages, each one file implementing the engine's [`Stage`] interface, plus
-//! the tools that measure them (`synth`, `eval`, benches).
+//! d2rf's concrete stages, one folder each (`src/<stage>/`: the [`Stage`] impl, its params, its
+//! artifact's reader, its Python worker), the helpers they share ([`common`]), and the tools that
+//! measure them (`synth`, `eval`, benches).
 //!
-//! [`graph`] is the pipeline: the stages and their order. [`presets`] are named param sets.
+//! `stages!` is the registry, [`graph`] the pipeline built from it. [`presets`] are named param sets.
 //! [`WORKERS`] is the Python worker package embedded in the binary.
 
 use d2rf_pipeline::{Graph, Preset, Progress, PythonEnv, PythonLayout, Stage, WorkerBundle, WorkerError};
 use serde_json::json;
 
-pub mod analyze;
 pub mod bench_poses;
 pub mod bench_priors;
 pub mod bench_suite;
 pub mod common;
-pub mod depth;
 pub mod eval;
-pub mod flow;
-pub mod frames;
-pub mod masks;
-pub mod render;
-pub mod sfm;
 pub mod synth;
-pub mod train;
+
+/// The registry: each line names a stage folder's module and its stage, and puts the stage into
+/// the pipeline (the engine orders the stages by their inputs). Adding a stage is a folder and a line.
+macro_rules! stages {
+    ($($module:ident::$stage:ident),* $(,)?) => {
+        $(pub mod $module;)*
+
+        /// Every stage of the pipeline, as the registry lists them.
+        pub fn all_stages() -> Vec<Box<dyn Stage>> {
+            vec![$(Box::new($module::$stage)),*]
+        }
+    };
+}
+
+stages! {
+    frames::Frames,
+    sfm::Sfm,
+    flow::Flow,
+    depth::Depth,
+    masks::Masks,
+    poses::Poses,
+    analyze::Analyze,
+    train::Train,
+    render::Render,
+}
 
 /// The Python worker package and its pinned requirements, embedded (see build.rs).
 pub const WORKERS: WorkerBundle = WorkerBundle {
@@ -57,21 +75,6 @@ pub(crate) fn check_params<P: serde::de::DeserializeOwned>(stage: &str, params: 
 pub fn write_run_facts(out_dir: &std::path::Path, facts: &serde_json::Value) -> Result<(), d2rf_pipeline::StageError> {
     let path = out_dir.join(d2rf_pipeline::cache::RUN_FACTS);
     std::fs::write(&path, serde_json::to_vec_pretty(facts).expect("JSON serialises")).map_err(|e| d2rf_pipeline::StageError::io(format!("writing {}", path.display()), e))
-}
-
-/// Every stage of the pipeline (the engine orders them by their inputs).
-pub fn all_stages() -> Vec<Box<dyn Stage>> {
-    vec![
-        Box::new(frames::Frames),
-        Box::new(sfm::Sfm),
-        Box::new(flow::Flow),
-        Box::new(depth::Depth),
-        Box::new(masks::Masks),
-        Box::new(sfm::Poses),
-        Box::new(analyze::Analyze),
-        Box::new(train::Train),
-        Box::new(render::Render),
-    ]
 }
 
 /// The pipeline's stage graph.

@@ -5,7 +5,9 @@
 use std::path::Path;
 
 use d2rf_stages::common::cameras::{CameraFrame, Cameras};
-use d2rf_stages::sfm::{export_poses, match_cameras_to_frames, FramesMeta};
+use d2rf_stages::common::pose_files::export_poses;
+use d2rf_stages::frames::FramesIndex;
+use d2rf_stages::sfm::match_cameras_to_frames;
 use ndarray::Array2;
 use serde_json::json;
 
@@ -167,10 +169,10 @@ fn rescale_uniform_only() {
     assert!(e.contains("192x108") && e.contains("192x192"), "{e}");
 }
 
-fn frames_meta(dir: &Path, n: usize, w: u32, h: u32) -> FramesMeta {
+fn frames_meta(dir: &Path, n: usize, w: u32, h: u32) -> FramesIndex {
     let frames: Vec<_> = (0..n).map(|i| json!({"file": format!("frames/{i:06}.png"), "source_index": i, "timestamp": i as f64 / 30.0, "time": i as f64 / (n - 1) as f64})).collect();
     std::fs::write(dir.join("frames.json"), json!({"width": w, "height": h, "frames": frames}).to_string()).unwrap();
-    FramesMeta::read(dir).unwrap()
+    FramesIndex::read(dir).unwrap()
 }
 
 #[test]

@@ -9,7 +9,8 @@ use std::sync::OnceLock;
 use d2rf_pipeline::{Progress, PythonEnv, Stage, StageError};
 use d2rf_stages::bench_poses::pose_errors;
 use d2rf_stages::common::cameras::Cameras;
-use d2rf_stages::sfm::{import_nsff, Poses, Sfm};
+use d2rf_stages::poses::Poses;
+use d2rf_stages::sfm::{import_nsff, Sfm};
 use serde_json::{json, Value};
 
 mod common;
@@ -227,7 +228,7 @@ for i in range(6):
     assert!(ms["moving_fraction"].as_f64().unwrap() > 0.01);
     // Export of the imported poses reproduces the LLFF rows (bounds from the file).
     let ex = dir.path().join("export");
-    d2rf_stages::sfm::export_poses(&r.sfm, &ex).unwrap();
+    d2rf_stages::common::pose_files::export_poses(&r.sfm, &ex).unwrap();
     let a = Cameras::read_poses_bounds(&ex.join("poses_bounds.npy")).unwrap();
     assert_eq!(a.bounds, big.bounds);
 }

@@ -1,4 +1,7 @@
 //! Helpers more than one stage uses; a stage never imports another stage's module for them.
 
 pub mod cameras;
+pub mod onnx;
+pub mod opencv;
+pub mod pose_files;
 pub mod video;

@@ -27,7 +27,8 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::flow::{check_model_file, default_providers, DisParams, OnnxParams};
+use crate::common::onnx::{check_model_file, default_providers, OnnxParams};
+use crate::common::opencv::DisParams;
 
 pub struct Depth;
 

@@ -11,137 +11,8 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Deserializer, Serialize};
 use serde_json::Value;
 
-/// OpenCV DIS optical flow settings (OpenCV's names), and an optional full-resolution variational
-/// refinement of DIS's result (OpenCV's `VariationalRefinement`, with DIS's `var_*` weights).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(default, deny_unknown_fields)]
-pub struct DisParams {
-    /// Starting preset the other settings modify: ultrafast | fast | medium.
-    pub preset: String,
-    /// Finest pyramid level used (0 = full resolution).
-    pub finest_scale: u32,
-    pub patch_size: u32,
-    pub patch_stride: u32,
-    /// Gradient-descent iterations per patch.
-    pub grad_iters: u32,
-    /// Variational refinement iterations per scale (0 = off).
-    pub var_iters: u32,
-    pub var_alpha: f64,
-    pub var_delta: f64,
-    pub var_gamma: f64,
-    pub mean_normalization: bool,
-    pub spatial_propagation: bool,
-    /// Fixed-point iterations of the variational refinement run on DIS's flow at the frames' full
-    /// resolution (0 = off): DIS stops at `finest_scale`, the refinement then solves the
-    /// brightness/gradient-constancy energy where the patches could not.
-    pub refine_iters: u32,
-    /// SOR iterations per fixed-point iteration of that refinement.
-    pub refine_sor_iters: u32,
-}
-
-impl Default for DisParams {
-    fn default() -> Self {
-        DisParams {
-            preset: "medium".into(),
-            finest_scale: 0,
-            patch_size: 8,
-            patch_stride: 4,
-            grad_iters: 12,
-            var_iters: 5,
-            var_alpha: 20.0,
-            var_delta: 5.0,
-            var_gamma: 10.0,
-            mean_normalization: true,
-            spatial_propagation: true,
-            refine_iters: 0,
-            refine_sor_iters: 5,
-        }
-    }
-}
-
-impl DisParams {
-    /// The flow stage's default: OpenCV's DIS medium (half-resolution patches, stride 3, 25
-    /// gradient steps) followed by 10 × 5 iterations of the full-resolution variational refinement,
-    /// chosen on the benchmark suite's tuning half (`d2rf bench suite`). Depth and masks keep
-    /// `default()`.
-    pub fn flow_default() -> Self {
-        DisParams { finest_scale: 1, patch_stride: 3, grad_iters: 25, refine_iters: 10, ..DisParams::default() }
-    }
-
-    pub fn validate(&self, stage: &str) -> Result<(), StageError> {
-        if !["ultrafast", "fast", "medium"].contains(&self.preset.as_str()) {
-            return Err(StageError::Params(format!("{stage}: dis.preset must be ultrafast, fast or medium, got {:?}", self.preset)));
-        }
-        if self.finest_scale > 6 || self.patch_size < 2 || self.patch_size > 64 || self.patch_stride < 1 || self.patch_stride > self.patch_size {
-            return Err(StageError::Params(format!(
-                "{stage}: dis needs finest_scale ≤ 6, 2 ≤ patch_size ≤ 64 and 1 ≤ patch_stride ≤ patch_size"
-            )));
-        }
-        for (k, v) in [("var_alpha", self.var_alpha), ("var_delta", self.var_delta), ("var_gamma", self.var_gamma)] {
-            if !v.is_finite() || v < 0.0 {
-                return Err(StageError::Params(format!("{stage}: dis.{k} must be a finite number ≥ 0")));
-            }
-        }
-        Ok(())
-    }
-}
-
-/// Pre-processing of a user's ONNX model. `None` = from the model's metadata (`d2rf.<key>`), else the
-/// stage's documented default (see `vision_onnx.py`).
-#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
-#[serde(default, deny_unknown_fields)]
-pub struct OnnxParams {
-    /// Long side of the model input for models with dynamic H/W.
-    pub input_size: Option<u32>,
-    /// Input H and W are rounded to a multiple of this.
-    pub multiple_of: Option<u32>,
-    /// Per-channel mean and std applied after `scale`: x = (pixel·scale − mean) / std.
-    pub mean: Option<Vec<f64>>,
-    pub std: Option<Vec<f64>>,
-    pub scale: Option<f64>,
-    /// rgb | bgr channel order.
-    pub color: Option<String>,
-    /// nchw | nhwc (detected from the input shape when absent).
-    pub layout: Option<String>,
-    /// depth: disparity | depth (depth is inverted); flow: flow; seg: classes.
-    pub output: Option<String>,
-    /// Which output to use when the model has several.
-    pub output_name: Option<String>,
-}
-
-impl OnnxParams {
-    pub fn validate(&self, stage: &str) -> Result<(), StageError> {
-        let bad = |m: &str| Err(StageError::Params(format!("{stage}: onnx.{m}")));
-        for (k, v) in [("mean", &self.mean), ("std", &self.std)] {
-            if let Some(v) = v {
-                if v.len() != 3 && v.len() != 1 || v.iter().any(|x| !x.is_finite()) {
-                    return bad(&format!("{k} must be 1 or 3 finite numbers"));
-                }
-            }
-        }
-        if self.std.as_ref().is_some_and(|s| s.contains(&0.0)) {
-            return bad("std must not contain 0");
-        }
-        if let Some(c) = &self.color {
-            if c != "rgb" && c != "bgr" {
-                return bad("color must be rgb or bgr");
-            }
-        }
-        if let Some(l) = &self.layout {
-            if l != "nchw" && l != "nhwc" {
-                return bad("layout must be nchw or nhwc");
-            }
-        }
-        if self.input_size.is_some_and(|s| !(8..=8192).contains(&s)) || self.multiple_of == Some(0) {
-            return bad("input_size must be in 8..=8192 and multiple_of ≥ 1");
-        }
-        Ok(())
-    }
-}
-
-pub(crate) fn default_providers() -> Vec<String> {
-    vec!["CPUExecutionProvider".into()]
-}
+use crate::common::onnx::{check_model_file, default_providers, OnnxParams};
+use crate::common::opencv::DisParams;
 
 pub struct Flow;
 
@@ -152,8 +23,8 @@ pub struct FlowParams {
     pub method: String,
     /// Classical flow is computed at this scale of the frames and rescaled back (u·W/w, v·H/h).
     pub scale: f64,
-    /// DIS settings; the keys given override `DisParams::flow_default()`.
-    #[serde(default = "DisParams::flow_default", deserialize_with = "flow_dis")]
+    /// DIS settings; the keys given override `flow_dis_default()`.
+    #[serde(default = "flow_dis_default", deserialize_with = "flow_dis")]
     pub dis: DisParams,
     /// NSFF's consistency check: |f + b(x+f)| < alpha·(|f| + |b(x+f)|) + beta.
     pub consistency_alpha: f64,
@@ -177,10 +48,17 @@ pub struct FlowParams {
     pub fill_width: u32,
 }
 
-/// `dis` given partially: the missing keys come from `DisParams::flow_default()`, not `default()`.
+/// The flow stage's DIS: OpenCV's DIS medium (half-resolution patches, stride 3, 25 gradient
+/// steps) followed by 10 × 5 iterations of the full-resolution variational refinement, chosen on
+/// the benchmark suite's tuning half (`d2rf bench suite`). Depth and masks keep `DisParams::default()`.
+pub fn flow_dis_default() -> DisParams {
+    DisParams { finest_scale: 1, patch_stride: 3, grad_iters: 25, refine_iters: 10, ..DisParams::default() }
+}
+
+/// `dis` given partially: the missing keys come from `flow_dis_default()`, not `default()`.
 fn flow_dis<'de, D: Deserializer<'de>>(d: D) -> Result<DisParams, D::Error> {
     use serde::de::Error;
-    let mut v = serde_json::to_value(DisParams::flow_default()).map_err(D::Error::custom)?;
+    let mut v = serde_json::to_value(flow_dis_default()).map_err(D::Error::custom)?;
     match Value::deserialize(d)? {
         Value::Null => {}
         Value::Object(given) => {
@@ -198,7 +76,7 @@ impl Default for FlowParams {
         FlowParams {
             method: "auto".into(),
             scale: 1.0,
-            dis: DisParams::flow_default(),
+            dis: flow_dis_default(),
             consistency_alpha: 0.5,
             consistency_beta: 0.5,
             onnx: OnnxParams::default(),
@@ -241,18 +119,6 @@ impl FlowParams {
         self.dis.validate("flow")?;
         self.onnx.validate("flow")
     }
-}
-
-/// Checks that a given model file exists and is readable before starting Python.
-pub(crate) fn check_model_file(stage: &str, ctx: &StageContext, key: &str) -> Result<(), StageError> {
-    if let Some(p) = ctx.file(key) {
-        match std::fs::metadata(p) {
-            Ok(m) if m.is_file() => {}
-            Ok(_) => return Err(StageError::input(p, format!("{stage}: the {key} is not a file"))),
-            Err(e) => return Err(StageError::input(p, format!("{stage}: cannot read the {key}: {e}"))),
-        }
-    }
-    Ok(())
 }
 
 impl Stage for Flow {
@@ -300,15 +166,15 @@ mod tests {
     #[test]
     fn partial_dis_keeps_the_flow_defaults() {
         let p: FlowParams = serde_json::from_value(json!({"dis": {"grad_iters": 8}})).unwrap();
-        assert_eq!(p.dis, DisParams { grad_iters: 8, ..DisParams::flow_default() });
+        assert_eq!(p.dis, DisParams { grad_iters: 8, ..flow_dis_default() });
         let p: FlowParams = serde_json::from_value(json!({})).unwrap();
         assert_eq!(p, FlowParams::default());
         let p: FlowParams = serde_json::from_value(json!({"dis": null})).unwrap();
-        assert_eq!(p.dis, DisParams::flow_default());
+        assert_eq!(p.dis, flow_dis_default());
         assert!(serde_json::from_value::<FlowParams>(json!({"dis": {"magic": 1}})).is_err());
         assert!(serde_json::from_value::<FlowParams>(json!({"dis": 3})).is_err());
         // the flow stage refines DIS medium at full resolution; depth and masks keep plain DIS
-        assert_eq!((DisParams::flow_default().finest_scale, DisParams::flow_default().refine_iters), (1, 10));
+        assert_eq!((flow_dis_default().finest_scale, flow_dis_default().refine_iters), (1, 10));
         assert_eq!(DisParams::default().refine_iters, 0);
     }
 

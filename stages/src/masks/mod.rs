@@ -19,7 +19,8 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::flow::{check_model_file, default_providers, DisParams};
+use crate::common::onnx::{check_model_file, default_providers};
+use crate::common::opencv::DisParams;
 
 pub struct Masks;
 

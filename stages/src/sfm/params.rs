@@ -1,0 +1,162 @@
+//! The `sfm` stage's params: the pycolmap settings and the retry ladder.
+
+use d2rf_pipeline::StageError;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+/// One rung of the retry ladder: overrides of the base settings (unset = base).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct LadderRung {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub name: Option<String>,
+    /// `sequential` or `exhaustive`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub matching: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub overlap: Option<u32>,
+    /// `incremental` or `global` (GLOMAP, pycolmap's global_mapping).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mapper: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_num_features: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub peak_threshold: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub feature_min_size: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_min_tri_angle: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_min_num_inliers: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub abs_pose_min_num_inliers: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub abs_pose_min_inlier_ratio: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub min_num_matches: Option<u32>,
+    /// Map every k-th frame first, then register the rest (0/1: off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub subsample_init: Option<u32>,
+    /// Added to `seed` for this rung.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seed_offset: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub filter_min_tri_angle: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub min_model_size: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub focal_factor: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub refine_focal: Option<bool>,
+}
+
+/// Params of the `sfm` stage (and of the masked pass of `poses`, which reuses them).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct SfmParams {
+    /// Shared camera model: SIMPLE_RADIAL (default), PINHOLE or SIMPLE_PINHOLE.
+    pub camera_model: String,
+    /// Known intrinsics `[fx, fy, cx, cy]` at the frames' resolution: a fixed PINHOLE camera.
+    pub intrinsics: Option<[f64; 4]>,
+    /// Initial focal as a factor of the longer image side (0.9 ≈ 58° horizontal field of view).
+    pub focal_factor: f64,
+    /// Refine the focal in bundle adjustment in the first rung (false: keep `focal_factor`'s focal
+    /// there; the later, relaxed rungs refine it). Sideways pans leave the focal weakly determined.
+    pub refine_focal: bool,
+    pub seed: u64,
+    /// Sequential matching window (frames).
+    pub overlap: u32,
+    pub max_num_features: u32,
+    /// SIFT peak threshold (lower: more features on blurred frames).
+    pub peak_threshold: f64,
+    /// Frames are upsampled by an integer factor for SIFT until the longer side reaches this.
+    pub feature_min_size: u32,
+    /// A rung succeeds when at least this fraction of the frames registers; below it after the last
+    /// rung, the stage fails.
+    pub min_registered: f64,
+    /// Camera path extent / median scene depth below which a reconstruction counts as degenerate
+    /// (rotation-only or static camera).
+    pub min_baseline_ratio: f64,
+    /// Growth of the moving-region masks (pixels) before features are dropped there.
+    pub mask_dilate: u32,
+    /// Threads of pycolmap (-1: all).
+    pub num_threads: i32,
+    /// Time limit of one mapping run (None: none).
+    pub max_runtime_s: Option<f64>,
+    /// The retry ladder (empty: the built-in one, see poses.py DEFAULT_LADDER).
+    pub ladder: Vec<LadderRung>,
+    /// With `--poses`: triangulate points from the given cameras (for points.ply and the depth bounds
+    /// a transforms.json lacks).
+    pub triangulate_imported: bool,
+}
+
+impl Default for SfmParams {
+    fn default() -> Self {
+        SfmParams {
+            camera_model: "SIMPLE_RADIAL".into(),
+            intrinsics: None,
+            focal_factor: 0.9,
+            refine_focal: false,
+            seed: 0,
+            overlap: 15,
+            max_num_features: 8192,
+            peak_threshold: 0.001,
+            feature_min_size: 320,
+            min_registered: 0.9,
+            min_baseline_ratio: 0.01,
+            mask_dilate: 2,
+            num_threads: -1,
+            max_runtime_s: None,
+            ladder: Vec::new(),
+            triangulate_imported: true,
+        }
+    }
+}
+
+impl SfmParams {
+    pub(crate) fn check(&self) -> Result<(), StageError> {
+        let bad = |m: String| Err(StageError::Params(format!("sfm: {m}")));
+        if !matches!(self.camera_model.as_str(), "SIMPLE_RADIAL" | "PINHOLE" | "SIMPLE_PINHOLE") {
+            return bad(format!("camera_model {} (SIMPLE_RADIAL, PINHOLE or SIMPLE_PINHOLE)", self.camera_model));
+        }
+        if !(self.min_registered > 0.0 && self.min_registered <= 1.0) {
+            return bad(format!("min_registered {} must be in (0, 1]", self.min_registered));
+        }
+        if !(self.focal_factor.is_finite() && self.focal_factor > 0.05 && self.focal_factor < 20.0) {
+            return bad(format!("focal_factor {} must be in (0.05, 20)", self.focal_factor));
+        }
+        if let Some(i) = self.intrinsics {
+            if i.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+                return bad(format!("intrinsics {i:?} must be positive numbers [fx, fy, cx, cy]"));
+            }
+        }
+        for r in &self.ladder {
+            if let Some(m) = &r.matching {
+                if m != "sequential" && m != "exhaustive" {
+                    return bad(format!("ladder matching {m} (sequential or exhaustive)"));
+                }
+            }
+            if let Some(m) = &r.mapper {
+                if m != "incremental" && m != "global" {
+                    return bad(format!("ladder mapper {m} (incremental or global)"));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The worker's params (mode sfm).
+    pub(crate) fn worker_params(&self, use_masks: bool) -> Value {
+        let mut v = serde_json::to_value(self).expect("params serialise");
+        v["mode"] = json!("sfm");
+        v["use_masks"] = json!(use_masks);
+        if self.ladder.is_empty() {
+            v.as_object_mut().expect("object").remove("ladder");
+        }
+        if self.intrinsics.is_some() {
+            v["camera_model"] = json!("PINHOLE");
+        }
+        v
+    }
+}
+
