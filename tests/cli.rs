@@ -145,6 +145,33 @@ fn unknown_keys_and_presets_are_usage_errors_listing_valid_ones() {
     assert!(err.contains("unknown preset 'turbo'; valid presets: fast, preview, smoke, paper"), "{err}");
 }
 
+/// The plan resolves every `auto` before anything runs: `--dry-run` shows the method that will run,
+/// and a method the plan's files cannot serve is a usage error, before any stage starts.
+#[test]
+fn dry_run_shows_the_resolved_methods_and_refuses_an_impossible_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (f, model) = (tmp.path().join("x.mp4"), tmp.path().join("flow.onnx"));
+    std::fs::write(&f, b"x").unwrap();
+    std::fs::write(&model, b"x").unwrap();
+    let ws = tmp.path().join("ws");
+    let run = |extra: &[&str]| {
+        let mut args = vec!["pipeline", "run", f.to_str().unwrap(), "-w", ws.to_str().unwrap(), "--dry-run", "--json"];
+        args.extend_from_slice(extra);
+        d2rf(&args)
+    };
+    let params = |extra: &[&str]| {
+        let o = run(extra);
+        assert!(o.status.success(), "{}", text(&o).1);
+        serde_json::from_slice::<Value>(&o.stdout).unwrap()["plan"]["params"].clone()
+    };
+    let p = params(&[]);
+    assert_eq!((p["flow"]["method"].as_str(), p["depth"]["method"].as_str()), (Some("dis"), Some("classical")));
+    assert_eq!(params(&["--flow-model", model.to_str().unwrap()])["flow"]["method"], "onnx");
+    let o = run(&["--set", "depth.method=onnx"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).1.contains("depth: method=onnx needs a model (--depth-model FILE.onnx)"), "{}", text(&o).1);
+}
+
 /// A mistyped preset, stage, param key or ablation: a usage error, and the name meant.
 #[test]
 fn typos_get_a_did_you_mean() {

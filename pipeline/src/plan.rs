@@ -1,4 +1,4 @@
-//! The run plan: defaults ← preset ← config file ← `--set` overrides, validated up front.
+//! The run plan: defaults ← preset ← config file ← `--set` overrides, resolved and validated up front.
 //!
 //! The plan is what runs, what `--dry-run` prints and what is written into the workspace
 //! (`plan.json`). Every key is `<stage>.<param>[.<nested>]`; an unknown one is an error that
@@ -44,7 +44,7 @@ pub enum PlanError {
     Malformed(String),
     #[error("{key}: expected {expected}, got {got}")]
     WrongType { key: String, expected: &'static str, got: String },
-    /// A stage's [`Stage::check_params`] refused the resolved value.
+    /// A stage's [`Stage::resolve_params`] refused the value.
     #[error("invalid param {0}")]
     Invalid(String),
 }
@@ -84,7 +84,8 @@ impl Plan {
             set_key(&mut params, k, v.clone())?;
         }
         for s in stages {
-            s.check_params(&params[s.name()]).map_err(PlanError::Invalid)?;
+            let resolved = s.resolve_params(&params[s.name()], &files).map_err(PlanError::Invalid)?;
+            params.insert(s.name().to_string(), resolved);
         }
         Ok(Plan {
             preset: preset.to_string(),

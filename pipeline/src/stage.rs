@@ -28,11 +28,12 @@ pub trait Stage: Send + Sync {
     }
     /// The params with their defaults, as a JSON object (usually `to_value(P::default())`).
     fn default_params(&self) -> Value;
-    /// Checks the resolved params (types, ranges) before anything runs; the error names the key.
-    /// [`crate::Plan::resolve`] calls it for every stage, so a bad value fails the whole run up
-    /// front. Usually `parse_params::<P>(self.name(), params).map(drop)`.
-    fn check_params(&self, _params: &Value) -> Result<(), String> {
-        Ok(())
+    /// The params as they will run: checked (types, ranges; the error names the key) and with
+    /// every `auto` replaced by its choice, given the plan's `files`. [`crate::Plan::resolve`] calls
+    /// it for every stage before anything runs, so a bad value fails the whole run up front and
+    /// the plan (hashed, shown by `--dry-run`) holds what runs.
+    fn resolve_params(&self, params: &Value, _files: &BTreeMap<String, PathBuf>) -> Result<Value, String> {
+        Ok(params.clone())
     }
     /// Whether the stage runs Python workers (then the worker environment's fingerprint enters its key).
     fn uses_python(&self) -> bool {

@@ -14,7 +14,11 @@ use std::path::{Path, PathBuf};
 use d2rf_pipeline::{Progress, PythonEnv, StageError};
 use serde_json::{json, Value};
 
+use crate::common::opencv::DisParams;
+use crate::common::params::{PlanFiles, StageParams};
 use crate::depth::DepthParams;
+use crate::flow::{flow_dis_default, FlowParams};
+use crate::masks::MasksParams;
 
 /// What to measure on.
 #[derive(Debug, Clone)]
@@ -32,9 +36,8 @@ pub struct PriorsBenchOptions {
     pub flow_methods: Vec<String>,
     /// Also measure on Middlebury Motorcycle (flow, depth).
     pub motorcycle: bool,
-    /// Stage params for the masks bench's runs and the depth bench: {"flow": {…}, "depth": {…},
-    /// "masks": {…}} (flow and masks merged over the workers' defaults; depth merged over
-    /// `DepthParams::default()`, the depth stage's own params).
+    /// Overrides of the stage params for the masks bench's runs and the depth bench: {"flow": {…},
+    /// "depth": {…}, "masks": {…}}, each merged over the stage's own resolved defaults.
     pub stage_params: Value,
 }
 
@@ -70,20 +73,14 @@ fn run(what: &str, env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &
         "methods": opts.flow_methods,
         "motorcycle": opts.motorcycle,
     });
-    if let (Some(obj), Some(extra)) = (params.as_object_mut(), opts.stage_params.as_object()) {
-        for k in ["flow", "depth", "masks"] {
-            if let Some(v) = extra.get(k) {
-                obj.insert(k.to_string(), v.clone());
-            }
-        }
-    }
-    // The depth runs get the depth stage's own params (the defaults in one place: DepthParams), with
-    // the overrides merged over them, so the bench measures what a pipeline run computes.
-    let mut depth = serde_json::to_value(DepthParams::default()).expect("params serialise");
-    if let Some(over) = params.get("depth") {
-        merge(&mut depth, over);
-    }
-    params["depth"] = depth;
+    // The stage runs get each stage's own params as a plan without model files resolves them (the
+    // defaults in one place: the params structs), with the overrides merged over them, so the bench
+    // measures what a pipeline run computes.
+    let over = |k: &str| opts.stage_params.get(k);
+    params["flow"] = stage_params::<FlowParams>(over("flow"));
+    params["depth"] = stage_params::<DepthParams>(over("depth"));
+    params["masks"] = stage_params::<MasksParams>(over("masks"));
+    params["dis_defaults"] = dis_defaults();
     let request = json!({
         "params": params,
         "inputs": {},
@@ -93,6 +90,24 @@ fn run(what: &str, env: &PythonEnv, progress: &Progress, out_dir: &Path, opts: &
     let json = env.run_worker("bench_priors", &request, progress, None)?;
     let table = json.get("table").and_then(Value::as_str).unwrap_or_default().to_string();
     Ok(PriorsBench { json, table })
+}
+
+/// A stage's default params, resolved as the plan resolves them without model files, with `over`
+/// merged in.
+fn stage_params<P: StageParams>(over: Option<&Value>) -> Value {
+    let mut p = P::default();
+    p.resolve(&PlanFiles::new()).expect("the defaults resolve without files");
+    let mut v = p.to_json();
+    if let Some(over) = over {
+        merge(&mut v, over);
+    }
+    v
+}
+
+/// The stages' DIS settings, which the bench's own flow configurations start from: `plain` (depth's
+/// and masks') and `flow` (the flow stage's).
+pub(crate) fn dis_defaults() -> Value {
+    json!({"plain": DisParams::default(), "flow": flow_dis_default()})
 }
 
 /// Merges `over` into `base`: objects key by key (recursively), anything else replaced.

@@ -74,7 +74,8 @@ pub fn run(
         .collect();
     let request = json!({
         "params": {"what": "suite", "scenes": list, "stages": stages,
-                   "flow": params["flow"], "depth": params["depth"], "masks": params["masks"]},
+                   "flow": params["flow"], "depth": params["depth"], "masks": params["masks"],
+                   "dis_defaults": crate::bench_priors::dis_defaults()},
         "inputs": {}, "files": {}, "out_dir": out_dir,
     });
     let log = out_dir.join("bench_suite.log");
@@ -100,7 +101,7 @@ fn poses_rows(
     out_dir: &Path,
     progress: &Progress,
 ) -> Result<Vec<Value>, StageError> {
-    let request = json!({"params": {"what": "poses_baseline", "scenes": list}, "inputs": {}, "files": {}, "out_dir": out_dir});
+    let request = json!({"params": {"what": "poses_baseline", "scenes": list, "dis_defaults": crate::bench_priors::dis_defaults()}, "inputs": {}, "files": {}, "out_dir": out_dir});
     let base = env.run_worker("bench_priors", &request, progress, Some(&out_dir.join("bench_suite.log"))).map_err(StageError::Worker)?;
     let base = base["rows"].as_array().cloned().unwrap_or_default();
     let mut rows = Vec::new();

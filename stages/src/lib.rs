@@ -61,15 +61,6 @@ pub fn open_python(install: bool) -> Result<PythonEnv, WorkerError> {
     PythonEnv::open(&WORKERS, python_layout(), install, &Progress::hidden())
 }
 
-/// A stage's [`Stage::check_params`]: the params parse into `P` (the bad key named) and pass `validate`.
-pub(crate) fn check_params<P: serde::de::DeserializeOwned>(stage: &str, params: &serde_json::Value, validate: impl Fn(&P) -> Result<(), d2rf_pipeline::StageError>) -> Result<(), String> {
-    let p: P = d2rf_pipeline::stage::parse_params(stage, params)?;
-    validate(&p).map_err(|e| match e {
-        d2rf_pipeline::StageError::Params(m) => m,
-        e => e.to_string(),
-    })
-}
-
 /// Writes a build's timings and host facts to `out_dir/run.json`, which the engine moves into the
 /// artifact's manifest, outside its content: every other file depends only on the inputs.
 pub fn write_run_facts(out_dir: &std::path::Path, facts: &serde_json::Value) -> Result<(), d2rf_pipeline::StageError> {
@@ -128,4 +119,26 @@ pub fn presets() -> Vec<Preset> {
             overrides: [frames_overrides(0, 940), train::preset_overrides("paper")].concat(),
         },
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    /// The Python this build embeds (and runs as the stage's worker) is this checkout's. Two clones
+    /// building into one CARGO_TARGET_DIR share the build script's output (cargo's unit hashes do not
+    /// depend on the checkout's path) and its `rerun-if-changed` paths name the other clone's files,
+    /// so a binary could embed the other clone's workers: a pipeline run then computes what the
+    /// other checkout's workers compute, unlike a bench run from the sources.
+    #[test]
+    fn embedded_workers_are_this_checkouts() {
+        let root = env!("CARGO_MANIFEST_DIR");
+        let mut stale = vec![];
+        for (rel, text) in super::WORKERS.files {
+            let source = super::WORKER_SOURCES.iter().find(|(r, _)| r == rel).map(|(_, s)| *s).unwrap_or_default();
+            let disk = std::fs::read_to_string(source).unwrap_or_default();
+            if !source.starts_with(root) || disk != *text {
+                stale.push(*rel);
+            }
+        }
+        assert!(stale.is_empty(), "the embedded {stale:?} differ from {root} (stale build script output: `cargo clean -p d2rf-stages`)");
+    }
 }

@@ -29,17 +29,23 @@ MEDIUM = {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride"
 FILL = (5.0, 8.0, 0.5, 256)
 # the previous default's fill: pixels failing NSFF's check only, solved at the frames' size
 FILL_NSFF = (5.0, 8.0, None, 0)
-# name: (method, dis settings (None = common.flow.FLOW_DIS_DEFAULTS), scale, fill (None = no fill))
+# name: (method, dis settings ("plain" = DIS["plain"], None = DIS["flow"], a dict = over DIS["plain"]), scale,
+#        fill (None = no fill))
 FLOW_CONFIGS = {
     "dis-medium": ("dis", MEDIUM, 1.0, None),
     "dis-medium + fill": ("dis", MEDIUM, 1.0, FILL),
-    "dis before (fs0 s4, var 5)": ("dis", "DIS_DEFAULTS", 1.0, None),
-    "dis before + NSFF-check fill": ("dis", "DIS_DEFAULTS", 1.0, FILL_NSFF),
+    "dis before (fs0 s4, var 5)": ("dis", "plain", 1.0, None),
+    "dis before + NSFF-check fill": ("dis", "plain", 1.0, FILL_NSFF),
     "dis tuned (no fill)": ("dis", None, 1.0, None),
     "dis (default: tuned + fill)": ("dis", None, 1.0, FILL),
     "deepflow": ("deepflow", None, 1.0, None),
     "farneback": ("farneback", None, 1.0, None),
 }
+
+
+# The DIS settings of the stages, from the request (Rust's DisParams): "plain" (depth's and masks'
+# default) and "flow" (the flow stage's).
+DIS = {}
 
 
 def _timeit(fn, reps=2):
@@ -70,12 +76,12 @@ def _flow_fn(name):
     """fn(a, b) -> flow a→b. With a fill, fn does what the flow stage does per pair: forward and
     backward flow, both consistency masks and both fills (common.flow.check_and_fill), and returns the
     filled forward flow: its time is the stage's time per pair for both directions."""
-    from .common.flow import DIS_DEFAULTS, FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
+    from .common.flow import ClassicalFlow, check_and_fill
     if name not in FLOW_CONFIGS:
         raise WorkerError(f"bench: unknown flow config {name!r} (known: {sorted(FLOW_CONFIGS)})")
     method, dis, scale, fill = FLOW_CONFIGS[name]
     if method == "dis":
-        dis = DIS_DEFAULTS if dis == "DIS_DEFAULTS" else (FLOW_DIS_DEFAULTS if dis is None else dis)
+        dis = DIS["plain"] if dis == "plain" else (DIS["flow"] if dis is None else dict(DIS["plain"], **dis))
     algo = ClassicalFlow(method, dis, scale)
     if fill is None:
         return algo
@@ -190,7 +196,7 @@ def abs_rel_aligned(disp_pred, depth_gt, valid=None):
 def bench_depth(p, out):
     from .depth import classical_depth
     rows = []
-    dp = p.get("depth") or {}
+    dp = p["depth"]
     for sd in scene_dirs(p, out):
         imgs, (w, h), paths, _ = load_frames(sd, "bench", allow_listing=True)
         cams = load_cameras(sd, paths, (w, h), "bench")
@@ -275,9 +281,9 @@ def bench_masks(p, out):
             write_json(os.path.join(fd, "frames.json"), {"width": w, "height": h, "frames": [
                 {"file": os.path.abspath(pth), "source_index": i, "timestamp": 0, "time": 0}
                 for i, pth in enumerate(paths)]})
-        rf, tf = _run_worker("flow", p.get("flow") or {}, {"frames": fd}, os.path.join(work, "flow"))
-        rd, td = _run_worker("depth", p.get("depth") or {}, {"frames": fd, "sfm": sd}, os.path.join(work, "depth"))
-        rm, tm = _run_worker("masks", p.get("masks") or {}, {"frames": fd, "sfm": sd, "flow": os.path.join(work, "flow"),
+        rf, tf = _run_worker("flow", p["flow"], {"frames": fd}, os.path.join(work, "flow"))
+        rd, td = _run_worker("depth", p["depth"], {"frames": fd, "sfm": sd}, os.path.join(work, "depth"))
+        rm, tm = _run_worker("masks", p["masks"], {"frames": fd, "sfm": sd, "flow": os.path.join(work, "flow"),
                              "depth": os.path.join(work, "depth")}, os.path.join(work, "masks"))
         ious, inter, union = [], 0, 0
         for i in range(n):
@@ -326,8 +332,8 @@ def _masks_on_video(p, out):
                                                     "frames": [{"file_path": fr["file"], "transform_matrix": np.eye(4).tolist()}
                                                                for fr in frames]})
     work = os.path.join(out, "work", "video")
-    _, tf = _run_worker("flow", p.get("flow") or {}, {"frames": d}, os.path.join(work, "flow"))
-    rm, tm = _run_worker("masks", dict(p.get("masks") or {}, rigid=True), {"frames": d, "sfm": d, "flow": os.path.join(work, "flow")},
+    _, tf = _run_worker("flow", p["flow"], {"frames": d}, os.path.join(work, "flow"))
+    rm, tm = _run_worker("masks", dict(p["masks"], rigid=True), {"frames": d, "sfm": d, "flow": os.path.join(work, "flow")},
                          os.path.join(work, "masks"))
     tiles = []
     for i in range(0, len(frames), max(1, len(frames) // 4))[:4]:
@@ -618,6 +624,7 @@ def run(request):
         from .common.synth import make_scene
         return make_scene(out, n=int(p.get("frames", 8)), w=int(p.get("w", 192)), h=int(p.get("h", 108)),
                           seed=int(p.get("seed", 0)), blur=float(p.get("blur", 1.5)))
+    DIS.update(p["dis_defaults"])
     fn = {"flow": bench_flow, "depth": bench_depth, "masks": bench_masks, "suite": bench_suite,
           "poses_baseline": pycolmap_defaults}.get(what)
     if fn is None:

@@ -21,6 +21,7 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::common::params::{resolve_params, PlanFiles, StageParams};
 use crate::frames::FramesIndex;
 use measure::{Camera, Defocus, Motion, Redundancy};
 
@@ -76,8 +77,8 @@ impl Default for AnalyzeParams {
     }
 }
 
-impl AnalyzeParams {
-    pub fn validate(&self) -> Result<(), StageError> {
+impl StageParams for AnalyzeParams {
+    fn validate(&self) -> Result<(), StageError> {
         let positive = [
             ("sharp_below_px", self.sharp_below_px),
             ("static_below", self.static_below),
@@ -260,17 +261,16 @@ impl Stage for Analyze {
         &["frames", "flow", "sfm", "masks"]
     }
     fn default_params(&self) -> Value {
-        serde_json::to_value(AnalyzeParams::default()).expect("params serialise")
+        AnalyzeParams::default().to_json()
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        crate::check_params(self.name(), params, AnalyzeParams::validate)
+    fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
+        resolve_params::<AnalyzeParams>(self.name(), params, files)
     }
     fn about(&self) -> &'static str {
         "measures blur, motion, parallax and redundancy; decides what training skips (decisions.json)"
     }
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
         let p: AnalyzeParams = ctx.params()?;
-        p.validate()?;
         ctx.progress.set_message("measuring");
         let m = measure(ctx.input("frames")?, ctx.input("flow")?, ctx.input("sfm")?, ctx.input("masks")?, &p)?;
         let file = DecisionsFile { decisions: decide(&m, &p), measurements: m };

@@ -3,5 +3,6 @@
 pub mod cameras;
 pub mod onnx;
 pub mod opencv;
+pub mod params;
 pub mod pose_files;
 pub mod video;

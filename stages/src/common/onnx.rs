@@ -3,6 +3,8 @@
 use d2rf_pipeline::{StageContext, StageError};
 use serde::{Deserialize, Serialize};
 
+use crate::common::params::PlanFiles;
+
 /// Pre-processing of a user's ONNX model. `None` = from the model's metadata (`d2rf.<key>`), else the
 /// stage's documented default (see `common/onnx.py`).
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
@@ -58,6 +60,18 @@ impl OnnxParams {
 
 pub fn default_providers() -> Vec<String> {
     vec!["CPUExecutionProvider".into()]
+}
+
+/// Resolves the `method` of a stage that can run a user's model, the plan's file `file`: `auto` is
+/// `onnx` when the plan has the file, else `fallback`; `onnx` without it is an error.
+pub fn resolve_method(stage: &str, method: &mut String, files: &PlanFiles, file: &str, fallback: &str) -> Result<(), StageError> {
+    let model = files.contains_key(file);
+    match method.as_str() {
+        "auto" => *method = if model { "onnx" } else { fallback }.into(),
+        "onnx" if !model => return Err(StageError::Params(format!("{stage}: method=onnx needs a model (--{} FILE.onnx)", file.replace('_', "-")))),
+        _ => {}
+    }
+    Ok(())
 }
 
 /// Checks that a given model file exists and is readable before starting Python.

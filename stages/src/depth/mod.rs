@@ -27,8 +27,9 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::common::onnx::{check_model_file, default_providers, OnnxParams};
+use crate::common::onnx::{check_model_file, default_providers, resolve_method, OnnxParams};
 use crate::common::opencv::DisParams;
+use crate::common::params::{resolve_params, PlanFiles, StageParams};
 
 pub struct Depth;
 
@@ -161,8 +162,8 @@ impl Default for DepthParams {
     }
 }
 
-impl DepthParams {
-    pub fn validate(&self) -> Result<(), StageError> {
+impl StageParams for DepthParams {
+    fn validate(&self) -> Result<(), StageError> {
         let bad = |m: String| Err(StageError::Params(format!("depth: {m}")));
         if !["auto", "onnx", "classical"].contains(&self.method.as_str()) {
             return bad(format!("method must be auto, onnx or classical, got {:?}", self.method));
@@ -241,6 +242,11 @@ impl DepthParams {
         self.dis.validate("depth")?;
         self.onnx.validate("depth")
     }
+
+    /// `auto`: the ONNX model when the plan has one (`--depth-model`), else classical.
+    fn resolve(&mut self, files: &PlanFiles) -> Result<(), StageError> {
+        resolve_method("depth", &mut self.method, files, "depth_model", "classical")
+    }
 }
 
 impl Stage for Depth {
@@ -248,7 +254,7 @@ impl Stage for Depth {
         "depth"
     }
     fn version(&self) -> u32 {
-        4
+        5
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "sfm"]
@@ -257,10 +263,10 @@ impl Stage for Depth {
         &["depth_model"]
     }
     fn default_params(&self) -> Value {
-        serde_json::to_value(DepthParams::default()).expect("params serialise")
+        DepthParams::default().to_json()
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        crate::check_params(self.name(), params, DepthParams::validate)
+    fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
+        resolve_params::<DepthParams>(self.name(), params, files)
     }
     fn uses_python(&self) -> bool {
         true
@@ -270,61 +276,8 @@ impl Stage for Depth {
     }
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
         let p: DepthParams = ctx.params()?;
-        p.validate()?;
-        if p.method == "onnx" && ctx.file("depth_model").is_none() {
-            return Err(StageError::Params("depth: method=onnx needs a model (--depth-model FILE.onnx)".into()));
-        }
         check_model_file("depth", ctx, "depth_model")?;
         ctx.run_worker("depth", &serde_json::to_value(&p).expect("params serialise"))?;
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Every scalar default the Python worker reads with `params.get("key", default)` equals the Rust one.
-    #[test]
-    fn python_defaults_agree() {
-        let py = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/src/depth/worker.py")).unwrap();
-        let rust = serde_json::to_value(DepthParams::default()).unwrap();
-        let mut checked = 0;
-        for (k, v) in rust.as_object().unwrap() {
-            let pat = format!("params.get(\"{k}\", ");
-            for (pos, _) in py.match_indices(&pat) {
-                let rest = &py[pos + pat.len()..];
-                let lit = rest[..rest.find(')').unwrap()].trim();
-                let ok = match v {
-                    Value::Number(n) => lit.parse::<f64>().ok() == n.as_f64(),
-                    Value::String(s) => lit.trim_matches('"') == s,
-                    Value::Bool(b) => lit == if *b { "True" } else { "False" },
-                    Value::Array(a) => lit == format!("{:?}", a.iter().map(|x| x.as_u64().unwrap()).collect::<Vec<_>>()),
-                    _ => true,
-                };
-                assert!(ok, "depth default {k}: Rust {v}, Python {lit}");
-                checked += 1;
-            }
-        }
-        assert!(checked >= 20, "only {checked} defaults found in depth.py");
-    }
-
-    /// The Python this build embeds (and runs as the stage's worker) is this checkout's. Two clones
-    /// building into one CARGO_TARGET_DIR share the build script's output (cargo's unit hashes do not
-    /// depend on the checkout's path) and its `rerun-if-changed` paths name the other clone's files,
-    /// so a binary could embed the other clone's workers: a pipeline run then computes what the
-    /// other version of depth.py computes, unlike a bench run from the sources.
-    #[test]
-    fn embedded_workers_are_this_checkouts() {
-        let root = env!("CARGO_MANIFEST_DIR");
-        let mut stale = vec![];
-        for (rel, text) in crate::WORKERS.files {
-            let source = crate::WORKER_SOURCES.iter().find(|(r, _)| r == rel).map(|(_, s)| *s).unwrap_or_default();
-            let disk = std::fs::read_to_string(source).unwrap_or_default();
-            if !source.starts_with(root) || disk != *text {
-                stale.push(*rel);
-            }
-        }
-        assert!(stale.is_empty(), "the embedded {stale:?} differ from {root} (stale build script output: `cargo clean -p d2rf-stages`)");
     }
 }

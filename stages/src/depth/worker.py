@@ -4,15 +4,15 @@ Two paths:
 - ``onnx``: a user's monocular depth model (MiDaS / DPT / Depth-Anything exports; see common.onnx for
   the I/O contract and pre-processing). Confidence = 1.
 - ``classical`` (no model): multi-view triangulation from dense flow and the SfM poses. For each frame and
-  each neighbour at the offsets ±``offsets`` (default 1, 2, 4, 8) it computes flow both ways, keeps
+  each neighbour at the offsets ±``offsets`` it computes flow both ways, keeps
   forward-backward consistent pixels, triangulates inverse depth ρ along the epipolar line (least squares
   on the flow correspondence), weights by leverage² (parallax per unit ρ) and by the epipolar residual,
   fuses the neighbours (after a gate around the weighted median, their weighted ``fuse_quantile``-th
-  quantile, default 0.1: next to a depth edge the background's flow is pulled towards the foreground's,
+  quantile: next to a depth edge the background's flow is pulled towards the foreground's,
   so there the neighbours' values are biased near; < 0 = the weighted mean). Pixels that the
   multi-view check (common.multiview.motion_score) finds moving are left out and filled from their
-  surroundings (``fill_lambda_moving``); with ``moving_fill = ring`` (default) each connected moving
-  region is then blended (``moving_ring_weight`` 0.5) towards one value, the ``moving_ring_percentile``-th
+  surroundings (``fill_lambda_moving``); with ``moving_fill = ring`` each connected moving
+  region is then blended (``moving_ring_weight``) towards one value, the ``moving_ring_percentile``-th
   percentile of the disparity on the static ring around it (a mover occludes its surroundings and stands on the ground it touches: its nearest
   static neighbours share its depth). For sideways baselines with a median parallax ≥
   ``stereo_min_disparity_px``, SGBM on the pair rectified with the relative pose (common.geom.stereo_rho:
@@ -113,29 +113,29 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     """Disparity and confidence for every frame from flow triangulation; returns (disps, confs, stats)."""
     n = len(imgs)
     h, w = imgs[0].shape[:2]
-    offsets = params.get("offsets", [1, 2, 4, 8])
+    offsets = params["offsets"]
     if not offsets:
-        offsets = list(range(1, max(1, int(params.get("neighbors", 2))) + 1))
-    method = params.get("flow_method", "dis")
-    dis = params.get("dis") or {}
-    fscale = float(params.get("flow_scale", 1.0))
-    sigma_flow = float(params.get("flow_sigma_px", 0.5))
-    resid_px = float(params.get("max_epipolar_px", 1.5))
-    exclude = bool(params.get("exclude_moving", True))
+        offsets = list(range(1, max(1, int(params["neighbors"])) + 1))
+    method = params["flow_method"]
+    dis = params["dis"]
+    fscale = float(params["flow_scale"])
+    sigma_flow = float(params["flow_sigma_px"])
+    resid_px = float(params["max_epipolar_px"])
+    exclude = bool(params["exclude_moving"])
     lam_scale = (w / 192.0) ** 2  # smoothing lambdas are given for a 192-px-wide frame
     flows = FlowCache(imgs, method, dis, fscale)
-    stereo = bool(params.get("stereo", True))
-    min_side = float(params.get("stereo_min_sideways", 0.9))
-    min_disp = float(params.get("stereo_min_disparity_px", 24.0))
-    stereo_conf = float(params.get("stereo_confidence", 1.0))
-    tri_weight = float(params.get("stereo_hole_weight", 1.0))  # triangulation's weight in SGBM holes
-    s_block = int(params.get("stereo_block", 3))
-    s_uniq = float(params.get("stereo_uniqueness", 15))
-    s_lr = float(params.get("stereo_lr_tol_px", -1.0))
-    s_minfrac = float(params.get("stereo_min_disparity_frac", 0.5))
-    s_fill = params.get("stereo_fill", "background")
-    s_fill_conf = float(params.get("stereo_fill_confidence", 1.0))
-    fuse_q = float(params.get("fuse_quantile", 0.1))
+    stereo = bool(params["stereo"])
+    min_side = float(params["stereo_min_sideways"])
+    min_disp = float(params["stereo_min_disparity_px"])
+    stereo_conf = float(params["stereo_confidence"])
+    tri_weight = float(params["stereo_hole_weight"])  # triangulation's weight in SGBM holes
+    s_block = int(params["stereo_block"])
+    s_uniq = float(params["stereo_uniqueness"])
+    s_lr = float(params["stereo_lr_tol_px"])
+    s_minfrac = float(params["stereo_min_disparity_frac"])
+    s_fill = params["stereo_fill"]
+    s_fill_conf = float(params["stereo_fill_confidence"])
+    fuse_q = float(params["fuse_quantile"])
 
     def one(i):
         obs = [observe(i, j, flows, cams) for j in neighbours(i, n, offsets)]
@@ -143,10 +143,10 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
         if not obs:
             flows.done(i)
             return None, None, 0.0, None, None
-        score, rstar = motion_score(obs, (h, w), float(params.get("motion_noise_k", 4.0)),
-                                    float(params.get("motion_min_px", 0.3)))
+        score, rstar = motion_score(obs, (h, w), float(params["motion_noise_k"]),
+                                    float(params["motion_min_px"]))
         if exclude and len(obs) > 1:
-            score = refine_score(imgs[i], score, float(params.get("motion_refine_lambda", 200.0)) * lam_scale, 8.0)
+            score = refine_score(imgs[i], score, float(params["motion_refine_lambda"]) * lam_scale, 8.0)
             moving = score > 1.0
         else:
             moving = np.zeros((h, w), bool)
@@ -231,17 +231,17 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
                           "cannot be triangulated; give a monocular model with --depth-model FILE.onnx")
     allv = np.concatenate([g[np.isfinite(g) & (g > 0)].ravel()[::97] for g in good])
     lo, hi = (np.percentile(allv, [0.5, 99.5]) if allv.size else (1e-3, 1.0))
-    lam = float(params.get("fill_lambda", 20.0)) * lam_scale
-    sig = float(params.get("fill_sigma", 8.0))
-    lam_m = float(params.get("fill_lambda_moving", 1000.0)) * lam_scale
-    m_fill = params.get("moving_fill", "ring")
-    m_ring = max(1, int(round(float(params.get("moving_ring_px", 3.0)) * w / 192.0)))
-    m_pct = float(params.get("moving_ring_percentile", 90.0))
-    m_wt = float(params.get("moving_ring_weight", 0.5))
-    sig_m = float(params.get("fill_sigma_moving", 12.0))
-    med_r = int(round(float(params.get("median_px", 5.0)) * w / 192.0))
-    t_offsets = params.get("temporal_offsets", [1, 2, 4, 8, 12])
-    t_tol = float(params.get("temporal_tolerance", 0.3))
+    lam = float(params["fill_lambda"]) * lam_scale
+    sig = float(params["fill_sigma"])
+    lam_m = float(params["fill_lambda_moving"]) * lam_scale
+    m_fill = params["moving_fill"]
+    m_ring = max(1, int(round(float(params["moving_ring_px"]) * w / 192.0)))
+    m_pct = float(params["moving_ring_percentile"])
+    m_wt = float(params["moving_ring_weight"])
+    sig_m = float(params["fill_sigma_moving"])
+    med_r = int(round(float(params["median_px"]) * w / 192.0))
+    t_offsets = params["temporal_offsets"]
+    t_tol = float(params["temporal_tolerance"])
     for i, (rho, conf, cov, moving, from_stereo) in enumerate(raw):
         if rho is None:
             rho, conf = np.full((h, w), np.median(allv) if allv.size else 1.0), np.zeros((h, w))
@@ -253,7 +253,7 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
             filled = np.where(moving, fill_edge_aware(imgs[i], rho, conf, lam_m, sig_m), filled)
             if m_fill == "ring":
                 filled = ring_fill(filled, moving, m_ring, m_pct, m_wt)
-        keep = float(params.get("keep_confident", 1.0))
+        keep = float(params["keep_confident"])
         a = np.clip(conf * keep, 0, 1)
         d = np.clip(a * rho + (1 - a) * filled, lo, hi).astype(np.float32)
         if med_r > 0:
@@ -278,25 +278,21 @@ def run(request):
     inputs = request["inputs"]
     files = request.get("files") or {}
     out = request["out_dir"]
-    threads = int(p.get("threads") or 0)
+    threads = 0  # all cores
     if not inputs.get("frames"):
         raise WorkerError(f"{STAGE}: no frames input")
     imgs, (w, h), paths, _ = load_frames(inputs["frames"], STAGE, threads)
     n = len(imgs)
-    method = p.get("method") or "auto"
+    method = p["method"]
     model = files.get("depth_model")
-    if method == "auto":
-        method = "onnx" if model else "classical"
     t0 = time.perf_counter()
     summary = {"method": method, "frames": n, "width": w, "height": h}
     if method == "onnx":
-        if not model:
-            raise WorkerError(f"{STAGE}: depth.method=onnx needs a model (--depth-model FILE.onnx)")
         from .common.onnx import OnnxModel
-        m = OnnxModel(model, "depth", STAGE, p.get("onnx") or {}, p.get("providers"), threads=n_threads(threads))
+        m = OnnxModel(model, "depth", STAGE, p["onnx"], p["providers"], threads=n_threads(threads))
         log(f"{STAGE}: ONNX model {m.describe()}")
         summary["model"] = m.describe()
-        bs = max(1, int(p.get("batch_size", 4))) if m.batch_ok() else 1
+        bs = max(1, int(p["batch_size"])) if m.batch_ok() else 1
         disps = []
         for s in range(0, n, bs):
             chunk = imgs[s:s + bs]
@@ -326,7 +322,7 @@ def run(request):
         name = f"{i:06d}"
         save_npy(os.path.join(out, "depth", f"{name}.npy"), d.astype(np.float32))
         save_npy(os.path.join(out, "confidence", f"{name}.npy"), np.clip(c, 0, 1).astype(np.float32))
-        if p.get("previews", True):
+        if p["previews"]:
             save_png(os.path.join(out, "preview", f"{name}.png"), disparity_to_rgb(d))
     dt = time.perf_counter() - t0
     summary.update({"mean_confidence": round(float(np.mean([c.mean() for c in confs])), 4),

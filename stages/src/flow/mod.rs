@@ -11,15 +11,17 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Deserializer, Serialize};
 use serde_json::Value;
 
-use crate::common::onnx::{check_model_file, default_providers, OnnxParams};
+use crate::common::onnx::{check_model_file, default_providers, resolve_method, OnnxParams};
 use crate::common::opencv::DisParams;
+use crate::common::params::{resolve_params, PlanFiles, StageParams};
 
 pub struct Flow;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct FlowParams {
-    /// auto (ONNX if `--flow-model` is given, else dis) | onnx | dis | farneback | deepflow | rlof | tvl1.
+    /// auto (ONNX if `--flow-model` is given, else dis; the plan resolves it) | onnx | dis |
+    /// farneback | deepflow | rlof | tvl1.
     pub method: String,
     /// Classical flow is computed at this scale of the frames and rescaled back (u·W/w, v·H/h).
     pub scale: f64,
@@ -93,8 +95,8 @@ impl Default for FlowParams {
 
 pub const FLOW_METHODS: &[&str] = &["auto", "onnx", "dis", "farneback", "deepflow", "rlof", "tvl1"];
 
-impl FlowParams {
-    pub fn validate(&self) -> Result<(), StageError> {
+impl StageParams for FlowParams {
+    fn validate(&self) -> Result<(), StageError> {
         if !FLOW_METHODS.contains(&self.method.as_str()) {
             return Err(StageError::Params(format!("flow: method must be one of {}, got {:?}", FLOW_METHODS.join(", "), self.method)));
         }
@@ -119,6 +121,11 @@ impl FlowParams {
         self.dis.validate("flow")?;
         self.onnx.validate("flow")
     }
+
+    /// `auto`: the ONNX model when the plan has one (`--flow-model`), else DIS.
+    fn resolve(&mut self, files: &PlanFiles) -> Result<(), StageError> {
+        resolve_method("flow", &mut self.method, files, "flow_model", "dis")
+    }
 }
 
 impl Stage for Flow {
@@ -126,7 +133,7 @@ impl Stage for Flow {
         "flow"
     }
     fn version(&self) -> u32 {
-        4
+        5
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames"]
@@ -135,10 +142,10 @@ impl Stage for Flow {
         &["flow_model"]
     }
     fn default_params(&self) -> Value {
-        serde_json::to_value(FlowParams::default()).expect("params serialise")
+        FlowParams::default().to_json()
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        crate::check_params(self.name(), params, FlowParams::validate)
+    fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
+        resolve_params::<FlowParams>(self.name(), params, files)
     }
     fn uses_python(&self) -> bool {
         true
@@ -148,10 +155,6 @@ impl Stage for Flow {
     }
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
         let p: FlowParams = ctx.params()?;
-        p.validate()?;
-        if p.method == "onnx" && ctx.file("flow_model").is_none() {
-            return Err(StageError::Params("flow: method=onnx needs a model (--flow-model FILE.onnx)".into()));
-        }
         check_model_file("flow", ctx, "flow_model")?;
         ctx.run_worker("flow", &serde_json::to_value(&p).expect("params serialise"))?;
         Ok(())

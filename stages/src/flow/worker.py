@@ -1,16 +1,13 @@
 """flow worker: forward and backward optical flow between consecutive frames + consistency masks.
 
-Request params (defaults in stages/src/flow.rs):
-  method   "auto" (ONNX when a flow model is given, else "dis") | "onnx" | "dis" | "farneback" |
-           "deepflow" | "rlof" | "tvl1"
+Request params: the flow stage's FlowParams (mod.rs), resolved: every key present, no "auto".
+  method   "onnx" | "dis" | "farneback" | "deepflow" | "rlof" | "tvl1"
   scale    compute classical flow at scale × the frames' size (vectors are rescaled back)
-  dis      DIS settings (see common.flow.DIS_DEFAULTS); the given keys override
-           common.flow.FLOW_DIS_DEFAULTS (DIS medium + a full-resolution variational refinement)
+  dis      DIS settings (common.flow.ClassicalFlow)
   consistency_alpha, consistency_beta   NSFF's check |f + b(x+f)| < α(|f| + |b(x+f)|) + β
   onnx     {input_size, multiple_of, mean, std, scale, color, layout, output_name}: null = from the
            model's metadata, else RAFT-style defaults (see common.onnx)
   providers   onnxruntime execution providers, in order of preference
-  threads  worker threads (0 = all cores)
   previews write colour-wheel PNGs
   fill_inconsistent, fill_lambda, fill_sigma, fill_max_error_px, fill_width   replace the flow of the
            pixels whose forward-backward error |f + b(x+f)| is ≥ fill_max_error_px (or that leave the
@@ -28,7 +25,7 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .common.flow import FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
+from .common.flow import ClassicalFlow, check_and_fill
 from .common.io import (check_finite, flow_to_rgb, load_frames, save_npy, save_png,
                         set_cv_threads, parallel_map, stem, write_json, write_run_facts, n_threads)
 
@@ -37,23 +34,18 @@ STAGE = "flow"
 
 def make_flow_fn(params, files, threads):
     """Returns (fn(a, b, what) -> flow, description, pool threads)."""
-    method = params.get("method") or "auto"
+    method = params["method"]
     model = files.get("flow_model")
-    if method == "auto":
-        method = "onnx" if model else "dis"
     if method == "onnx":
-        if not model:
-            raise WorkerError(f"{STAGE}: flow.method=onnx needs a model (--flow-model FILE.onnx)")
         from .common.onnx import OnnxModel
-        m = OnnxModel(model, "flow", STAGE, params.get("onnx") or {}, params.get("providers"),
-                      threads=n_threads(threads))
+        m = OnnxModel(model, "flow", STAGE, params["onnx"], params["providers"], threads=n_threads(threads))
         log(f"{STAGE}: ONNX model {m.describe()}")
         return (lambda a, b, what: m.flow(a, b, what)), {"method": "onnx", "model": m.describe()}, 1
     if model:
         log(f"{STAGE}: flow.method={method}: the given flow model is not used")
     local = threading.local()
-    scale = float(params.get("scale") or 1.0)
-    dis = dict(FLOW_DIS_DEFAULTS, **(params.get("dis") or {}))
+    scale = float(params["scale"])
+    dis = params["dis"]
     ClassicalFlow(method, dis, scale)  # validate params before any work
 
     def fn(a, b, what):
@@ -71,18 +63,16 @@ def run(request):
     if not frames_dir:
         raise WorkerError(f"{STAGE}: no frames input")
     out = request["out_dir"]
-    threads = int(p.get("threads") or 0)
+    threads = 0  # all cores
     imgs, (w, h), files, _ = load_frames(frames_dir, STAGE, threads)
     n = len(imgs)
     if n < 2:
         raise WorkerError(f"{STAGE}: needs at least 2 frames, got {n}")
     fn, desc, pool = make_flow_fn(p, request.get("files") or {}, threads)
-    alpha = float(p.get("consistency_alpha", 0.5))
-    beta = float(p.get("consistency_beta", 0.5))
-    previews = bool(p.get("previews", True))
-    fill = bool(p.get("fill_inconsistent", True))
-    fill_lam, fill_sig = float(p.get("fill_lambda", 5.0)), float(p.get("fill_sigma", 8.0))
-    fill_err, fill_w = float(p.get("fill_max_error_px", 0.5)), int(p.get("fill_width", 256))
+    alpha, beta = float(p["consistency_alpha"]), float(p["consistency_beta"])
+    previews, fill = bool(p["previews"]), bool(p["fill_inconsistent"])
+    fill_lam, fill_sig = float(p["fill_lambda"]), float(p["fill_sigma"])
+    fill_err, fill_w = float(p["fill_max_error_px"]), int(p["fill_width"])
     log(f"{STAGE}: {n - 1} pairs at {w}x{h} with {desc['method']} on {pool} thread(s)")
     t0 = time.perf_counter()
 

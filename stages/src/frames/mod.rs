@@ -8,6 +8,8 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::common::params::{resolve_params, PlanFiles, StageParams};
+
 pub struct Frames;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -30,6 +32,12 @@ impl Default for FramesParams {
     }
 }
 
+impl StageParams for FramesParams {
+    fn validate(&self) -> Result<(), StageError> {
+        Ok(())
+    }
+}
+
 impl Stage for Frames {
     fn name(&self) -> &'static str {
         "frames"
@@ -44,10 +52,10 @@ impl Stage for Frames {
         &["video", "poses"]
     }
     fn default_params(&self) -> Value {
-        serde_json::to_value(FramesParams::default()).expect("params serialise")
+        FramesParams::default().to_json()
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        crate::check_params::<FramesParams>(self.name(), params, |_| Ok(()))
+    fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
+        resolve_params::<FramesParams>(self.name(), params, files)
     }
     fn uses_python(&self) -> bool {
         true

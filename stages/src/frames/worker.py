@@ -34,7 +34,7 @@ def run(request):
 
     n = len(frames)
     h0, w0 = frames[0]["image"].shape[:2]
-    w, h = working_size(w0, h0, int(p.get("long_side") or 0))
+    w, h = working_size(w0, h0, int(p["long_side"]))
     records = []
     for i, f in enumerate(frames):
         img = f["image"]
@@ -95,17 +95,17 @@ def read_pose_names(path):
 def select(n, p, timestamps):
     """Indices into 0..n-1: the time range, then every stride-th or max_frames evenly spread."""
     idx = np.arange(n)
-    start, end = p.get("start_s"), p.get("end_s")
+    start, end = p["start_s"], p["end_s"]
     if start is not None:
         idx = idx[timestamps[idx] >= float(start) - 1e-9]
     if end is not None:
         idx = idx[timestamps[idx] <= float(end) + 1e-9]
     if len(idx) == 0:
         raise WorkerError(f"frames: no frame lies in the time range {start}–{end} s")
-    stride = int(p.get("stride") or 0)
+    stride = int(p["stride"])
     if stride > 0:
         idx = idx[::stride]
-    max_frames = int(p.get("max_frames") or 0)
+    max_frames = int(p["max_frames"])
     if max_frames > 0 and len(idx) > max_frames:
         if timestamps is not None and len(idx) > 1:
             # Even in time, not in index: right for variable-frame-rate video too.

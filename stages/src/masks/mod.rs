@@ -21,6 +21,7 @@ use serde_json::Value;
 
 use crate::common::onnx::{check_model_file, default_providers};
 use crate::common::opencv::DisParams;
+use crate::common::params::{resolve_params, PlanFiles, StageParams};
 
 pub struct Masks;
 
@@ -129,8 +130,8 @@ impl Default for MasksParams {
     }
 }
 
-impl MasksParams {
-    pub fn validate(&self) -> Result<(), StageError> {
+impl StageParams for MasksParams {
+    fn validate(&self) -> Result<(), StageError> {
         let bad = |m: String| Err(StageError::Params(format!("masks: {m}")));
         if self.geometry != "poses" && self.geometry != "flow" {
             return bad(format!("geometry must be poses or flow, got {:?}", self.geometry));
@@ -182,10 +183,10 @@ impl Stage for Masks {
         &["seg_model"]
     }
     fn default_params(&self) -> Value {
-        serde_json::to_value(MasksParams::default()).expect("params serialise")
+        MasksParams::default().to_json()
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        crate::check_params(self.name(), params, MasksParams::validate)
+    fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
+        resolve_params::<MasksParams>(self.name(), params, files)
     }
     fn uses_python(&self) -> bool {
         true
@@ -195,7 +196,6 @@ impl Stage for Masks {
     }
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
         let p: MasksParams = ctx.params()?;
-        p.validate()?;
         check_model_file("masks", ctx, "seg_model")?;
         ctx.run_worker("masks", &serde_json::to_value(&p).expect("params serialise"))?;
         Ok(())

@@ -13,7 +13,7 @@ For frame i and each neighbour j = i±1 with a flow (flow artifact) and a pose (
    the SfM's near bound (ρ > 2/near) cannot be static; its excess (px of flow) counts like a Sampson distance.
    score = max(sampson / epipolar_px, residual / (rigid_px + rigid_rel · parallax)), on pixels whose flow
    passed the forward-backward check; the scores of both neighbours are max-combined (as NSFF does).
-   Multi-view evidence (``multiview_offsets``, default ±1, 2, 4, 8; flows computed here with DIS):
+   Multi-view evidence (frames ±``multiview_offsets``; flows computed here with DIS):
    the flow to every such neighbour is triangulated against the poses; a static point gives one
    inverse depth from all of them (common.multiview.motion_score: disagreement with the weighted
    median, min over past/future sides, fused depth behind the camera). It sees motion along the
@@ -53,25 +53,25 @@ def clean(mask, p):
     c = cv2()
     m = mask.astype(np.uint8)
     h, w = m.shape
-    k = _disk(p.get("open_radius", 1))
+    k = _disk(p["open_radius"])
     if k is not None:
         m = c.morphologyEx(m, c.MORPH_OPEN, k)
-    k = _disk(p.get("close_radius", 2))
+    k = _disk(p["close_radius"])
     if k is not None:
         m = c.morphologyEx(m, c.MORPH_CLOSE, k)
-    min_area = float(p.get("min_area", 0.002)) * h * w
+    min_area = float(p["min_area"]) * h * w
     n, lab, st, _ = c.connectedComponentsWithStats(m, connectivity=8)
     keep = np.zeros(n, bool)
     keep[1:] = st[1:, c.CC_STAT_AREA] >= min_area
     m = keep[lab].astype(np.uint8)
-    if p.get("fill_holes", True):
+    if p["fill_holes"]:
         inv = (1 - m).astype(np.uint8)
         n2, lab2, st2, _ = c.connectedComponentsWithStats(inv, connectivity=4)
         border = set(np.unique(np.concatenate([lab2[0], lab2[-1], lab2[:, 0], lab2[:, -1]])).tolist())
         small = np.array([i not in border and st2[i, c.CC_STAT_AREA] < 0.05 * h * w for i in range(n2)])
         if n2 > 1:
             m = np.where(small[lab2] & (inv > 0), 1, m).astype(np.uint8)
-    k = _disk(p.get("dilate_radius", 0))
+    k = _disk(p["dilate_radius"])
     if k is not None:
         m = c.dilate(m, k)
     return m > 0
@@ -138,7 +138,7 @@ def fundamental_from_flow(flow, ok, max_pts=3000, thr=0.5):
 def evidence(i, j, flow, ok, cams, disp, p, use_poses):
     """Motion score map (>1 = moving) of frame i from its flow towards j, and fit info."""
     h, w = flow.shape[:2]
-    epi_px = float(p.get("epipolar_px", 0.4))
+    epi_px = float(p["epipolar_px"])
     info = {"neighbor": j}
     if use_poses:
         R, t = cams.relative(i, j)
@@ -161,10 +161,10 @@ def evidence(i, j, flow, ok, cams, disp, p, use_poses):
             # consistent pixels) times noise_k, never below epipolar_px
             sel = ok & valid
             noise = 1.4826 * float(np.median(samp[sel])) if sel.any() else epi_px
-            epi_px = max(epi_px, float(p.get("noise_k", 4.0)) * noise)
+            epi_px = max(epi_px, float(p["noise_k"]) * noise)
             info["epipolar_threshold_px"] = round(epi_px, 4)
             along = np.zeros_like(samp)
-            if p.get("range_check", True):
+            if p["range_check"]:
                 # a static point lies in front of the camera (ρ ≥ 0) and not much nearer than the SfM's
                 # near bound: flow that needs ρ outside that range is motion (scale-free: ρ and the
                 # bounds share the poses' scale). Evidence in px of flow = |ρ excess| · leverage.
@@ -176,7 +176,7 @@ def evidence(i, j, flow, ok, cams, disp, p, use_poses):
             # off-line (Sampson) and along-line (range excess) displacements are orthogonal
             score = np.maximum(score, np.sqrt(samp ** 2 + along ** 2) / epi_px)
         # without a baseline the rigid flow is the rotation's homography and needs no depth
-        rigid_on = p.get("rigid", True) and (disp is not None or not has_baseline)
+        rigid_on = p["rigid"] and (disp is not None or not has_baseline)
         if rigid_on:
             fit = None
             if disp is not None and has_baseline and lever.mean() > 1e-6:
@@ -193,12 +193,12 @@ def evidence(i, j, flow, ok, cams, disp, p, use_poses):
             rot = project(np.zeros((h, w)), K_i, K_j, R, t)
             parallax = np.sqrt(((rigid - rot) ** 2).sum(-1))
             res = np.sqrt(((flow - rigid) ** 2).sum(-1))
-            thr = float(p.get("rigid_px", 1.5)) + float(p.get("rigid_rel", 0.3)) * parallax
+            thr = float(p["rigid_px"]) + float(p["rigid_rel"]) * parallax
             score = np.maximum(score, res / thr)
     else:
         samp = sampson(flow, F)
         noise = 1.4826 * float(np.median(samp[ok])) if ok.any() else epi_px
-        epi_px = max(epi_px, float(p.get("noise_k", 4.0)) * noise)
+        epi_px = max(epi_px, float(p["noise_k"]) * noise)
         score = samp / epi_px
     score = np.where(ok, score, 0.0)
     return score.astype(np.float32), info
@@ -209,13 +209,13 @@ def run(request):
     inputs = request["inputs"]
     files = request.get("files") or {}
     out = request["out_dir"]
-    threads = int(p.get("threads") or 0)
+    threads = 0  # all cores
     for need in ("frames", "flow"):
         if not inputs.get(need):
             raise WorkerError(f"{STAGE}: no {need} input")
     imgs, (w, h), paths, _ = load_frames(inputs["frames"], STAGE, threads)
     n = len(imgs)
-    geometry = p.get("geometry", "poses")
+    geometry = p["geometry"]
     if geometry not in ("poses", "flow"):
         raise WorkerError(f"{STAGE}: masks.geometry must be poses or flow, got {geometry!r}")
     cams = None
@@ -225,22 +225,22 @@ def run(request):
         cams = load_cameras(inputs["sfm"], paths, (w, h), STAGE)
     depth_dir = inputs.get("depth")
     p = dict(p)
-    if cams is not None and p.get("range_check", True):
+    if cams is not None and p["range_check"]:
         b = load_bounds(inputs["sfm"])
         p["_rho_max"] = float(1.0 / (0.5 * b[:, 0].min())) if b is not None and b[:, 0].min() > 0 else None
     seg = None
     if files.get("seg_model"):
         from .common.onnx import OnnxModel
-        seg = OnnxModel(files["seg_model"], "seg", STAGE, p.get("seg") or {}, p.get("providers"),
+        seg = OnnxModel(files["seg_model"], "seg", STAGE, p["seg"], p["providers"],
                         threads=n_threads(threads))
         log(f"{STAGE}: segmentation model {seg.describe()}")
     t0 = time.perf_counter()
     set_cv_threads(threads)
-    offsets = [int(k) for k in (p.get("multiview_offsets", [1, 2, 4, 8]) or [])]
+    offsets = [int(k) for k in (p["multiview_offsets"] or [])]
     mv = None
     if cams is not None and offsets and n > 1:
-        mv = FlowCache(imgs, "dis", p.get("dis") or {}, 1.0)
-    pair_evidence = bool(p.get("pair_evidence", True)) or mv is None
+        mv = FlowCache(imgs, "dis", p["dis"], 1.0)
+    pair_evidence = bool(p["pair_evidence"]) or mv is None
 
     def one(i):
         name = f"{i:06d}"
@@ -259,8 +259,8 @@ def run(request):
         infos = []
         if mv is not None and cams.registered[i]:
             obs = [observe(i, j, mv, cams) for j in neighbours(i, n, offsets) if cams.registered[j]]
-            s_mv, _ = motion_score(obs, (h, w), float(p.get("multiview_noise_k", 4.0)),
-                                   float(p.get("multiview_min_px", 0.3)))
+            s_mv, _ = motion_score(obs, (h, w), float(p["multiview_noise_k"]),
+                                   float(p["multiview_min_px"]))
             score = np.maximum(score, s_mv)
             infos.append({"multiview": [o["j"] for o in obs if o is not None]})
         for j, kind in ((i + 1, "fwd"), (i - 1, "bwd")):
@@ -276,7 +276,7 @@ def run(request):
             s, info = evidence(i, j, flow, ok, cams, disp, p, use_poses)
             score = np.maximum(score, s)
             infos.append(info)
-        score = refine_score(imgs[i], score, float(p.get("refine_lambda", 200.0)), float(p.get("refine_sigma", 8.0)))
+        score = refine_score(imgs[i], score, float(p["refine_lambda"]), float(p["refine_sigma"]))
         if mv is not None:
             mv.done(i)
         raw = score > 1.0
@@ -286,7 +286,7 @@ def run(request):
         m8 = m.astype(np.uint8) * 255
         save_png(os.path.join(out, "masks", f"{name}.png"), m8)
         save_png(os.path.join(out, "colmap_masks", os.path.basename(paths[i]) + ".png"), 255 - m8)
-        if p.get("previews", True):
+        if p["previews"]:
             over = imgs[i].copy()
             over[m] = (0.5 * over[m] + [127, 0, 0]).astype(np.uint8)
             save_png(os.path.join(out, "preview", f"{name}.png"), over)

@@ -8,6 +8,7 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
+use crate::common::params::{resolve_params, PlanFiles, StageParams};
 use crate::common::pose_files::{copy_pose_files, read_json, write_json, POSE_FILES};
 use crate::frames::FramesIndex;
 use crate::sfm::{run_pass, SfmParams};
@@ -31,6 +32,12 @@ impl Default for PosesParams {
     }
 }
 
+impl StageParams for PosesParams {
+    fn validate(&self) -> Result<(), StageError> {
+        Ok(())
+    }
+}
+
 impl Stage for Poses {
     fn name(&self) -> &'static str {
         "poses"
@@ -42,10 +49,10 @@ impl Stage for Poses {
         &["frames", "sfm", "masks"]
     }
     fn default_params(&self) -> Value {
-        serde_json::to_value(PosesParams::default()).expect("params serialise")
+        PosesParams::default().to_json()
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        crate::check_params::<PosesParams>(self.name(), params, |_| Ok(()))
+    fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
+        resolve_params::<PosesParams>(self.name(), params, files)
     }
     fn uses_python(&self) -> bool {
         true

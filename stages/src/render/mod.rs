@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::common::cameras::Cameras;
+use crate::common::params::{resolve_params, PlanFiles, StageParams};
 
 pub struct Render;
 
@@ -36,6 +37,12 @@ impl Default for RenderParams {
     }
 }
 
+impl StageParams for RenderParams {
+    fn validate(&self) -> Result<(), StageError> {
+        Ok(())
+    }
+}
+
 impl Stage for Render {
     fn name(&self) -> &'static str {
         "render"
@@ -47,10 +54,10 @@ impl Stage for Render {
         &["train"]
     }
     fn default_params(&self) -> Value {
-        serde_json::to_value(RenderParams::default()).expect("params serialise")
+        RenderParams::default().to_json()
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        crate::check_params::<RenderParams>(self.name(), params, |_| Ok(()))
+    fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
+        resolve_params::<RenderParams>(self.name(), params, files)
     }
     fn about(&self) -> &'static str {
         "sharp renders at the training cameras, a spiral and a time sweep, depth and decomposition"

@@ -28,10 +28,9 @@ pub(super) fn import_poses(ctx: &StageContext, file: &Path, frames: &FramesIndex
         "focal_px": [cams.fx, cams.fy],
     });
     if p.triangulate_imported {
-        let req = json!({"mode": "triangulate", "cameras": worker_cameras(&cams),
-                         "feature_min_size": p.feature_min_size, "peak_threshold": p.peak_threshold,
-                         "max_num_features": p.max_num_features, "overlap": p.overlap,
-                         "num_threads": p.num_threads});
+        let mut req = p.worker_params(false);
+        req["mode"] = json!("triangulate");
+        req["cameras"] = worker_cameras(&cams);
         match ctx.run_worker("sfm", &req) {
             Ok(r) => {
                 let b: Option<Vec<Option<[f64; 2]>>> = r.get("bounds").and_then(|b| serde_json::from_value(b.clone()).ok());

@@ -11,6 +11,7 @@ use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde_json::{json, Value};
 
 use crate::common::cameras::{CameraFrame, Cameras};
+use crate::common::params::{resolve_params, PlanFiles, StageParams};
 use crate::common::pose_files::write_pose_files;
 use crate::frames::FramesIndex;
 
@@ -36,10 +37,10 @@ impl Stage for Sfm {
         &["poses"]
     }
     fn default_params(&self) -> Value {
-        serde_json::to_value(SfmParams::default()).expect("params serialise")
+        SfmParams::default().to_json()
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        crate::check_params(self.name(), params, SfmParams::check)
+    fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
+        resolve_params::<SfmParams>(self.name(), params, files)
     }
     fn uses_python(&self) -> bool {
         true
@@ -49,7 +50,6 @@ impl Stage for Sfm {
     }
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
         let p: SfmParams = ctx.params()?;
-        p.check()?;
         let frames = FramesIndex::read(ctx.input("frames")?)?;
         if let Some(file) = ctx.file("poses") {
             return import::import_poses(ctx, file, &frames, &p);

@@ -4,6 +4,8 @@ use d2rf_pipeline::StageError;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
+use crate::common::params::StageParams;
+
 /// One rung of the retry ladder: overrides of the base settings (unset = base).
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -113,8 +115,8 @@ impl Default for SfmParams {
     }
 }
 
-impl SfmParams {
-    pub(crate) fn check(&self) -> Result<(), StageError> {
+impl StageParams for SfmParams {
+    fn validate(&self) -> Result<(), StageError> {
         let bad = |m: String| Err(StageError::Params(format!("sfm: {m}")));
         if !matches!(self.camera_model.as_str(), "SIMPLE_RADIAL" | "PINHOLE" | "SIMPLE_PINHOLE") {
             return bad(format!("camera_model {} (SIMPLE_RADIAL, PINHOLE or SIMPLE_PINHOLE)", self.camera_model));
@@ -144,15 +146,14 @@ impl SfmParams {
         }
         Ok(())
     }
+}
 
+impl SfmParams {
     /// The worker's params (mode sfm).
     pub(crate) fn worker_params(&self, use_masks: bool) -> Value {
         let mut v = serde_json::to_value(self).expect("params serialise");
         v["mode"] = json!("sfm");
         v["use_masks"] = json!(use_masks);
-        if self.ladder.is_empty() {
-            v.as_object_mut().expect("object").remove("ladder");
-        }
         if self.intrinsics.is_some() {
             v["camera_model"] = json!("PINHOLE");
         }

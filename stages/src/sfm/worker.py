@@ -58,13 +58,10 @@ RUNG_KEYS = {
     "filter_min_tri_angle", "min_model_size", "focal_factor", "refine_focal",
 }
 
+# The base settings of every rung that the sfm stage's params do not give (those are PARAM_KEYS).
 BASE = {
     "matching": "sequential",
-    "overlap": 15,
     "mapper": "incremental",
-    "max_num_features": 8192,
-    "peak_threshold": 0.001,
-    "feature_min_size": 320,
     "init_min_tri_angle": 8.0,
     "init_min_num_inliers": 50,
     "abs_pose_min_num_inliers": 30,
@@ -74,15 +71,13 @@ BASE = {
     "seed_offset": 0,
     "filter_min_tri_angle": 1.5,
     "min_model_size": 0,  # 0 = automatic (min(10, a third of the frames))
-    # Initial focal = factor x longer image side (0.9 = 58 deg horizontal field of view, a typical
-    # phone/video lens; COLMAP's own default 1.2 is a narrow lens). Refined by bundle adjustment.
-    "focal_factor": 0.9,
-    # Refine the focal in bundle adjustment? A sideways pan leaves the focal weakly determined
-    # (focal/depth ambiguity): on the synthetic pans refinement moved it by -19..+52 % and doubled the
-    # ATE, while the fixed 0.9 prior was 3.9 % off. So the first rung keeps the prior; the later rungs
-    # (which run when registration is poor, e.g. because the prior is wrong) refine it.
-    "refine_focal": False,
 }
+
+# Rung settings whose base value is the sfm stage's param of the same name (SfmParams, params.rs).
+PARAM_KEYS = ("overlap", "max_num_features", "peak_threshold", "feature_min_size", "focal_factor", "refine_focal")
+
+# A clip whose frames move less than this (median flow of the verified pairs, px) has no parallax.
+MIN_PARALLAX_PX = 0.5
 
 
 @contextlib.contextmanager
@@ -102,8 +97,8 @@ def _stdout_to_stderr():
 
 
 def run(request):
-    params = request.get("params", {})
-    mode = params.get("mode", "sfm")
+    params = request["params"]
+    mode = params["mode"]
     if mode == "import_nsff":
         from . import sfm_nsff
 
@@ -111,7 +106,7 @@ def run(request):
     if mode == "make_test_scene":  # for tests and benches: sfm_testscene.make(**params["scene"])
         from . import sfm_testscene
 
-        sfm_testscene.make(request["out_dir"], **params.get("scene", {}))
+        sfm_testscene.make(request["out_dir"], **params["scene"])
         return {"out_dir": request["out_dir"]}
     import pycolmap
 
@@ -220,18 +215,15 @@ def _rung_settings(rung, params):
     bad = set(rung) - RUNG_KEYS
     if bad:
         raise WorkerError(f"poses: unknown ladder keys {sorted(bad)} (known: {sorted(RUNG_KEYS)})")
-    s = dict(BASE)
-    for k in BASE:
-        if params.get(k) is not None:
-            s[k] = params[k]
+    s = dict(BASE, **{k: params[k] for k in PARAM_KEYS})
     s.update({k: v for k, v in rung.items() if v is not None})
     s.setdefault("name", "attempt")
     return s
 
 
 def _camera_setup(pycolmap, params, scale, w, h):
-    model = params.get("camera_model") or "SIMPLE_RADIAL"
-    intr = params.get("intrinsics")
+    model = params["camera_model"]
+    intr = params["intrinsics"]
     reader = pycolmap.ImageReaderOptions()
     fixed = False
     if intr is not None:
@@ -307,7 +299,7 @@ def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
     o.extract_colors = True
     if max_runtime:
         o.max_runtime_seconds = float(max_runtime)
-    if fixed or not s.get("refine_focal", True):
+    if fixed or not s["refine_focal"]:
         o.ba_refine_focal_length = False
     if fixed:
         o.ba_refine_extra_params = False
@@ -319,7 +311,7 @@ def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
     m.abs_pose_min_num_inliers = int(s["abs_pose_min_num_inliers"])
     m.abs_pose_min_inlier_ratio = float(s["abs_pose_min_inlier_ratio"])
     m.filter_min_tri_angle = float(s["filter_min_tri_angle"])
-    if fixed or not s.get("refine_focal", True):
+    if fixed or not s["refine_focal"]:
         m.abs_pose_refine_focal_length = False
     if fixed:
         m.abs_pose_refine_extra_params = False
@@ -465,13 +457,13 @@ def _run_sfm(request, pycolmap):
     frames = _read_frames(frames_dir)
     names = [os.path.basename(f["file"]) for f in frames]
     n = len(frames)
-    masks_dir = inputs.get("masks") if params.get("use_masks", True) else None
-    seed = int(params.get("seed", 0))
-    num_threads = int(params.get("num_threads", -1))
-    min_reg = float(params.get("min_registered", 0.9))
-    min_ratio = float(params.get("min_baseline_ratio", 0.01))
-    max_runtime = params.get("max_runtime_s")
-    ladder = params.get("ladder") or DEFAULT_LADDER
+    masks_dir = inputs.get("masks") if params["use_masks"] else None
+    seed = int(params["seed"])
+    num_threads = int(params["num_threads"])
+    min_reg = float(params["min_registered"])
+    min_ratio = float(params["min_baseline_ratio"])
+    max_runtime = params["max_runtime_s"]
+    ladder = params["ladder"] or DEFAULT_LADDER
     t0 = time.monotonic()
     pycolmap.set_random_seed(seed)
 
@@ -483,7 +475,6 @@ def _run_sfm(request, pycolmap):
         extracted = {}  # (scale, features, peak) -> db path
         matched = {}  # (extraction key, matching, overlap, min matches) -> db path
         attempts, attempt_s, best, parallax = [], [], None, None
-        min_parallax = float(params.get("min_parallax_px", 0.5))
         for ai, rung in enumerate(ladder):
             s = _rung_settings(rung, params)
             ta = time.monotonic()
@@ -492,7 +483,7 @@ def _run_sfm(request, pycolmap):
                 sub = os.path.join(work, f"s{scale}")
                 os.makedirs(sub)
                 img_dir, mask_dir, w, h = _prepare_images(frames_dir, frames, scale, sub, masks_dir,
-                                                          int(params.get("mask_dilate", 2)))
+                                                          int(params["mask_dilate"]))
                 prepared[scale] = (img_dir, mask_dir)
             img_dir, mask_dir = prepared[scale]
             reader, fixed = _camera_setup(pycolmap, params, scale, w0, h0)
@@ -521,7 +512,7 @@ def _run_sfm(request, pycolmap):
                 parallax = _diagnose(pycolmap, db, scale)
                 log(f"poses: parallax check: {parallax}")
                 res = parallax.get("rotation_residual_px")
-                if res is not None and res < min_parallax:
+                if res is not None and res < MIN_PARALLAX_PX:
                     attempts.append({"name": s["name"], "registered": 0, "of": n, "ok": False,
                                      "failure": "no parallax"})
                     attempt_s.append(round(time.monotonic() - ta, 3))
@@ -559,8 +550,7 @@ def _run_sfm(request, pycolmap):
                 break
         progress(len(ladder), len(ladder), "poses done", force=True)
         if best is None or not best[0][0]:
-            raise WorkerError(_failure_message(n, attempts, parallax or {}, min_reg, min_ratio,
-                                               min_parallax))
+            raise WorkerError(_failure_message(n, attempts, parallax or {}, min_reg, min_ratio))
         _, rec, scale, ai, _ = best
         result = _result_from_reconstruction(rec, frames, scale, out_dir, params)
         result["summary"].update({
@@ -584,7 +574,7 @@ def _fmt(v):
     return "n/a" if v is None else f"{v:.3g}"
 
 
-def _failure_message(n, attempts, diag, min_reg, min_ratio, min_parallax):
+def _failure_message(n, attempts, diag, min_reg, min_ratio):
     best = max(attempts, key=lambda a: a["registered"]) if attempts else None
     got = best["registered"] if best else 0
     tried = ", ".join(f"{a['name']}: {a['registered']}/{n}" for a in attempts)
@@ -596,10 +586,10 @@ def _failure_message(n, attempts, diag, min_reg, min_ratio, min_parallax):
     if motion is not None and motion < 0.5:
         lines.append(f"The camera does not seem to move: features move a median {motion:.2f} px "
                      "between the frames farthest apart. Depth cannot be recovered from a static camera.")
-    elif resid is not None and resid < min_parallax:
+    elif resid is not None and resid < MIN_PARALLAX_PX:
         lines.append("The camera seems to rotate in place without moving sideways (no parallax): a pure "
                      f"rotation explains the feature motion to {resid:.2f} px (parallax needs > "
-                     f"{min_parallax:g} px). Depth cannot be recovered from such a clip.")
+                     f"{MIN_PARALLAX_PX:g} px). Depth cannot be recovered from such a clip.")
     elif ratio is not None and ratio < min_ratio:
         lines.append(f"The camera moves too little for the scene's depth (baseline / depth = {ratio:.2g}, "
                      f"need {min_ratio:g}): almost no parallax.")
@@ -724,13 +714,13 @@ def _run_triangulate(request, pycolmap):
     params = request["params"]
     out_dir = request["out_dir"]
     frames_dir = request.get("inputs", {}).get("frames")
-    cams = params.get("cameras")
+    cams = params["cameras"]
     if not frames_dir or not cams:
         raise WorkerError("poses triangulate: needs the frames input and params.cameras")
     frames = cams["frames"]
     names = [os.path.basename(f["file_path"]) for f in frames]
     w0, h0 = int(cams["width"]), int(cams["height"])
-    scale = max(1, int(math.ceil(float(params.get("feature_min_size", BASE["feature_min_size"])) / max(w0, h0))))
+    scale = max(1, int(math.ceil(float(params["feature_min_size"]) / max(w0, h0))))
     s = _rung_settings({}, params)
     t0 = time.monotonic()
     work = tempfile.mkdtemp(prefix="d2rf-tri-")
@@ -747,8 +737,8 @@ def _run_triangulate(request, pycolmap):
             reader.camera_model = "SIMPLE_RADIAL"
             reader.camera_params = f"{(fx + fy) / 2},{cx},{cy},{float(cams['k1'])}"
         db_path = os.path.join(work, "db.db")
-        _extract(pycolmap, db_path, img_dir, names, reader, s, int(params.get("num_threads", -1)))
-        _match(pycolmap, db_path, s, int(params.get("num_threads", -1)), len(names))
+        _extract(pycolmap, db_path, img_dir, names, reader, s, int(params["num_threads"]))
+        _match(pycolmap, db_path, s, int(params["num_threads"]), len(names))
         # A reconstruction with the given poses, built from the database's camera and images.
         db = pycolmap.Database.open(db_path)
         rec = pycolmap.Reconstruction()

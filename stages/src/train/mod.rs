@@ -50,8 +50,8 @@ impl Stage for Train {
     fn default_params(&self) -> Value {
         default_params("fast")
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        config(params).map(drop)
+    fn resolve_params(&self, params: &Value, _files: &crate::common::params::PlanFiles) -> Result<Value, String> {
+        config(params).map(|_| params.clone())
     }
     fn about(&self) -> &'static str {
         "D²RF training (candle): static/dynamic fields, sparse blur kernel, layered DoF rendering"

@@ -22,11 +22,13 @@ pub fn run_stage(env: &PythonEnv, stage: &dyn Stage, params: Value, inputs: &[(&
             obj.insert(k.clone(), v.clone());
         }
     }
+    let files: BTreeMap<String, PathBuf> = files.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
+    // As the plan does before a run: `auto` resolved, the params checked.
+    let p = stage.resolve_params(&p, &files).map_err(StageError::Params)?;
     std::fs::create_dir_all(out).unwrap();
     let scratch = out.with_extension("scratch");
     std::fs::create_dir_all(&scratch).unwrap();
     let inputs: BTreeMap<String, PathBuf> = inputs.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
-    let files: BTreeMap<String, PathBuf> = files.iter().map(|(k, v)| (k.to_string(), v.to_path_buf())).collect();
     let progress = Progress::hidden();
     let ctx = StageContext {
         stage: stage.name(),

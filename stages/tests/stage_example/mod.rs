@@ -5,6 +5,7 @@
 use std::path::Path;
 
 use d2rf_pipeline::{Stage, StageContext, StageError};
+use d2rf_stages::common::params::{resolve_params, PlanFiles, StageParams};
 use d2rf_stages::frames::FramesIndex;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -24,8 +25,8 @@ impl Default for FrameCountParams {
     }
 }
 
-impl FrameCountParams {
-    pub fn validate(&self) -> Result<(), StageError> {
+impl StageParams for FrameCountParams {
+    fn validate(&self) -> Result<(), StageError> {
         if !(0.0..=1.0).contains(&self.late_after) {
             return Err(StageError::Params(format!("frame_count: late_after must be in [0, 1], got {}", self.late_after)));
         }
@@ -61,11 +62,10 @@ impl Stage for FrameCount {
         &["frames"]
     }
     fn default_params(&self) -> Value {
-        serde_json::to_value(FrameCountParams::default()).expect("params serialise")
+        FrameCountParams::default().to_json()
     }
-    fn check_params(&self, params: &Value) -> Result<(), String> {
-        let p: FrameCountParams = d2rf_pipeline::stage::parse_params(self.name(), params)?;
-        p.validate().map_err(|e| e.to_string())
+    fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
+        resolve_params::<FrameCountParams>(self.name(), params, files)
     }
     fn about(&self) -> &'static str {
         "counts the frames (an example stage)"

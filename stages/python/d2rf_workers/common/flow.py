@@ -1,6 +1,6 @@
 """Classical dense optical flow (OpenCV) behind one function, shared by the flow, depth and bench workers.
 
-Methods: ``dis`` (default; tuned, see DIS_DEFAULTS), ``farneback``, ``deepflow``, ``rlof``, ``tvl1``.
+Methods: ``dis`` (settings: the stages' DisParams, common/opencv.rs), ``farneback``, ``deepflow``, ``rlof``, ``tvl1``.
 All take RGB uint8 frames and return H×W×2 float32 pixels at the frames' size; ``scale`` ≠ 1 computes
 at another resolution and rescales the vectors (u·W/w, v·H/h).
 """
@@ -11,49 +11,17 @@ from .io import cv2, resize_flow
 
 METHODS = ("dis", "farneback", "deepflow", "rlof", "tvl1")
 
-# DIS settings (OpenCV names). Tuned on Middlebury Motorcycle and synthetic scenes; see README.
-DIS_DEFAULTS = {
-    "preset": "medium",          # ultrafast | fast | medium: the starting point the others modify
-    "finest_scale": 0,           # 0 = full resolution (medium uses 1)
-    "patch_size": 8,
-    "patch_stride": 4,
-    "grad_iters": 12,
-    "var_iters": 5,              # variational refinement iterations per scale
-    "var_alpha": 20.0,           # smoothness weight
-    "var_delta": 5.0,            # colour constancy weight
-    "var_gamma": 10.0,           # gradient constancy weight
-    "mean_normalization": True,
-    "spatial_propagation": True,
-    "refine_iters": 0,           # fixed-point iterations of a full-resolution refinement after DIS (0 = off)
-    "refine_sor_iters": 5,       # SOR iterations per fixed-point iteration of it
-}
-
-# The flow stage's DIS default (stages/src/flow.rs DisParams::flow_default): DIS medium followed by a
-# 10 x 5-iteration variational refinement at full resolution. The depth and masks stages keep DIS_DEFAULTS.
-FLOW_DIS_DEFAULTS = dict(DIS_DEFAULTS, finest_scale=1, patch_stride=3, grad_iters=25, refine_iters=10)
-
 
 def _gray(rgb):
     c = cv2()
     return c.cvtColor(rgb, c.COLOR_RGB2GRAY)
 
 
-def dis_settings(cfg):
-    """DIS_DEFAULTS with the given settings over them (unknown keys are an error)."""
-    p = dict(DIS_DEFAULTS)
-    p.update({k: v for k, v in (cfg or {}).items() if v is not None})
-    unknown = set(p) - set(DIS_DEFAULTS)
-    if unknown:
-        raise WorkerError(f"flow: unknown dis settings {sorted(unknown)} (known: {sorted(DIS_DEFAULTS)})")
-    return p
-
-
-def make_dis(cfg):
+def make_dis(p):
     """(OpenCV's DIS, its variational refinement at full resolution or None when refine_iters is 0)."""
     c = cv2()
     presets = {"ultrafast": c.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": c.DISOPTICAL_FLOW_PRESET_FAST,
                "medium": c.DISOPTICAL_FLOW_PRESET_MEDIUM}
-    p = dis_settings(cfg)
     if p["preset"] not in presets:
         raise WorkerError(f"flow: dis.preset must be one of {sorted(presets)}, got {p['preset']!r}")
     d = c.DISOpticalFlow_create(presets[p["preset"]])
@@ -81,7 +49,7 @@ def make_dis(cfg):
 class ClassicalFlow:
     """A reusable flow computer (one per thread: OpenCV's algorithm objects are not thread-safe)."""
 
-    def __init__(self, method="dis", dis=None, scale=1.0):
+    def __init__(self, method, dis, scale):
         if method not in METHODS:
             raise WorkerError(f"flow: unknown flow.method {method!r}; choose one of {', '.join(METHODS)} "
                               "(or give --flow-model)")

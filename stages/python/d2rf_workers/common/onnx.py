@@ -117,10 +117,9 @@ class OnnxModel:
         self.meta = meta
         self._resolve_settings(params)
         self._check_io(params.get("output_name"))
-        # segmentation: which classes count as movable (default: Pascal VOC person, 15, as torchvision's
-        # DeepLabV3/FCN exports use) and the probability threshold of a 1-channel output
-        self.seg_classes = [int(x) for x in (params.get("classes") or [15])]
-        self.seg_threshold = float(params.get("threshold", 0.5))
+        if kind == "seg":  # which classes count as movable; the threshold of a 1-channel output
+            self.seg_classes = [int(x) for x in params["classes"]]
+            self.seg_threshold = float(params["threshold"])
 
     # ---------------------------------------------------------------- settings
 
