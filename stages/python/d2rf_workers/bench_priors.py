@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
+from .common.artifacts import depth_file, flow_file, mask_file
 from .common.io import Cameras, cv2, load_cameras, load_frames, write_json, save_png, flow_to_rgb
 
 MEDIUM = {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride": 3, "grad_iters": 25,
@@ -288,7 +289,7 @@ def bench_masks(p, out):
         ious, inter, union = [], 0, 0
         for i in range(n):
             gt = _gt_mask(sd, i)
-            pm = cv2().imread(os.path.join(work, "masks", "masks", f"{i:06d}.png"), cv2().IMREAD_GRAYSCALE) > 127
+            pm = cv2().imread(mask_file(os.path.join(work, "masks"), f"{i:06d}"), cv2().IMREAD_GRAYSCALE) > 127
             if gt is None:
                 continue
             ious.append(iou(pm, gt))
@@ -339,7 +340,7 @@ def _masks_on_video(p, out):
     for i in range(0, len(frames), max(1, len(frames) // 4))[:4]:
         img = c.cvtColor(c.imread(os.path.join(d, "frames", f"{i:06d}.png")), c.COLOR_BGR2RGB)
         ov = c.cvtColor(c.imread(os.path.join(work, "masks", "preview", f"{i:06d}.png")), c.COLOR_BGR2RGB)
-        fl = np.load(os.path.join(work, "flow", "flow", f"{i:06d}_fwd.npy")) if i < len(frames) - 1 else None
+        fl = np.load(flow_file(os.path.join(work, "flow"), f"{i:06d}", "fwd")) if i < len(frames) - 1 else None
         tiles.append(np.hstack([img, ov, flow_to_rgb(fl) if fl is not None else img * 0]))
     montage = np.vstack(tiles)
     save_png(os.path.join(out, "masks_video.png"), montage)
@@ -438,7 +439,7 @@ def suite_scene(sd, name, p, work):
         for i in range(n - 1):
             if gts[i] is None:
                 continue
-            f = np.load(os.path.join(work, "flow", "flow", f"{i:06d}_fwd.npy"))
+            f = np.load(flow_file(os.path.join(work, "flow"), f"{i:06d}", "fwd"))
             a, am = _epe(f, gts[i], gt_masks[i])
             ours.append(a)
             if am is not None:
@@ -467,7 +468,7 @@ def suite_scene(sd, name, p, work):
         ours, theirs = [], []
         for i in range(n):
             gt = np.load(os.path.join(sd, "gt", "depth", f"{i:06d}.npy")).astype(np.float64)
-            d = np.load(os.path.join(work, "depth", "depth", f"{i:06d}.npy")).astype(np.float64)
+            d = np.load(depth_file(os.path.join(work, "depth"), f"{i:06d}")).astype(np.float64)
             ours.append(abs_rel_aligned(d, gt)[0])
             theirs.append(abs_rel_aligned(base[i].astype(np.float64), gt)[0])
         rows.append(dict(label, stage="depth", metric="AbsRel", ours=float(np.mean(ours)), ours_s=td / n,
@@ -484,7 +485,7 @@ def suite_scene(sd, name, p, work):
             gt = gt_masks[i]
             if gt is None:
                 continue
-            pm = cv2().imread(os.path.join(work, "masks", "masks", f"{i:06d}.png"), cv2().IMREAD_GRAYSCALE) > 127
+            pm = cv2().imread(mask_file(os.path.join(work, "masks"), f"{i:06d}"), cv2().IMREAD_GRAYSCALE) > 127
             ours_i += (pm & gt).sum()
             ours_u += (pm | gt).sum()
             th_i += (base[i] & gt).sum()
@@ -580,7 +581,7 @@ def suite_motorcycle(p, out):
     _, tf = _run_worker("flow", p["flow"], {"frames": fd}, os.path.join(work, "flow"))
     valid = np.isfinite(d)
     gt = np.stack([-np.where(valid, d, 0), np.zeros_like(d)], -1).astype(np.float32)
-    ours = np.load(os.path.join(work, "flow", "flow", "000000_fwd.npy"))
+    ours = np.load(flow_file(os.path.join(work, "flow"), "000000", "fwd"))
     epe = lambda f: float(np.sqrt(((f - gt) ** 2).sum(-1))[valid].mean())  # noqa: E731
     base = {}
     for k in ("dis-medium", "deepflow"):

@@ -9,7 +9,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::blur::{self, quantile};
-use crate::common::cameras::Cameras;
+use crate::common::pose_files::PosesArtifact;
+use crate::flow::FlowArtifact;
+use crate::masks::MasksArtifact;
 use crate::frames::FramesIndex;
 
 /// How blurred the frames are, as a CoC radius (px).
@@ -110,12 +112,12 @@ pub fn motion_and_redundancy(index: &FramesIndex, flow_dir: &Path, masks_dir: &P
     let (mut fractions, mut mover_flow, mut pair_flow) = (Vec::new(), Vec::new(), Vec::new());
     for f in &index.frames {
         let name = stem(&f.file);
-        let mask_path = masks_dir.join(format!("masks/{name}.png"));
+        let mask_path = MasksArtifact(masks_dir).mask(&name);
         let mask = if mask_path.exists() { Some(read_mask(&mask_path)?) } else { None };
         if let Some(m) = &mask {
             fractions.push(m.iter().filter(|&&b| b).count() as f64 / m.len().max(1) as f64);
         }
-        let flow_path = flow_dir.join(format!("flow/{name}_fwd.npy"));
+        let flow_path = FlowArtifact(flow_dir).fwd(&name);
         if !flow_path.exists() {
             continue;
         }
@@ -152,8 +154,7 @@ pub fn camera(sfm_dir: &Path) -> Result<Camera, StageError> {
     let baseline_ratio = match summary.get("baseline_ratio").and_then(Value::as_f64) {
         Some(r) => Some(r),
         None => {
-            let path = sfm_dir.join("transforms.json");
-            let cams = Cameras::read_transforms(&path).map_err(|e| StageError::input(&e.path, &e.message))?;
+            let cams = PosesArtifact(sfm_dir).cameras().map_err(|e| StageError::input(&e.path, &e.message))?;
             let c = cams.centres();
             let n = c.len().max(1) as f64;
             let mean = [0, 1, 2].map(|k| c.iter().map(|p| p[k]).sum::<f64>() / n);

@@ -1,5 +1,6 @@
 //! Helpers more than one stage uses; a stage never imports another stage's module for them.
 
+pub mod arrays;
 pub mod cameras;
 pub mod onnx;
 pub mod opencv;

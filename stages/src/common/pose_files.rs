@@ -13,6 +13,22 @@ use serde_json::Value;
 
 use crate::common::cameras::Cameras;
 
+/// A poses artifact (of `sfm` or `poses`), as its consumers read it.
+pub struct PosesArtifact<'a>(pub &'a Path);
+
+impl PosesArtifact<'_> {
+    pub fn transforms(&self) -> PathBuf {
+        self.0.join("transforms.json")
+    }
+    /// The cameras of `transforms.json` (only the frames SfM registered).
+    pub fn cameras(&self) -> Result<Cameras, crate::common::cameras::CamerasError> {
+        Cameras::read_transforms(&self.transforms())
+    }
+    pub fn summary(&self) -> Result<Value, StageError> {
+        read_json(&self.0.join("summary.json"))
+    }
+}
+
 /// The files of a poses artifact.
 pub const POSE_FILES: &[&str] = &["transforms.json", "poses_bounds.npy", "points.ply", "summary.json"];
 

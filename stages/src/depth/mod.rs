@@ -23,6 +23,8 @@
 //! Writes `depth/000000.npy` (float32 H×W disparity), `confidence/000000.npy` (float32 0..1),
 //! `preview/000000.png`, `summary.json`.
 
+use std::path::{Path, PathBuf};
+
 use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -246,6 +248,19 @@ impl StageParams for DepthParams {
     /// `auto`: the ONNX model when the plan has one (`--depth-model`), else classical.
     fn resolve(&mut self, files: &PlanFiles) -> Result<(), StageError> {
         resolve_method("depth", &mut self.method, files, "depth_model", "classical")
+    }
+}
+
+/// The depth artifact's files, by frame stem (`000012`): `depth/000012.npy` (H×W float32
+/// disparity) and `confidence/000012.npy` (H×W float32 in 0..1).
+pub struct DepthArtifact<'a>(pub &'a Path);
+
+impl DepthArtifact<'_> {
+    pub fn disparity(&self, stem: &str) -> PathBuf {
+        self.0.join(format!("depth/{stem}.npy"))
+    }
+    pub fn confidence(&self, stem: &str) -> PathBuf {
+        self.0.join(format!("confidence/{stem}.npy"))
     }
 }
 

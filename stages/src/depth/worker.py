@@ -36,6 +36,7 @@ import warnings
 import numpy as np
 
 from .protocol import WorkerError, log, progress
+from .common.artifacts import confidence_file, depth_file
 from .common.geom import fill_edge_aware, median_filter, sideways, stereo_rho
 from .common.multiview import (FlowCache, motion_score, neighbours, observe, refine_score, weighted_median,
                                weighted_quantile)
@@ -320,8 +321,8 @@ def run(request):
         check_finite(d, STAGE, f"disparity of frame {stem(paths[i])}")
     for i, (d, c) in enumerate(zip(disps, confs)):
         name = f"{i:06d}"
-        save_npy(os.path.join(out, "depth", f"{name}.npy"), d.astype(np.float32))
-        save_npy(os.path.join(out, "confidence", f"{name}.npy"), np.clip(c, 0, 1).astype(np.float32))
+        save_npy(depth_file(out, name), d.astype(np.float32))
+        save_npy(confidence_file(out, name), np.clip(c, 0, 1).astype(np.float32))
         if p["previews"]:
             save_png(os.path.join(out, "preview", f"{name}.png"), disparity_to_rgb(d))
     dt = time.perf_counter() - t0

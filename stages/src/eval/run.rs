@@ -11,6 +11,10 @@ use serde::Serialize;
 
 use super::{depth_absrel_scale_shift, flow_epe, mask_iou, read_mask, read_npy2, read_npy3, ate_sim3, Result};
 use crate::common::cameras::Cameras;
+use crate::common::pose_files::PosesArtifact;
+use crate::depth::DepthArtifact;
+use crate::flow::FlowArtifact;
+use crate::masks::MasksArtifact;
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct RunScores {
@@ -49,7 +53,7 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
     let mut s = RunScores::default();
     let gt_cams = Cameras::read_transforms(&scene.join("transforms.json")).ok();
     if let (Some(dir), Some(gt)) = (artifact("poses"), &gt_cams) {
-        if let Ok(est) = Cameras::read_transforms(&dir.join("transforms.json")) {
+        if let Ok(est) = PosesArtifact(&dir).cameras() {
             let gt_by_name: std::collections::HashMap<String, [f64; 3]> =
                 gt.frames.iter().map(|f| (stem(&f.file_path), [f.c2w[0][3], f.c2w[1][3], f.c2w[2][3]])).collect();
             let (mut e, mut g) = (Vec::new(), Vec::new());
@@ -72,7 +76,7 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
     if let Some(dir) = artifact("depth") {
         let mut v = Vec::new();
         for n in &names {
-            let (p, g) = (dir.join(format!("depth/{n}.npy")), scene.join(format!("gt/depth/{n}.npy")));
+            let (p, g) = (DepthArtifact(&dir).disparity(n), scene.join(format!("gt/depth/{n}.npy")));
             if p.exists() && g.exists() {
                 let (pred, z) = (read_npy2(&p)?, read_npy2(&g)?);
                 if pred.dim() != z.dim() {
@@ -88,7 +92,7 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
     if let Some(dir) = artifact("flow") {
         let (mut all, mut masked) = (Vec::new(), Vec::new());
         for n in &names {
-            let (p, g) = (dir.join(format!("flow/{n}_fwd.npy")), scene.join(format!("gt/flow_fwd/{n}.npy")));
+            let (p, g) = (FlowArtifact(&dir).fwd(n), scene.join(format!("gt/flow_fwd/{n}.npy")));
             if p.exists() && g.exists() {
                 let (pred, gt) = (read_npy3(&p)?, read_npy3(&g)?);
                 if pred.dim() != gt.dim() {
@@ -96,7 +100,7 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
                     continue;
                 }
                 all.push(flow_epe(pred.view(), gt.view(), None)?);
-                let m = dir.join(format!("flow/{n}_fwd_mask.png"));
+                let m = FlowArtifact(&dir).fwd_mask(n);
                 if m.exists() {
                     let mask = read_mask(&m)?;
                     if mask.iter().any(|&b| b) {
@@ -111,7 +115,7 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
     if let Some(dir) = artifact("masks") {
         let mut v = Vec::new();
         for n in &names {
-            let (p, g) = (dir.join(format!("masks/{n}.png")), scene.join(format!("gt/masks_left/{n}.png")));
+            let (p, g) = (MasksArtifact(&dir).mask(n), scene.join(format!("gt/masks_left/{n}.png")));
             if p.exists() && g.exists() {
                 let (pred, gt) = (read_mask(&p)?, read_mask(&g)?);
                 if pred.dim() != gt.dim() {

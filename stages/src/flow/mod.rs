@@ -7,6 +7,8 @@
 //! `|f + b(x+f)| < α(|f| + |b(x+f)|) + β`); colour-wheel previews in `flow_preview/`; `summary.json`.
 //! The work is done by the Python worker `flow` (OpenCV / onnxruntime), pairs in parallel threads.
 
+use std::path::{Path, PathBuf};
+
 use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Deserializer, Serialize};
 use serde_json::Value;
@@ -125,6 +127,26 @@ impl StageParams for FlowParams {
     /// `auto`: the ONNX model when the plan has one (`--flow-model`), else DIS.
     fn resolve(&mut self, files: &PlanFiles) -> Result<(), StageError> {
         resolve_method("flow", &mut self.method, files, "flow_model", "dis")
+    }
+}
+
+/// The flow artifact's files, as its consumers find them: by frame stem (`000012`),
+/// `flow/000012_fwd.npy` (H×W×2 float32 pixels, frame i → i+1), `flow/000012_bwd.npy` (i → i−1) and
+/// beside each its consistency mask `…_mask.png` (255 = forward-backward consistent).
+pub struct FlowArtifact<'a>(pub &'a Path);
+
+impl FlowArtifact<'_> {
+    pub fn fwd(&self, stem: &str) -> PathBuf {
+        self.0.join(format!("flow/{stem}_fwd.npy"))
+    }
+    pub fn bwd(&self, stem: &str) -> PathBuf {
+        self.0.join(format!("flow/{stem}_bwd.npy"))
+    }
+    pub fn fwd_mask(&self, stem: &str) -> PathBuf {
+        self.0.join(format!("flow/{stem}_fwd_mask.png"))
+    }
+    pub fn bwd_mask(&self, stem: &str) -> PathBuf {
+        self.0.join(format!("flow/{stem}_bwd_mask.png"))
     }
 }
 

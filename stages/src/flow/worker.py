@@ -25,6 +25,7 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
+from .common.artifacts import flow_file, flow_mask_file
 from .common.flow import ClassicalFlow, check_and_fill
 from .common.io import (check_finite, flow_to_rgb, load_frames, save_npy, save_png,
                         set_cv_threads, parallel_map, stem, write_json, write_run_facts, n_threads)
@@ -85,10 +86,10 @@ def run(request):
         f, b, mf, mb = check_and_fill(imgs[i], imgs[i + 1], f, b, alpha, beta,
                                       (fill_lam, fill_sig, fill_err, fill_w) if fill else None)
         fi, bi = f"{i:06d}", f"{i + 1:06d}"
-        save_npy(os.path.join(out, "flow", f"{fi}_fwd.npy"), f.astype(np.float32))
-        save_npy(os.path.join(out, "flow", f"{bi}_bwd.npy"), b.astype(np.float32))
-        save_png(os.path.join(out, "flow", f"{fi}_fwd_mask.png"), mf.astype(np.uint8) * 255)
-        save_png(os.path.join(out, "flow", f"{bi}_bwd_mask.png"), mb.astype(np.uint8) * 255)
+        save_npy(flow_file(out, fi, "fwd"), f.astype(np.float32))
+        save_npy(flow_file(out, bi, "bwd"), b.astype(np.float32))
+        save_png(flow_mask_file(out, fi, "fwd"), mf.astype(np.uint8) * 255)
+        save_png(flow_mask_file(out, bi, "bwd"), mb.astype(np.uint8) * 255)
         mag = np.sqrt((f ** 2).sum(-1))
         if previews:
             vmax = max(float(np.percentile(mag, 99)), 1.0)

@@ -15,6 +15,8 @@
 //! 0 = ignore features, so moving = 0), `preview/000000.png`, `summary.json` (`moving_fraction` = mean
 //! fraction of moving pixels).
 
+use std::path::{Path, PathBuf};
+
 use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
@@ -166,6 +168,27 @@ impl StageParams for MasksParams {
         }
         self.dis.validate("masks")?;
         Ok(())
+    }
+}
+
+/// The masks artifact, by frame stem (`000012`): `masks/000012.png` (255 = moving) and
+/// `summary.json`'s `moving_fraction` (the mean fraction of moving pixels).
+pub struct MasksArtifact<'a>(pub &'a Path);
+
+impl MasksArtifact<'_> {
+    pub fn mask(&self, stem: &str) -> PathBuf {
+        self.0.join(format!("masks/{stem}.png"))
+    }
+
+    /// `moving_fraction` of the summary (None when the artifact has no summary or no such field).
+    pub fn moving_fraction(&self) -> Result<Option<f64>, StageError> {
+        let path = self.0.join("summary.json");
+        if !path.exists() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&path).map_err(|e| StageError::io(format!("reading {}", path.display()), e))?;
+        let v: Value = serde_json::from_str(&text).map_err(|e| StageError::Internal(format!("{}: not JSON: {e}", path.display())))?;
+        Ok(v.get("moving_fraction").and_then(Value::as_f64))
     }
 }
 

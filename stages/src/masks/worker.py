@@ -34,6 +34,7 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
+from .common.artifacts import depth_file, flow_file, flow_mask_file, mask_file
 from .common.geom import fundamental, project, sampson, triangulate
 from .common.multiview import FlowCache, motion_score, neighbours, observe, refine_score
 from .common.io import (cv2, load_bounds, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
@@ -77,9 +78,8 @@ def clean(mask, p):
     return m > 0
 
 
-def _read_flow(flow_dir, name):
-    f = os.path.join(flow_dir, "flow", f"{name}.npy")
-    mp = os.path.join(flow_dir, "flow", f"{name}_mask.png")
+def _read_flow(flow_dir, name, kind):
+    f, mp = flow_file(flow_dir, name, kind), flow_mask_file(flow_dir, name, kind)
     if not os.path.exists(f):
         return None, None
     try:
@@ -246,7 +246,7 @@ def run(request):
         name = f"{i:06d}"
         disp = None
         if depth_dir:
-            dp = os.path.join(depth_dir, "depth", f"{name}.npy")
+            dp = depth_file(depth_dir, name)
             if os.path.exists(dp):
                 try:
                     disp = np.load(dp).astype(np.float64)
@@ -266,7 +266,7 @@ def run(request):
         for j, kind in ((i + 1, "fwd"), (i - 1, "bwd")):
             if not (0 <= j < n) or not pair_evidence:
                 continue
-            flow, ok = _read_flow(inputs["flow"], f"{name}_{kind}")
+            flow, ok = _read_flow(inputs["flow"], name, kind)
             if flow is None:
                 continue
             if flow.shape[:2] != (h, w):
@@ -284,7 +284,7 @@ def run(request):
         if seg is not None:
             m |= seg.segment(imgs[i], f"frame {stem(paths[i])}")
         m8 = m.astype(np.uint8) * 255
-        save_png(os.path.join(out, "masks", f"{name}.png"), m8)
+        save_png(mask_file(out, name), m8)
         save_png(os.path.join(out, "colmap_masks", os.path.basename(paths[i]) + ".png"), 255 - m8)
         if p["previews"]:
             over = imgs[i].copy()

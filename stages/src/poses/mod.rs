@@ -2,15 +2,14 @@
 //! of the scene moves (the masks' `moving_fraction`); else the sfm result, as it is. Writes the
 //! poses artifact ([`crate::common::pose_files`]).
 
-use std::path::Path;
-
 use d2rf_pipeline::{Stage, StageContext, StageError};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::common::params::{resolve_params, PlanFiles, StageParams};
-use crate::common::pose_files::{copy_pose_files, read_json, write_json, POSE_FILES};
+use crate::common::pose_files::{copy_pose_files, write_json, PosesArtifact, POSE_FILES};
 use crate::frames::FramesIndex;
+use crate::masks::MasksArtifact;
 use crate::sfm::{run_pass, SfmParams};
 
 pub struct Poses;
@@ -63,8 +62,8 @@ impl Stage for Poses {
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
         let p: PosesParams = ctx.params()?;
         let sfm_dir = ctx.input("sfm")?;
-        let sfm_summary = read_json(&sfm_dir.join("summary.json"))?;
-        let moving = moving_fraction(ctx.input("masks")?)?;
+        let sfm_summary = PosesArtifact(sfm_dir).summary()?;
+        let moving = MasksArtifact(ctx.input("masks")?).moving_fraction()?;
         let reuse = |why: &str, extra: Value| -> Result<(), StageError> {
             copy_pose_files(sfm_dir, ctx.out_dir)?;
             let mut s = sfm_summary.clone();
@@ -105,14 +104,5 @@ impl Stage for Poses {
             Err(e) => Err(e),
         }
     }
-}
-
-/// `moving_fraction` of a masks artifact's summary.json (None when absent).
-fn moving_fraction(masks_dir: &Path) -> Result<Option<f64>, StageError> {
-    let path = masks_dir.join("summary.json");
-    if !path.exists() {
-        return Ok(None);
-    }
-    Ok(read_json(&path)?.get("moving_fraction").and_then(Value::as_f64))
 }
 

@@ -8,16 +8,18 @@
 //! Checkpoints go to the stage's scratch directory, so an interrupted run resumes.
 //! Artifact: `model/` (`model.safetensors`, `model.json`), `train_log.jsonl`, `summary.json`.
 
-use std::path::Path;
 
 use d2rf_models::{Dataset, Device, Frame, TrainConfig};
 use d2rf_pipeline::{Stage, StageContext, StageError};
-use ndarray::{Array2, Array3};
 use serde_json::Value;
 
 use crate::analyze::Decisions;
-use crate::common::cameras::Cameras;
+use crate::common::arrays::{read_gray, read_npy2, read_npy3, read_rgb, stem};
+use crate::common::pose_files::PosesArtifact;
+use crate::depth::DepthArtifact;
+use crate::flow::FlowArtifact;
 use crate::frames::FramesIndex;
+use crate::masks::MasksArtifact;
 
 pub struct Train;
 
@@ -126,48 +128,16 @@ pub fn device(name: &str) -> Result<Device, StageError> {
     d2rf_models::select_device(name).map_err(|e| StageError::Params(format!("device {name}: {e} (cuda needs a build with --features cuda)")))
 }
 
-fn read_rgb(path: &Path) -> Result<(usize, usize, Vec<f32>), StageError> {
-    let img = image::open(path).map_err(|e| StageError::input(path, format!("unreadable image: {e}")))?.to_rgb8();
-    let (w, h) = img.dimensions();
-    Ok((w as usize, h as usize, img.into_raw().into_iter().map(|v| v as f32 / 255.0).collect()))
-}
-
-fn read_gray(path: &Path) -> Result<Vec<f32>, StageError> {
-    let img = image::open(path).map_err(|e| StageError::input(path, format!("unreadable mask: {e}")))?.to_luma8();
-    Ok(img.into_raw().into_iter().map(|v| v as f32 / 255.0).collect())
-}
-
-fn read_npy2(path: &Path, w: usize, h: usize) -> Result<Vec<f32>, StageError> {
-    let a: Array2<f32> = ndarray_npy::read_npy(path).map_err(|e| StageError::input(path, format!("unreadable .npy: {e}")))?;
-    if a.dim() != (h, w) {
-        return Err(StageError::input(path, format!("shape {:?}, expected ({h}, {w})", a.dim())));
-    }
-    Ok(a.iter().copied().collect())
-}
-
-fn read_flow(path: &Path, w: usize, h: usize) -> Result<Vec<f32>, StageError> {
-    let a: Array3<f32> = ndarray_npy::read_npy(path).map_err(|e| StageError::input(path, format!("unreadable .npy: {e}")))?;
-    if a.dim() != (h, w, 2) {
-        return Err(StageError::input(path, format!("shape {:?}, expected ({h}, {w}, 2)", a.dim())));
-    }
-    Ok(a.iter().copied().collect())
-}
-
-/// The name stem of `frames/000012.png` → `000012`.
-fn stem(file: &str) -> String {
-    Path::new(file).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
-}
-
 /// Builds the model's dataset from the artifacts: the frames `poses` lists, in order, with the
 /// priors whose neighbours survived (a flow to a dropped frame is dropped too).
 pub fn load_dataset(ctx: &StageContext) -> Result<Dataset, StageError> {
     let frames_dir = ctx.input("frames")?;
     let index = FramesIndex::read(frames_dir)?;
-    let poses_dir = ctx.input("poses")?;
-    let cams = Cameras::read_transforms(&poses_dir.join("transforms.json")).map_err(|e| StageError::input(&e.path, &e.message))?;
+    let poses = PosesArtifact(ctx.input("poses")?);
+    let cams = poses.cameras().map_err(|e| StageError::input(&e.path, &e.message))?;
     let (w, h) = (index.width as usize, index.height as usize);
     let cams = if (cams.width as usize, cams.height as usize) != (w, h) {
-        cams.rescaled(w as u32, h as u32).map_err(|m| StageError::input(poses_dir.join("transforms.json"), m))?
+        cams.rescaled(w as u32, h as u32).map_err(|m| StageError::input(poses.transforms(), m))?
     } else {
         cams
     };
@@ -175,13 +145,13 @@ pub fn load_dataset(ctx: &StageContext) -> Result<Dataset, StageError> {
     let mut chosen = Vec::new();
     for c in &cams.frames {
         let s = stem(&c.file_path);
-        let i = *frame_pos.get(&s).ok_or_else(|| StageError::input(poses_dir.join("transforms.json"), format!("camera {} has no frame {s} in the frames artifact", c.file_path)))?;
+        let i = *frame_pos.get(&s).ok_or_else(|| StageError::input(poses.transforms(), format!("camera {} has no frame {s} in the frames artifact", c.file_path)))?;
         chosen.push((i, c));
     }
     if chosen.len() < 2 {
         return Err(StageError::Input { message: format!("train: only {} posed frame(s); at least 2 are needed", chosen.len()), file: None });
     }
-    let (depth_dir, flow_dir, masks_dir) = (ctx.input("depth")?, ctx.input("flow")?, ctx.input("masks")?);
+    let (depth, flow, masks) = (DepthArtifact(ctx.input("depth")?), FlowArtifact(ctx.input("flow")?), MasksArtifact(ctx.input("masks")?));
     let n_frames = chosen.len();
     let mut frames = Vec::with_capacity(n_frames);
     for (k, (i, cam)) in chosen.iter().enumerate() {
@@ -194,27 +164,27 @@ pub fn load_dataset(ctx: &StageContext) -> Result<Dataset, StageError> {
         let next_is_neighbour = chosen.get(k + 1).is_some_and(|(j, _)| *j == i + 1);
         let prev_is_neighbour = k > 0 && chosen[k - 1].0 + 1 == *i;
         let opt = |p: std::path::PathBuf| p.exists().then_some(p);
-        let flow_fwd = match opt(flow_dir.join(format!("flow/{name}_fwd.npy"))).filter(|_| next_is_neighbour) {
-            Some(p) => Some(read_flow(&p, w, h)?),
+        let flow_fwd = match opt(flow.fwd(&name)).filter(|_| next_is_neighbour) {
+            Some(p) => Some(read_npy3(&p, w, h)?),
             None => None,
         };
-        let flow_bwd = match opt(flow_dir.join(format!("flow/{name}_bwd.npy"))).filter(|_| prev_is_neighbour) {
-            Some(p) => Some(read_flow(&p, w, h)?),
+        let flow_bwd = match opt(flow.bwd(&name)).filter(|_| prev_is_neighbour) {
+            Some(p) => Some(read_npy3(&p, w, h)?),
             None => None,
         };
-        let flow_fwd_mask = match opt(flow_dir.join(format!("flow/{name}_fwd_mask.png"))).filter(|_| flow_fwd.is_some()) {
+        let flow_fwd_mask = match opt(flow.fwd_mask(&name)).filter(|_| flow_fwd.is_some()) {
             Some(p) => Some(read_gray(&p)?),
             None => None,
         };
-        let flow_bwd_mask = match opt(flow_dir.join(format!("flow/{name}_bwd_mask.png"))).filter(|_| flow_bwd.is_some()) {
+        let flow_bwd_mask = match opt(flow.bwd_mask(&name)).filter(|_| flow_bwd.is_some()) {
             Some(p) => Some(read_gray(&p)?),
             None => None,
         };
-        let disparity = match opt(depth_dir.join(format!("depth/{name}.npy"))) {
+        let disparity = match opt(depth.disparity(&name)) {
             Some(p) => Some(read_npy2(&p, w, h)?),
             None => None,
         };
-        let motion_mask = match opt(masks_dir.join(format!("masks/{name}.png"))) {
+        let motion_mask = match opt(masks.mask(&name)) {
             Some(p) => Some(read_gray(&p)?.into_iter().map(|v| v > 0.5).collect()),
             None => None,
         };
@@ -229,7 +199,7 @@ pub fn load_dataset(ctx: &StageContext) -> Result<Dataset, StageError> {
             b.iter().map(|x| x[0]).fold(f64::INFINITY, f64::min) as f32,
             b.iter().map(|x| x[1]).fold(0.0, f64::max) as f32,
         ),
-        _ => return Err(StageError::input(poses_dir.join("transforms.json"), "no scene bounds (poses_bounds.npy) for the cameras")),
+        _ => return Err(StageError::input(poses.transforms(), "no scene bounds (poses_bounds.npy) for the cameras")),
     };
     let ds = Dataset::new(w, h, cams.fx as f32, cams.fy as f32, cams.cx as f32, cams.cy as f32, near, far, frames);
     ds.validate().map_err(|e| StageError::Internal(format!("train: {e}")))?;
