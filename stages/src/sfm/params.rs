@@ -85,7 +85,7 @@ pub struct SfmParams {
     pub num_threads: i32,
     /// Time limit of one mapping run (None: none).
     pub max_runtime_s: Option<f64>,
-    /// The retry ladder (empty: the built-in one, see poses.py DEFAULT_LADDER).
+    /// The retry ladder (empty: the built-in one, `DEFAULT_LADDER` in worker.py).
     pub ladder: Vec<LadderRung>,
     /// With `--poses`: triangulate points from the given cameras (for points.ply and the depth bounds
     /// a transforms.json lacks).
