@@ -87,7 +87,7 @@ pub fn engine(a: BenchEngineArgs) -> Result<ExitCode> {
 
 /// `d2rf bench flow | depth | masks`: the priors' error against time (stages/src/bench_priors.rs).
 pub fn priors(what: &str, a: BenchPriorsArgs) -> Result<ExitCode> {
-    use d2rf_stages::bench_priors::{bench_depth, bench_flow, bench_masks, PriorsBenchOptions};
+    use d2rf_measure::bench_priors::{bench_depth, bench_flow, bench_masks, PriorsBenchOptions};
     let env = d2rf_stages::open_python(true)?;
     let progress = d2rf_pipeline::ProgressSet::new(!a.json);
     let bar = progress.stage(what);
@@ -109,7 +109,7 @@ pub fn priors(what: &str, a: BenchPriorsArgs) -> Result<ExitCode> {
 
 /// `d2rf bench suite`: the prior stages over the suite, beside their library baselines.
 pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
-    use d2rf_stages::bench_suite;
+    use d2rf_measure::bench_suite;
     let half = match a.half.as_str() {
         "all" => None,
         h => Some(serde_json::from_value(json!(h)).map_err(|_| UsageError(format!("--half {h}: expected tuning, check or all")))?),
@@ -117,7 +117,7 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     if let Some(bad) = a.stages.iter().find(|s| !bench_suite::STAGES.contains(&s.as_str())) {
         return Err(UsageError(format!("--stages {bad}: expected some of {}", bench_suite::STAGES.join(", "))).into());
     }
-    let suite = d2rf_stages::synth::load_suite(&a.suite).map_err(|e| UsageError(e.to_string()))?;
+    let suite = d2rf_measure::synth::load_suite(&a.suite).map_err(|e| UsageError(e.to_string()))?;
     let scenes = bench_suite::select(&suite, half, &a.scenes).map_err(UsageError)?;
     let overrides: Vec<_> = a.set.iter().map(|s| d2rf_pipeline::plan::parse_override(s)).collect::<Result<_, _>>().map_err(|e| UsageError(e.to_string()))?;
     let graph = d2rf_stages::graph();
@@ -170,7 +170,7 @@ pub fn poses(a: BenchPosesArgs) -> Result<ExitCode> {
     let bar = progress.stage("poses");
     let graph = d2rf_stages::graph();
     let params = graph.get("sfm")?.default_params();
-    let (json, table) = d2rf_stages::bench_poses::bench_poses(&a.scenes, &env, &params, &a.out, &bar)?;
+    let (json, table) = d2rf_measure::bench_poses::bench_poses(&a.scenes, &env, &params, &a.out, &bar)?;
     bar.finish();
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json)?);

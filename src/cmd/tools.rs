@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use d2rf_pipeline::{ProgressSet, Workspace};
-use d2rf_stages::synth::{self, SynthOptions};
+use d2rf_measure::synth::{self, SynthOptions};
 use serde_json::json;
 
 use super::UsageError;
@@ -113,7 +113,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
             let w = super::open_workspace(ws)?;
             preset = w.read_plan().map(|p| p.preset);
             let artifact = |stage: &str| w.pointer(stage).map(|p| w.artifact_dir(&p));
-            let scores = d2rf_stages::eval::run::evaluate_run(&artifact, &a.gt)?;
+            let scores = d2rf_measure::eval::run::evaluate_run(&artifact, &a.gt)?;
             if w.pointer("train").is_none() {
                 // Nothing to render yet: the priors' scores are all there is.
                 if a.json {
@@ -139,7 +139,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         (None, Some(r)) => (r.clone(), a.gt.clone(), a.masks.clone()),
         _ => return Err(UsageError("give --workspace DIR --gt SCENE_DIR, or --renders DIR --gt DIR".into()).into()),
     };
-    let report = d2rf_stages::eval::evaluate_renders(&renders, &gt, masks.as_deref())?;
+    let report = d2rf_measure::eval::evaluate_renders(&renders, &gt, masks.as_deref())?;
     let warning = (preset.as_deref() == Some("smoke")).then_some(SMOKE_WARNING);
     let doc = json!({"renders": report, "run": run_scores, "preset": preset, "warning": warning});
     if let Some(ws) = &a.workspace {

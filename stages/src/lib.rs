@@ -1,6 +1,7 @@
 //! d2rf's concrete stages, one folder each (`src/<stage>/`: the [`Stage`] impl, its params, its
-//! artifact's reader, its Python worker), the helpers they share ([`common`]), and the tools that
-//! measure them (`synth`, `eval`, benches).
+//! artifact's reader, its Python worker) and the helpers they share ([`common`]). What measures them
+//! (synth, eval, the benches) is the crate `d2rf-measure` (`examples/measure/`), which depends on
+//! this one.
 //!
 //! `stages!` is the registry, [`graph`] the pipeline built from it. [`presets`] are named param sets.
 //! [`WORKERS`] is the Python worker package embedded in the binary.
@@ -8,12 +9,7 @@
 use d2rf_pipeline::{Graph, Preset, Progress, PythonEnv, PythonLayout, Stage, WorkerBundle, WorkerError};
 use serde_json::json;
 
-pub mod bench_poses;
-pub mod bench_priors;
-pub mod bench_suite;
 pub mod common;
-pub mod eval;
-pub mod synth;
 
 /// The registry: each line names a stage folder's module and its stage, and puts the stage into
 /// the pipeline (the engine orders the stages by their inputs). Adding a stage is a folder and a line.

@@ -5,8 +5,8 @@
 use std::path::Path;
 use std::process::Command;
 
-use d2rf_stages::eval::{self, ate_sim3, depth_absrel_scale_shift, flow_epe, mask_iou, psnr, ssim, umeyama_sim3};
-use d2rf_stages::synth::rng::Rng;
+use d2rf_measure::eval::{self, ate_sim3, depth_absrel_scale_shift, flow_epe, mask_iou, psnr, ssim, umeyama_sim3};
+use d2rf_measure::synth::rng::Rng;
 use glam::{DMat3, DQuat, DVec3};
 use ndarray::{Array2, Array3};
 

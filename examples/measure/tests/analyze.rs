@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use d2rf_stages::analyze::{self, blur, AnalyzeParams, Decisions};
-use d2rf_stages::synth::{self, Motion, SynthOptions};
+use d2rf_measure::synth::{self, Motion, SynthOptions};
 use ndarray::{Array2, Array3};
 use serde_json::{json, Value};
 

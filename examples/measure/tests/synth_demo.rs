@@ -6,13 +6,13 @@
 
 use std::path::{Path, PathBuf};
 
-use d2rf_stages::synth::{self, CameraPath, Motion, SynthOptions};
+use d2rf_measure::synth::{self, CameraPath, Motion, SynthOptions};
 
 /// Folders of the synth layout not committed with the demo (see examples/demo/README.md).
 const OMITTED: [&str; 3] = ["gt/depth", "gt/flow_fwd", "gt/flow_bwd"];
 
 fn demo_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/demo")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/demo")
 }
 
 /// The demo's options: the suite's main scene (24 frames at 192×108, dynamic, defocused, panning).
@@ -73,7 +73,7 @@ fn committed_demo_is_reproducible() {
 
 #[test]
 fn suite_is_valid() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/bench/suite.json");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/bench/suite.json");
     let suite = synth::load_suite(&path).unwrap();
     let names: Vec<&str> = suite.scenes.iter().map(|s| s.name.as_str()).collect();
     for want in ["main", "static-defocused", "dynamic-sharp", "dynamic-strong-blur", "main-480"] {
@@ -91,7 +91,7 @@ fn suite_is_valid() {
 #[test]
 #[ignore = "measurement, minutes: run explicitly"]
 fn measure_suite() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/bench/suite.json");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/bench/suite.json");
     let suite = synth::load_suite(&path).unwrap();
     let only = std::env::var("D2RF_SUITE_ONLY").ok();
     let video = std::env::var_os("D2RF_PYTHON").is_some() || std::env::var_os("D2RF_FFMPEG").is_some();

@@ -1,13 +1,13 @@
 //! The priors (flow, depth, masks) measured on real `d2rf synth` scenes with ground truth.
 //!
-//! `priors_error_on_a_tiny_synth_scene` generates a small scene with `d2rf_stages::synth::generate`
+//! `priors_error_on_a_tiny_synth_scene` generates a small scene with `d2rf_measure::synth::generate`
 //! and asserts that flow EPE, depth AbsRel and mask IoU stay within measured bounds (with margin).
 //! `generate_bench_scenes` (ignored) writes the suite's scenes with ground truth for the benchmark:
 //!     D2RF_BENCH_SCENES=/tmp/pb/scenes cargo test --release -p d2rf-stages --test priors_synth -- --ignored generate_bench_scenes
 
 use std::path::{Path, PathBuf};
 
-use d2rf_stages::synth::{self, SynthOptions};
+use d2rf_measure::synth::{self, SynthOptions};
 
 // Measured on the tiny scene (96×54, 24 frames; see examples/bench/RESULTS.md): flow EPE 0.081
 // px (DIS medium 0.123), depth AbsRel 0.132 (static pixels 0.081), mask IoU 0.780. Bounds with margin.
@@ -20,7 +20,7 @@ const BOUND_IOU: f64 = 0.6;
 #[ignore = "writes the benchmark suite's scenes (with gt/depth, gt/flow) into $D2RF_BENCH_SCENES"]
 fn generate_bench_scenes() {
     let out = PathBuf::from(std::env::var("D2RF_BENCH_SCENES").unwrap_or_else(|_| "/tmp/d2rf-bench-scenes".into()));
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/bench/suite.json");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/bench/suite.json");
     let suite = synth::load_suite(&path).unwrap();
     let only = std::env::var("D2RF_SUITE_ONLY").ok();
     for sc in &suite.scenes {
@@ -37,7 +37,7 @@ fn generate_bench_scenes() {
     }
 }
 
-fn rows(b: &d2rf_stages::bench_priors::PriorsBench) -> Vec<serde_json::Value> {
+fn rows(b: &d2rf_measure::bench_priors::PriorsBench) -> Vec<serde_json::Value> {
     b.json["rows"].as_array().cloned().unwrap_or_default()
 }
 
@@ -47,7 +47,7 @@ fn rows(b: &d2rf_stages::bench_priors::PriorsBench) -> Vec<serde_json::Value> {
 #[test]
 fn priors_error_on_a_tiny_synth_scene() {
     use d2rf_pipeline::Progress;
-    use d2rf_stages::bench_priors::{bench_depth, bench_flow, bench_masks, PriorsBenchOptions};
+    use d2rf_measure::bench_priors::{bench_depth, bench_flow, bench_masks, PriorsBenchOptions};
     // The worker environment ($D2RF_PYTHON, or the managed one, created on first need).
     let env = d2rf_stages::open_python(true).expect("the worker environment");
 

@@ -14,11 +14,11 @@ use std::path::{Path, PathBuf};
 use d2rf_pipeline::{Progress, PythonEnv, StageError};
 use serde_json::{json, Value};
 
-use crate::common::opencv::DisParams;
-use crate::common::params::{PlanFiles, StageParams};
-use crate::depth::DepthParams;
-use crate::flow::{flow_dis_default, FlowParams};
-use crate::masks::MasksParams;
+use d2rf_stages::common::opencv::DisParams;
+use d2rf_stages::common::params::{PlanFiles, StageParams};
+use d2rf_stages::depth::DepthParams;
+use d2rf_stages::flow::{flow_dis_default, FlowParams};
+use d2rf_stages::masks::MasksParams;
 
 /// What to measure on.
 #[derive(Debug, Clone)]

@@ -1,7 +1,7 @@
 //! `d2rf bench poses`: camera poses against ground truth on synthetic scenes.
 //!
 //! For each scene folder (the layout of `d2rf synth`: `frames/000000.png…`, optional
-//! `frames.json`, ground-truth `transforms.json`), runs the [`Sfm`](crate::sfm::Sfm) stage with the
+//! `frames.json`, ground-truth `transforms.json`), runs the [`Sfm`](d2rf_stages::sfm::Sfm) stage with the
 //! given params and reports: fraction of frames registered, ATE (RMSE of the camera centres after a
 //! Sim(3) Umeyama alignment) as a fraction of the ground-truth path length, rotation error after
 //! alignment, focal error, time, which ladder rung succeeded — or the error.
@@ -15,8 +15,8 @@ use serde_json::{json, Value};
 
 use glam::DVec3;
 
-use crate::common::cameras::Cameras;
-use crate::sfm::Sfm;
+use d2rf_stages::common::cameras::Cameras;
+use d2rf_stages::sfm::Sfm;
 
 /// Pose accuracy of `est` against `gt`, over the frames both have (matched by file name).
 #[derive(Debug, Clone, serde::Serialize)]
@@ -36,7 +36,7 @@ pub struct PoseErrors {
 /// Sim(3)-aligns the estimated camera centres to the ground truth and measures the error.
 pub fn pose_errors(est: &Cameras, gt: &Cameras) -> Option<PoseErrors> {
     let name = |p: &str| Path::new(p).file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-    let gt_by: BTreeMap<String, &crate::common::cameras::CameraFrame> = gt.frames.iter().map(|f| (name(&f.file_path), f)).collect();
+    let gt_by: BTreeMap<String, &d2rf_stages::common::cameras::CameraFrame> = gt.frames.iter().map(|f| (name(&f.file_path), f)).collect();
     let pairs: Vec<_> = est.frames.iter().filter_map(|f| gt_by.get(&name(&f.file_path)).map(|g| (f, *g))).collect();
     let centre = |m: &[[f64; 4]; 4]| [m[0][3], m[1][3], m[2][3]];
     let src: Vec<DVec3> = pairs.iter().map(|(e, _)| DVec3::from_array(centre(&e.c2w))).collect();
@@ -114,7 +114,7 @@ fn frames_input(scene: &Path, work: &Path) -> Result<PathBuf, StageError> {
     let frames: Vec<Value> = names
         .iter()
         .enumerate()
-        .map(|(i, f)| json!({"file": format!("frames/{f}"), "source_index": i, "timestamp": i as f64 / 30.0, "time": crate::common::cameras::default_time(i, n)}))
+        .map(|(i, f)| json!({"file": format!("frames/{f}"), "source_index": i, "timestamp": i as f64 / 30.0, "time": d2rf_stages::common::cameras::default_time(i, n)}))
         .collect();
     let fdir = work.join("frames-input");
     std::fs::create_dir_all(&fdir).map_err(|e| StageError::io("creating the frames input", e))?;

@@ -625,7 +625,7 @@ pub fn generate_from(
 ) -> Result<SynthSummary, SynthError> {
     let opts = &s.options;
     // Find ffmpeg first, so a missing one fails before minutes of rendering.
-    let ffmpeg = if opts.video { Some(crate::common::video::find_ffmpeg().map_err(SynthError::FfmpegNotFound)?) } else { None };
+    let ffmpeg = if opts.video { Some(d2rf_stages::common::video::find_ffmpeg().map_err(SynthError::FfmpegNotFound)?) } else { None };
     prepare_out(out)?;
     let (w, h) = (opts.width, opts.height);
     let n = opts.frames;
@@ -659,7 +659,7 @@ pub fn generate_from(
     let video = match ffmpeg {
         Some(ff) => {
             let path = out.join("video.mp4");
-            crate::common::video::encode_mp4(&ff, &out.join("frames"), opts.fps, &path).map_err(SynthError::Ffmpeg)?;
+            d2rf_stages::common::video::encode_mp4(&ff, &out.join("frames"), opts.fps, &path).map_err(SynthError::Ffmpeg)?;
             Some(path)
         }
         None => None,

@@ -2,11 +2,11 @@
 //! exactly the disk of its CoC radius (paper eq. 4), an in-focus plane is unchanged, and occlusion
 //! is handled (no background bleeding over a sharp foreground; a blurred foreground spreads).
 
-use d2rf_stages::synth::defocus::{coc_radius, disk_weight};
-use d2rf_stages::synth::mesh::MeshKind;
-use d2rf_stages::synth::scene::{Object, ObjectMotion, Scene};
-use d2rf_stages::synth::texture::TextureParams;
-use d2rf_stages::synth::{self, rng::Rng, CameraPath, Motion, Setup, SynthOptions};
+use d2rf_measure::synth::defocus::{coc_radius, disk_weight};
+use d2rf_measure::synth::mesh::MeshKind;
+use d2rf_measure::synth::scene::{Object, ObjectMotion, Scene};
+use d2rf_measure::synth::texture::TextureParams;
+use d2rf_measure::synth::{self, rng::Rng, CameraPath, Motion, Setup, SynthOptions};
 use glam::{Mat4, Quat, Vec2, Vec3};
 
 const W: u32 = 64;

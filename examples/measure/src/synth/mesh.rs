@@ -38,10 +38,10 @@ impl MeshKind {
 
     fn source(self) -> &'static str {
         match self {
-            MeshKind::Quad => include_str!("../../../examples/meshes/quad.obj"),
-            MeshKind::Cube => include_str!("../../../examples/meshes/cube.obj"),
-            MeshKind::Sphere => include_str!("../../../examples/meshes/sphere.obj"),
-            MeshKind::Cylinder => include_str!("../../../examples/meshes/cylinder.obj"),
+            MeshKind::Quad => include_str!("../../../meshes/quad.obj"),
+            MeshKind::Cube => include_str!("../../../meshes/cube.obj"),
+            MeshKind::Sphere => include_str!("../../../meshes/sphere.obj"),
+            MeshKind::Cylinder => include_str!("../../../meshes/cylinder.obj"),
         }
     }
 

@@ -7,12 +7,13 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use d2rf_pipeline::{Progress, PythonEnv, Stage, StageError};
-use d2rf_stages::bench_poses::pose_errors;
+use d2rf_measure::bench_poses::pose_errors;
 use d2rf_stages::common::cameras::Cameras;
 use d2rf_stages::poses::Poses;
 use d2rf_stages::sfm::{import_nsff, Sfm};
 use serde_json::{json, Value};
 
+#[path = "../../../stages/tests/common/mod.rs"]
 mod common;
 
 struct Env {

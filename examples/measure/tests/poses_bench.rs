@@ -7,8 +7,8 @@
 use std::path::PathBuf;
 
 use d2rf_pipeline::{Progress, PythonEnv, PythonLayout};
-use d2rf_stages::bench_poses::bench_poses;
-use d2rf_stages::synth::{generate, SynthOptions};
+use d2rf_measure::bench_poses::bench_poses;
+use d2rf_measure::synth::{generate, SynthOptions};
 use serde_json::json;
 
 #[test]

@@ -4,8 +4,8 @@
 use std::collections::BTreeSet;
 use std::path::Path;
 
-use d2rf_stages::eval::{read_mask, read_npy2, read_npy3, read_rgb};
-use d2rf_stages::synth::{self, scene::PathParams, CameraPath, Motion, SuiteHalf, SynthOptions, TextureKind};
+use d2rf_measure::eval::{read_mask, read_npy2, read_npy3, read_rgb};
+use d2rf_measure::synth::{self, scene::PathParams, CameraPath, Motion, SuiteHalf, SynthOptions, TextureKind};
 
 fn opts(seed: u64) -> SynthOptions {
     SynthOptions { seed, frames: 2, width: 96, height: 54, video: false, sharp: true, camera: CameraPath::Static, ..Default::default() }
@@ -34,7 +34,7 @@ fn gradient_energy(dir: &Path) -> f32 {
 
 #[test]
 fn the_suite_spans_every_axis_in_two_disjoint_halves() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/bench/suite.json");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/bench/suite.json");
     let suite = synth::load_suite(&path).unwrap();
     assert!(suite.scenes.len() >= 16, "{} scenes", suite.scenes.len());
     let half = |h: SuiteHalf| suite.scenes.iter().filter(move |s| s.half == h).map(|s| &s.options);

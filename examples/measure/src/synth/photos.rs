@@ -36,7 +36,7 @@ pub fn load<S: AsRef<str>>(names: &[S]) -> Result<Vec<Arc<Photo>>, SynthError> {
     let dir = dir();
     let missing: Vec<&str> = names.iter().map(|n| n.as_ref()).filter(|n| !png(&dir, n).exists()).collect();
     if !missing.is_empty() {
-        let env = crate::open_python(true).map_err(|e| SynthError::Photos(e.to_string()))?;
+        let env = d2rf_stages::open_python(true).map_err(|e| SynthError::Photos(e.to_string()))?;
         std::fs::create_dir_all(&dir).map_err(|source| SynthError::Io { path: dir.clone(), source })?;
         let request = json!({
             "params": {"names": missing, "max_side": MAX_SIDE},

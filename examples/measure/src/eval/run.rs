@@ -10,11 +10,11 @@ use ndarray::Array2;
 use serde::Serialize;
 
 use super::{depth_absrel_scale_shift, flow_epe, mask_iou, read_mask, read_npy2, read_npy3, ate_sim3, Result};
-use crate::common::cameras::Cameras;
-use crate::common::pose_files::PosesArtifact;
-use crate::depth::DepthArtifact;
-use crate::flow::FlowArtifact;
-use crate::masks::MasksArtifact;
+use d2rf_stages::common::cameras::Cameras;
+use d2rf_stages::common::pose_files::PosesArtifact;
+use d2rf_stages::depth::DepthArtifact;
+use d2rf_stages::flow::FlowArtifact;
+use d2rf_stages::masks::MasksArtifact;
 
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct RunScores {

@@ -5,8 +5,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use d2rf_stages::eval::{read_mask, read_npy2, read_npy3, read_rgb};
-use d2rf_stages::synth::{self, CameraPath, Motion, SynthOptions};
+use d2rf_measure::eval::{read_mask, read_npy2, read_npy3, read_rgb};
+use d2rf_measure::synth::{self, CameraPath, Motion, SynthOptions};
 use glam::{Mat4, Vec3, Vec4};
 use ndarray::Array3;
 
