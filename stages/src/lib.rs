@@ -1,34 +1,50 @@
-//! d2rf's concrete stages, each one file implementing the engine's [`Stage`] interface, plus
-//! the tools that measure them (`synth`, `eval`, benches).
+//! d2rf's concrete stages, one folder each (`src/<stage>/`: the [`Stage`] impl, its params, its
+//! artifact's reader, its Python worker) and the helpers they share ([`common`]). What measures them
+//! (synth, eval, the benches) is the crate `d2rf-measure` (`examples/measure/`), which depends on
+//! this one.
 //!
-//! [`graph`] is the pipeline: the stages and their order. [`presets`] are named param sets.
+//! `stages!` is the registry, [`graph`] the pipeline built from it. [`presets`] are named param sets.
 //! [`WORKERS`] is the Python worker package embedded in the binary.
 
 use d2rf_pipeline::{Graph, Preset, Progress, PythonEnv, PythonLayout, Stage, WorkerBundle, WorkerError};
 use serde_json::json;
 
-pub mod analyze;
-pub mod bench_analyze;
-pub mod bench_poses;
-pub mod bench_priors;
-pub mod bench_suite;
-pub mod cameras;
-pub mod depth;
-pub mod eval;
-pub mod flow;
-pub mod frames;
-pub mod masks;
-pub mod poses;
-pub mod render;
-pub mod synth;
-pub mod train;
-pub mod video;
+pub mod common;
+
+/// The registry: each line names a stage folder's module and its stage, and puts the stage into
+/// the pipeline (the engine orders the stages by their inputs). Adding a stage is a folder and a line.
+macro_rules! stages {
+    ($($module:ident::$stage:ident),* $(,)?) => {
+        $(pub mod $module;)*
+
+        /// Every stage of the pipeline, as the registry lists them.
+        pub fn all_stages() -> Vec<Box<dyn Stage>> {
+            vec![$(Box::new($module::$stage)),*]
+        }
+    };
+}
+
+stages! {
+    frames::Frames,
+    sfm::Sfm,
+    flow::Flow,
+    depth::Depth,
+    masks::Masks,
+    poses::Poses,
+    analyze::Analyze,
+    train::Train,
+    render::Render,
+}
 
 /// The Python worker package and its pinned requirements, embedded (see build.rs).
 pub const WORKERS: WorkerBundle = WorkerBundle {
     requirements: include_str!("../python/requirements.txt"),
     files: include!(concat!(env!("OUT_DIR"), "/workers.rs")),
 };
+
+/// Where each embedded worker file comes from in this checkout (see build.rs).
+#[cfg(test)]
+pub(crate) const WORKER_SOURCES: &[(&str, &str)] = include!(concat!(env!("OUT_DIR"), "/worker_sources.rs"));
 
 /// Where the workers run, as `D2RF_HOME` and `D2RF_PYTHON` say (no process is started).
 pub fn python_layout() -> PythonLayout {
@@ -41,35 +57,11 @@ pub fn open_python(install: bool) -> Result<PythonEnv, WorkerError> {
     PythonEnv::open(&WORKERS, python_layout(), install, &Progress::hidden())
 }
 
-/// A stage's [`Stage::check_params`]: the params parse into `P` (the bad key named) and pass `validate`.
-pub(crate) fn check_params<P: serde::de::DeserializeOwned>(stage: &str, params: &serde_json::Value, validate: impl Fn(&P) -> Result<(), d2rf_pipeline::StageError>) -> Result<(), String> {
-    let p: P = d2rf_pipeline::stage::parse_params(stage, params)?;
-    validate(&p).map_err(|e| match e {
-        d2rf_pipeline::StageError::Params(m) => m,
-        e => e.to_string(),
-    })
-}
-
 /// Writes a build's timings and host facts to `out_dir/run.json`, which the engine moves into the
 /// artifact's manifest, outside its content: every other file depends only on the inputs.
 pub fn write_run_facts(out_dir: &std::path::Path, facts: &serde_json::Value) -> Result<(), d2rf_pipeline::StageError> {
     let path = out_dir.join(d2rf_pipeline::cache::RUN_FACTS);
     std::fs::write(&path, serde_json::to_vec_pretty(facts).expect("JSON serialises")).map_err(|e| d2rf_pipeline::StageError::io(format!("writing {}", path.display()), e))
-}
-
-/// Every stage of the pipeline (the engine orders them by their inputs).
-pub fn all_stages() -> Vec<Box<dyn Stage>> {
-    vec![
-        Box::new(frames::Frames),
-        Box::new(poses::Sfm),
-        Box::new(flow::Flow),
-        Box::new(depth::Depth),
-        Box::new(masks::Masks),
-        Box::new(poses::Poses),
-        Box::new(analyze::Analyze),
-        Box::new(train::Train),
-        Box::new(render::Render),
-    ]
 }
 
 /// The pipeline's stage graph.
@@ -123,4 +115,26 @@ pub fn presets() -> Vec<Preset> {
             overrides: [frames_overrides(0, 940), train::preset_overrides("paper")].concat(),
         },
     ]
+}
+
+#[cfg(test)]
+mod tests {
+    /// The Python this build embeds (and runs as the stage's worker) is this checkout's. Two clones
+    /// building into one CARGO_TARGET_DIR share the build script's output (cargo's unit hashes do not
+    /// depend on the checkout's path) and its `rerun-if-changed` paths name the other clone's files,
+    /// so a binary could embed the other clone's workers: a pipeline run then computes what the
+    /// other checkout's workers compute, unlike a bench run from the sources.
+    #[test]
+    fn embedded_workers_are_this_checkouts() {
+        let root = env!("CARGO_MANIFEST_DIR");
+        let mut stale = vec![];
+        for (rel, text) in super::WORKERS.files {
+            let source = super::WORKER_SOURCES.iter().find(|(r, _)| r == rel).map(|(_, s)| *s).unwrap_or_default();
+            let disk = std::fs::read_to_string(source).unwrap_or_default();
+            if !source.starts_with(root) || disk != *text {
+                stale.push(*rel);
+            }
+        }
+        assert!(stale.is_empty(), "the embedded {stale:?} differ from {root} (stale build script output: `cargo clean -p d2rf-stages`)");
+    }
 }

@@ -3,7 +3,7 @@
 Request params:
   what     "flow" | "depth" | "masks" | "make_scene"
   scenes   synthetic scene dirs in the ``d2rf synth`` layout (frames/, frames.json, transforms.json,
-           gt/...); when empty, scenes are generated with vision_synth into out_dir/scenes
+           gt/...); when empty, scenes are generated with common.synth into out_dir/scenes
   sizes    [[w, h], …] of generated scenes (default [[192,108],[480,270]])
   frames   frames per generated scene (default 8)
   methods  flow configs to compare (default: see FLOW_CONFIGS)
@@ -21,7 +21,8 @@ import time
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_io import Cameras, cv2, load_cameras, load_frames, write_json, save_png, flow_to_rgb
+from .common.artifacts import depth_file, flow_file, mask_file
+from .common.io import Cameras, cv2, load_cameras, load_frames, write_json, save_png, flow_to_rgb
 
 MEDIUM = {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride": 3, "grad_iters": 25,
           "var_iters": 5}
@@ -29,17 +30,23 @@ MEDIUM = {"preset": "medium", "finest_scale": 1, "patch_size": 8, "patch_stride"
 FILL = (5.0, 8.0, 0.5, 256)
 # the previous default's fill: pixels failing NSFF's check only, solved at the frames' size
 FILL_NSFF = (5.0, 8.0, None, 0)
-# name: (method, dis settings (None = vision_flow.FLOW_DIS_DEFAULTS), scale, fill (None = no fill))
+# name: (method, dis settings ("plain" = DIS["plain"], None = DIS["flow"], a dict = over DIS["plain"]), scale,
+#        fill (None = no fill))
 FLOW_CONFIGS = {
     "dis-medium": ("dis", MEDIUM, 1.0, None),
     "dis-medium + fill": ("dis", MEDIUM, 1.0, FILL),
-    "dis before (fs0 s4, var 5)": ("dis", "DIS_DEFAULTS", 1.0, None),
-    "dis before + NSFF-check fill": ("dis", "DIS_DEFAULTS", 1.0, FILL_NSFF),
+    "dis before (fs0 s4, var 5)": ("dis", "plain", 1.0, None),
+    "dis before + NSFF-check fill": ("dis", "plain", 1.0, FILL_NSFF),
     "dis tuned (no fill)": ("dis", None, 1.0, None),
     "dis (default: tuned + fill)": ("dis", None, 1.0, FILL),
     "deepflow": ("deepflow", None, 1.0, None),
     "farneback": ("farneback", None, 1.0, None),
 }
+
+
+# The DIS settings of the stages, from the request (Rust's DisParams): "plain" (depth's and masks'
+# default) and "flow" (the flow stage's).
+DIS = {}
 
 
 def _timeit(fn, reps=2):
@@ -68,14 +75,14 @@ def _timeit_vs(fn, base, reps=5):
 
 def _flow_fn(name):
     """fn(a, b) -> flow a→b. With a fill, fn does what the flow stage does per pair: forward and
-    backward flow, both consistency masks and both fills (vision_flow.check_and_fill), and returns the
+    backward flow, both consistency masks and both fills (common.flow.check_and_fill), and returns the
     filled forward flow: its time is the stage's time per pair for both directions."""
-    from .vision_flow import DIS_DEFAULTS, FLOW_DIS_DEFAULTS, ClassicalFlow, check_and_fill
+    from .common.flow import ClassicalFlow, check_and_fill
     if name not in FLOW_CONFIGS:
         raise WorkerError(f"bench: unknown flow config {name!r} (known: {sorted(FLOW_CONFIGS)})")
     method, dis, scale, fill = FLOW_CONFIGS[name]
     if method == "dis":
-        dis = DIS_DEFAULTS if dis == "DIS_DEFAULTS" else (FLOW_DIS_DEFAULTS if dis is None else dis)
+        dis = DIS["plain"] if dis == "plain" else (DIS["flow"] if dis is None else dict(DIS["plain"], **dis))
     algo = ClassicalFlow(method, dis, scale)
     if fill is None:
         return algo
@@ -93,7 +100,7 @@ def motorcycle():
 
 
 def scene_dirs(p, out):
-    from .vision_synth import make_scene
+    from .common.synth import make_scene
     if p.get("scenes"):
         return list(p["scenes"])
     dirs = []
@@ -190,7 +197,7 @@ def abs_rel_aligned(disp_pred, depth_gt, valid=None):
 def bench_depth(p, out):
     from .depth import classical_depth
     rows = []
-    dp = p.get("depth") or {}
+    dp = p["depth"]
     for sd in scene_dirs(p, out):
         imgs, (w, h), paths, _ = load_frames(sd, "bench", allow_listing=True)
         cams = load_cameras(sd, paths, (w, h), "bench")
@@ -275,14 +282,14 @@ def bench_masks(p, out):
             write_json(os.path.join(fd, "frames.json"), {"width": w, "height": h, "frames": [
                 {"file": os.path.abspath(pth), "source_index": i, "timestamp": 0, "time": 0}
                 for i, pth in enumerate(paths)]})
-        rf, tf = _run_worker("flow", p.get("flow") or {}, {"frames": fd}, os.path.join(work, "flow"))
-        rd, td = _run_worker("depth", p.get("depth") or {}, {"frames": fd, "sfm": sd}, os.path.join(work, "depth"))
-        rm, tm = _run_worker("masks", p.get("masks") or {}, {"frames": fd, "sfm": sd, "flow": os.path.join(work, "flow"),
+        rf, tf = _run_worker("flow", p["flow"], {"frames": fd}, os.path.join(work, "flow"))
+        rd, td = _run_worker("depth", p["depth"], {"frames": fd, "sfm": sd}, os.path.join(work, "depth"))
+        rm, tm = _run_worker("masks", p["masks"], {"frames": fd, "sfm": sd, "flow": os.path.join(work, "flow"),
                              "depth": os.path.join(work, "depth")}, os.path.join(work, "masks"))
         ious, inter, union = [], 0, 0
         for i in range(n):
             gt = _gt_mask(sd, i)
-            pm = cv2().imread(os.path.join(work, "masks", "masks", f"{i:06d}.png"), cv2().IMREAD_GRAYSCALE) > 127
+            pm = cv2().imread(mask_file(os.path.join(work, "masks"), f"{i:06d}"), cv2().IMREAD_GRAYSCALE) > 127
             if gt is None:
                 continue
             ious.append(iou(pm, gt))
@@ -326,14 +333,14 @@ def _masks_on_video(p, out):
                                                     "frames": [{"file_path": fr["file"], "transform_matrix": np.eye(4).tolist()}
                                                                for fr in frames]})
     work = os.path.join(out, "work", "video")
-    _, tf = _run_worker("flow", p.get("flow") or {}, {"frames": d}, os.path.join(work, "flow"))
-    rm, tm = _run_worker("masks", dict(p.get("masks") or {}, rigid=True), {"frames": d, "sfm": d, "flow": os.path.join(work, "flow")},
+    _, tf = _run_worker("flow", p["flow"], {"frames": d}, os.path.join(work, "flow"))
+    rm, tm = _run_worker("masks", dict(p["masks"], rigid=True), {"frames": d, "sfm": d, "flow": os.path.join(work, "flow")},
                          os.path.join(work, "masks"))
     tiles = []
     for i in range(0, len(frames), max(1, len(frames) // 4))[:4]:
         img = c.cvtColor(c.imread(os.path.join(d, "frames", f"{i:06d}.png")), c.COLOR_BGR2RGB)
         ov = c.cvtColor(c.imread(os.path.join(work, "masks", "preview", f"{i:06d}.png")), c.COLOR_BGR2RGB)
-        fl = np.load(os.path.join(work, "flow", "flow", f"{i:06d}_fwd.npy")) if i < len(frames) - 1 else None
+        fl = np.load(flow_file(os.path.join(work, "flow"), f"{i:06d}", "fwd")) if i < len(frames) - 1 else None
         tiles.append(np.hstack([img, ov, flow_to_rgb(fl) if fl is not None else img * 0]))
     montage = np.vstack(tiles)
     save_png(os.path.join(out, "masks_video.png"), montage)
@@ -397,7 +404,7 @@ def triangulated_depth(imgs, cams):
     triangulated per pixel with the cameras, kept where it is well conditioned (leverage ≥ 0.5 px per
     unit inverse depth, epipolar residual < 1.5 px, in front) and densified by the same edge-aware
     fill the depth stage uses."""
-    from .vision_geom import fill_edge_aware, triangulate
+    from .common.geom import fill_edge_aware, triangulate
     medium = _flow_fn("dis-medium")
     out = []
     for i in range(len(imgs)):
@@ -432,7 +439,7 @@ def suite_scene(sd, name, p, work):
         for i in range(n - 1):
             if gts[i] is None:
                 continue
-            f = np.load(os.path.join(work, "flow", "flow", f"{i:06d}_fwd.npy"))
+            f = np.load(flow_file(os.path.join(work, "flow"), f"{i:06d}", "fwd"))
             a, am = _epe(f, gts[i], gt_masks[i])
             ours.append(a)
             if am is not None:
@@ -461,7 +468,7 @@ def suite_scene(sd, name, p, work):
         ours, theirs = [], []
         for i in range(n):
             gt = np.load(os.path.join(sd, "gt", "depth", f"{i:06d}.npy")).astype(np.float64)
-            d = np.load(os.path.join(work, "depth", "depth", f"{i:06d}.npy")).astype(np.float64)
+            d = np.load(depth_file(os.path.join(work, "depth"), f"{i:06d}")).astype(np.float64)
             ours.append(abs_rel_aligned(d, gt)[0])
             theirs.append(abs_rel_aligned(base[i].astype(np.float64), gt)[0])
         rows.append(dict(label, stage="depth", metric="AbsRel", ours=float(np.mean(ours)), ours_s=td / n,
@@ -478,7 +485,7 @@ def suite_scene(sd, name, p, work):
             gt = gt_masks[i]
             if gt is None:
                 continue
-            pm = cv2().imread(os.path.join(work, "masks", "masks", f"{i:06d}.png"), cv2().IMREAD_GRAYSCALE) > 127
+            pm = cv2().imread(mask_file(os.path.join(work, "masks"), f"{i:06d}"), cv2().IMREAD_GRAYSCALE) > 127
             ours_i += (pm & gt).sum()
             ours_u += (pm | gt).sum()
             th_i += (base[i] & gt).sum()
@@ -574,7 +581,7 @@ def suite_motorcycle(p, out):
     _, tf = _run_worker("flow", p["flow"], {"frames": fd}, os.path.join(work, "flow"))
     valid = np.isfinite(d)
     gt = np.stack([-np.where(valid, d, 0), np.zeros_like(d)], -1).astype(np.float32)
-    ours = np.load(os.path.join(work, "flow", "flow", "000000_fwd.npy"))
+    ours = np.load(flow_file(os.path.join(work, "flow"), "000000", "fwd"))
     epe = lambda f: float(np.sqrt(((f - gt) ** 2).sum(-1))[valid].mean())  # noqa: E731
     base = {}
     for k in ("dis-medium", "deepflow"):
@@ -615,9 +622,10 @@ def run(request):
     what = p.get("what")
     cv2().setNumThreads(0)
     if what == "make_scene":
-        from .vision_synth import make_scene
+        from .common.synth import make_scene
         return make_scene(out, n=int(p.get("frames", 8)), w=int(p.get("w", 192)), h=int(p.get("h", 108)),
                           seed=int(p.get("seed", 0)), blur=float(p.get("blur", 1.5)))
+    DIS.update(p["dis_defaults"])
     fn = {"flow": bench_flow, "depth": bench_depth, "masks": bench_masks, "suite": bench_suite,
           "poses_baseline": pycolmap_defaults}.get(what)
     if fn is None:

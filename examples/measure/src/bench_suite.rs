@@ -1,0 +1,350 @@
+//! `d2rf bench suite`: the prior stages (flow, depth, masks, poses) and analyze over the benchmark suite
+//! (`examples/bench/suite.json`), each stage's own worker with the stage's resolved default params
+//! scored against the scene's ground truth, beside the plain library baseline computed in the same
+//! run on the same frames: OpenCV DIS medium and DeepFlow for flow, per-pixel triangulation of DIS
+//! medium flow densified by the depth stage's fill for depth, a RANSAC homography's flow residual
+//! for masks, pycolmap's defaults (sequential matching, incremental mapping) for poses; analyze
+//! against each scene's truth ([`crate::bench_analyze`]). The report gives every scene, and per half
+//! the mean and the worst scene.
+
+use std::path::{Path, PathBuf};
+
+use d2rf_pipeline::{Progress, PythonEnv, StageError};
+use serde_json::{json, Value};
+
+use crate::synth::{self, BenchScene, BenchSuite, SuiteHalf};
+
+/// The stages `bench suite` measures.
+pub const STAGES: [&str; 5] = ["flow", "depth", "masks", "poses", "analyze"];
+
+/// Where each suite scene is generated: `dir/scenes/<name>`, regenerated only when its options
+/// changed (the PNG frames and ground truth are all the benches read; no video is encoded).
+pub fn prepare_scenes(scenes: &[BenchScene], dir: &Path, progress: &Progress) -> Result<Vec<PathBuf>, synth::SynthError> {
+    let mut out = Vec::new();
+    for (k, sc) in scenes.iter().enumerate() {
+        let path = dir.join("scenes").join(&sc.name);
+        let opts = synth::SynthOptions { video: false, ..sc.options.clone() };
+        let recorded = std::fs::read_to_string(path.join("scene.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .map(|v| v["options"].clone());
+        if recorded != serde_json::to_value(&opts).ok() {
+            progress.set_message(format!("synth {}", sc.name));
+            synth::generate(&opts, &path, &|_, _| {})?;
+        }
+        progress.set_length(scenes.len() as u64);
+        progress.set_position(k as u64 + 1);
+        out.push(path);
+    }
+    Ok(out)
+}
+
+/// The suite's scenes of `half` (all when None), or the named ones.
+pub fn select(suite: &BenchSuite, half: Option<SuiteHalf>, names: &[String]) -> Result<Vec<BenchScene>, String> {
+    for n in names {
+        if !suite.scenes.iter().any(|s| &s.name == n) {
+            let valid: Vec<&str> = suite.scenes.iter().map(|s| s.name.as_str()).collect();
+            return Err(format!("no scene '{n}' in the suite; scenes: {}", valid.join(", ")));
+        }
+    }
+    Ok(suite
+        .scenes
+        .iter()
+        .filter(|s| half.is_none_or(|h| s.half == h))
+        .filter(|s| names.is_empty() || names.contains(&s.name))
+        .cloned()
+        .collect())
+}
+
+/// Runs the suite bench: one row per (scene, stage). `params` holds the resolved params of the
+/// flow, depth, masks, sfm and analyze stages.
+pub fn run(
+    env: &PythonEnv,
+    scenes: &[BenchScene],
+    dirs: &[PathBuf],
+    stages: &[String],
+    params: &Value,
+    out_dir: &Path,
+    progress: &Progress,
+) -> Result<Vec<Value>, StageError> {
+    std::fs::create_dir_all(out_dir).map_err(|e| StageError::io(format!("creating {}", out_dir.display()), e))?;
+    let list: Vec<Value> = scenes
+        .iter()
+        .zip(dirs)
+        .map(|(s, d)| json!({"name": s.name, "dir": d, "half": s.half}))
+        .collect();
+    let request = json!({
+        "params": {"what": "suite", "scenes": list, "stages": stages,
+                   "flow": params["flow"], "depth": params["depth"], "masks": params["masks"],
+                   "dis_defaults": crate::bench_priors::dis_defaults()},
+        "inputs": {}, "files": {}, "out_dir": out_dir,
+    });
+    let log = out_dir.join("bench_suite.log");
+    let mut rows = Vec::new();
+    if stages.iter().any(|s| matches!(s.as_str(), "flow" | "depth" | "masks")) {
+        let r = env.run_worker("bench_priors", &request, progress, Some(&log)).map_err(StageError::Worker)?;
+        rows.extend(r["rows"].as_array().cloned().unwrap_or_default());
+    }
+    if stages.iter().any(|s| s == "poses") {
+        rows.extend(poses_rows(env, scenes, dirs, &params["sfm"], &list, out_dir, progress)?);
+    }
+    if stages.iter().any(|s| s == "analyze") {
+        progress.set_message("analyze");
+        let p: d2rf_stages::analyze::AnalyzeParams = serde_json::from_value(params["analyze"].clone()).map_err(|e| StageError::Params(format!("analyze: {e}")))?;
+        rows.extend(crate::bench_analyze::rows(scenes, dirs, &p, out_dir)?);
+    }
+    Ok(rows)
+}
+
+/// The sfm stage (its whole ladder) on every scene, and pycolmap's defaults on the same frames:
+/// ATE as a percentage of the true path, with the registered fraction where not every frame is.
+fn poses_rows(
+    env: &PythonEnv,
+    scenes: &[BenchScene],
+    dirs: &[PathBuf],
+    sfm: &Value,
+    list: &[Value],
+    out_dir: &Path,
+    progress: &Progress,
+) -> Result<Vec<Value>, StageError> {
+    let request = json!({"params": {"what": "poses_baseline", "scenes": list, "dis_defaults": crate::bench_priors::dis_defaults()}, "inputs": {}, "files": {}, "out_dir": out_dir});
+    let base = env.run_worker("bench_priors", &request, progress, Some(&out_dir.join("bench_suite.log"))).map_err(StageError::Worker)?;
+    let base = base["rows"].as_array().cloned().unwrap_or_default();
+    let mut rows = Vec::new();
+    for ((sc, dir), b) in scenes.iter().zip(dirs).zip(&base) {
+        progress.set_message(format!("poses {}", sc.name));
+        let work = out_dir.join("work").join(&sc.name).join("sfm");
+        let ours = match crate::bench_poses::bench_one(dir, env, sfm, &work, progress) {
+            Ok(r) => r,
+            Err(e) => json!({"error": e.to_string(), "registered_fraction": 0.0, "time_s": null}),
+        };
+        let pct = |v: &Value| v.as_f64().map(|x| x * 100.0);
+        rows.push(json!({
+            "scene": sc.name, "half": sc.half, "stage": "poses", "metric": "ATE % of path",
+            "size": format!("{}x{}", sc.options.width, sc.options.height), "frames": sc.options.frames,
+            "ours": pct(&ours["ate_rel"]), "ours_s": ours["time_s"],
+            "ours_registered": ours["registered_fraction"], "ours_focal_rel": ours["focal_rel"], "ours_error": ours["error"],
+            "baselines": {"pycolmap defaults": {"value": pct(&b["ate_rel"]), "s": b["s"],
+                          "registered": b["registered_fraction"], "focal_rel": b["focal_rel"]}},
+        }));
+    }
+    Ok(rows)
+}
+
+fn higher_is_better(stage: &str) -> bool {
+    stage == "masks"
+}
+
+fn fmt(v: &Value, digits: usize) -> String {
+    v.as_f64().map(|x| format!("{x:.digits$}")).unwrap_or_else(|| "—".into())
+}
+
+/// A value, with the registered fraction after it where not every frame was registered (poses).
+fn cell(v: &Value, registered: &Value, digits: usize) -> String {
+    match registered.as_f64() {
+        Some(r) if r < 1.0 => format!("{} ({:.0} % reg.)", fmt(v, digits), r * 100.0),
+        _ => fmt(v, digits),
+    }
+}
+
+/// The markdown report, one section per stage measured: a table of every scene, and per half the
+/// mean of d2rf and of each baseline, the worst scene, and the scenes where d2rf is more than 10 %
+/// worse than a baseline. `header` opens every section.
+pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
+    let mut sections = Vec::new();
+    for stage in STAGES {
+        let rs: Vec<&Value> = rows.iter().filter(|r| r["stage"] == stage).collect();
+        let Some(first) = rs.first() else { continue };
+        if stage == "analyze" {
+            sections.push((stage, crate::bench_analyze::report(&rs, header)));
+            continue;
+        }
+        let mut md = String::new();
+        let names: Vec<String> = first["baselines"].as_object().map(|o| o.keys().cloned().collect()).unwrap_or_default();
+        let metric = first["metric"].as_str().unwrap_or("");
+        let better = if higher_is_better(stage) { "higher is better" } else { "lower is better" };
+        let digits = match stage {
+            "flow" | "poses" => 3,
+            _ => 4,
+        };
+        md.push_str(&format!(
+            "### {stage}: {metric} ({better})\n\n{header} The d2rf column is the stage's own worker with its resolved params; the baselines are computed in the same run on the same frames; s = seconds per flow field, per frame, or per scene (poses).\n\n| scene | half | size×frames | d2rf | s |"
+        ));
+        for n in &names {
+            md.push_str(&format!(" {n} | s |"));
+        }
+        md.push_str(" d2rf / best baseline |\n|---|---|---|---|---|");
+        md.push_str(&"---|---|".repeat(names.len()));
+        md.push_str("---|\n");
+        for r in &rs {
+            md.push_str(&format!(
+                "| {} | {} | {}×{} | {} | {} |",
+                r["scene"].as_str().unwrap_or(""),
+                r["half"].as_str().unwrap_or(""),
+                r["size"].as_str().unwrap_or(""),
+                r["frames"],
+                cell(&r["ours"], &r["ours_registered"], digits),
+                fmt(&r["ours_s"], 3)
+            ));
+            for n in &names {
+                let b = &r["baselines"][n];
+                md.push_str(&format!(" {} | {} |", cell(&b["value"], &b["registered"], digits), fmt(&b["s"], 3)));
+            }
+            md.push_str(&format!(" {} |\n", ratio_to_best(stage, r, &names).map(|x| format!("{x:.2}")).unwrap_or("—".into())));
+        }
+        for half in ["tuning", "check"] {
+            let hr: Vec<&&Value> = rs.iter().filter(|r| r["half"] == half && r["ours"].is_number()).collect();
+            if hr.is_empty() {
+                continue;
+            }
+            let mean = |f: &dyn Fn(&Value) -> Option<f64>| {
+                let v: Vec<f64> = hr.iter().filter_map(|r| f(r)).collect();
+                if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
+            };
+            let worst = hr
+                .iter()
+                .max_by(|a, b| {
+                    let (x, y) = (a["ours"].as_f64().unwrap_or(0.0), b["ours"].as_f64().unwrap_or(0.0));
+                    if higher_is_better(stage) { y.total_cmp(&x) } else { x.total_cmp(&y) }
+                })
+                .map(|r| format!("{} {}", r["scene"].as_str().unwrap_or(""), fmt(&r["ours"], digits)))
+                .unwrap_or_default();
+            md.push_str(&format!("\n**{half} half** ({} scenes): d2rf mean {:.digits$}", hr.len(), mean(&|r| r["ours"].as_f64())));
+            for n in &names {
+                md.push_str(&format!(", {n} {:.digits$}", mean(&|r| r["baselines"][n]["value"].as_f64())));
+            }
+            let worse: Vec<String> = hr
+                .iter()
+                .filter(|r| names.iter().any(|n| worse_by(stage, r, n) > 0.10))
+                .map(|r| r["scene"].as_str().unwrap_or("").to_string())
+                .collect();
+            md.push_str(&format!(
+                "; worst scene {worst}; more than 10 % worse than a baseline on {} of {}{}\n",
+                worse.len(),
+                hr.len(),
+                if worse.is_empty() { String::new() } else { format!(" ({})", worse.join(", ")) }
+            ));
+        }
+        if stage == "poses" {
+            md.push_str(&pose_outcomes(&rs, &names));
+        }
+        sections.push((stage, md));
+    }
+    sections
+}
+
+/// What became of each scene's poses, per half: right (≥ 95 % registered, ATE ≤ 1 % of the path),
+/// rough (ATE ≤ 5 %), wrong (a result with ATE > 5 %: worse than a failure, it would be trained on)
+/// or failed (no result: the stage stopped with advice).
+fn pose_outcomes(rs: &[&Value], names: &[String]) -> String {
+    let outcome = |v: &Value, reg: &Value| match (v.as_f64(), reg.as_f64().unwrap_or(0.0)) {
+        (None, _) => 3,
+        (Some(a), r) if a <= 1.0 && r >= 0.95 => 0,
+        (Some(a), _) if a <= 5.0 => 1,
+        _ => 2,
+    };
+    let count = |half: &str, f: &dyn Fn(&Value) -> usize| {
+        let mut n = [0; 4];
+        for r in rs.iter().filter(|r| r["half"] == half) {
+            n[f(r)] += 1;
+        }
+        format!("{} right, {} rough, {} wrong, {} failed", n[0], n[1], n[2], n[3])
+    };
+    let mut md = String::new();
+    for half in ["tuning", "check"] {
+        if !rs.iter().any(|r| r["half"] == half) {
+            continue;
+        }
+        md.push_str(&format!("\n**{half} half, outcomes** (right: ≥ 95 % registered and ATE ≤ 1 %; rough: ATE ≤ 5 %; wrong: ATE > 5 %; failed: no result): d2rf {}", count(half, &|r| outcome(&r["ours"], &r["ours_registered"]))));
+        for n in names {
+            md.push_str(&format!("; {n} {}", count(half, &|r| outcome(&r["baselines"][n]["value"], &r["baselines"][n]["registered"]))));
+        }
+        md.push('\n');
+    }
+    md
+}
+
+/// How much worse d2rf is than baseline `n` on row `r`, as a fraction (negative = better).
+fn worse_by(stage: &str, r: &Value, n: &str) -> f64 {
+    match (r["ours"].as_f64(), r["baselines"][n]["value"].as_f64()) {
+        (Some(o), Some(b)) if higher_is_better(stage) => (b - o) / b.abs().max(1e-9),
+        (Some(o), Some(b)) => (o - b) / b.abs().max(1e-9),
+        _ => f64::NEG_INFINITY,
+    }
+}
+
+/// d2rf's value over the best baseline's on row `r`.
+fn ratio_to_best(stage: &str, r: &Value, names: &[String]) -> Option<f64> {
+    let vals = names.iter().filter_map(|n| r["baselines"][n]["value"].as_f64());
+    let best = if higher_is_better(stage) { vals.fold(f64::NAN, f64::max) } else { vals.fold(f64::NAN, f64::min) };
+    let o = r["ours"].as_f64()?;
+    (best.is_finite() && best != 0.0).then(|| o / best)
+}
+
+/// Replaces each stage's section of `path` — the text between `<!-- suite:STAGE:begin -->` and
+/// `<!-- suite:STAGE:end -->` — leaving the other stages' sections as they are; a section not there
+/// yet is added at the end (under a "Held-out suite" heading when the file has none).
+pub fn write_results(path: &Path, sections: &[(&str, String)]) -> std::io::Result<()> {
+    let mut text = std::fs::read_to_string(path).unwrap_or_default();
+    for (stage, body) in sections {
+        let (begin, end) = (format!("<!-- suite:{stage}:begin -->"), format!("<!-- suite:{stage}:end -->"));
+        text = match (text.find(&begin), text.find(&end)) {
+            (Some(b), Some(e)) if e > b => format!("{}{begin}\n{body}{end}{}", &text[..b], &text[e + end.len()..]),
+            _ => {
+                if !text.contains("## Held-out suite") {
+                    text.push_str("\n## Held-out suite\n");
+                }
+                format!("{text}\n{begin}\n{body}{end}\n")
+            }
+        };
+    }
+    let tmp = path.with_extension("md.tmp");
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(scene: &str, half: &str, stage: &str, ours: f64, base: f64) -> Value {
+        json!({"scene": scene, "half": half, "stage": stage, "metric": "m", "size": "8x8", "frames": 2,
+               "ours": ours, "ours_s": 0.1, "baselines": {"lib": {"value": base, "s": 0.05}}})
+    }
+
+    #[test]
+    fn the_report_gives_means_the_worst_scene_and_the_scenes_a_baseline_beats() {
+        let rows = vec![
+            row("a", "check", "flow", 1.0, 2.0),
+            row("b", "check", "flow", 3.0, 2.0), // 50 % worse than the baseline, and the worst
+            row("c", "check", "masks", 0.5, 0.9), // masks: higher is better, so c is worse
+        ];
+        let md: String = report(&rows, "header").into_iter().map(|(_, m)| m).collect();
+        assert!(md.contains("d2rf mean 2.000, lib 2.000; worst scene b 3.000; more than 10 % worse than a baseline on 1 of 2 (b)"), "{md}");
+        assert!(md.contains("worst scene c 0.5000; more than 10 % worse than a baseline on 1 of 1 (c)"), "{md}");
+        assert!(md.contains("| a | check | 8x8×2 | 1.000 | 0.100 | 2.000 | 0.050 | 0.50 |"), "{md}");
+    }
+
+    #[test]
+    fn pose_outcomes_count_right_rough_wrong_and_failed() {
+        let pose = |ours: Value, reg: f64, base: Value| {
+            json!({"scene": "s", "half": "check", "stage": "poses", "ours": ours, "ours_registered": reg,
+                   "baselines": {"lib": {"value": base, "registered": 1.0}}})
+        };
+        let rows = [pose(json!(0.5), 1.0, json!(0.5)), pose(json!(0.5), 0.9, json!(12.0)), pose(json!(30.0), 1.0, Value::Null), pose(Value::Null, 0.0, json!(3.0))];
+        let md = pose_outcomes(&rows.iter().collect::<Vec<_>>(), &["lib".to_string()]);
+        assert!(md.contains("d2rf 1 right, 1 rough, 1 wrong, 1 failed; lib 1 right, 1 rough, 1 wrong, 1 failed"), "{md}");
+    }
+
+    #[test]
+    fn each_stage_section_is_replaced_between_its_markers_and_the_others_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("R.md");
+        std::fs::write(&p, "head\n<!-- suite:flow:begin -->\nold\n<!-- suite:flow:end -->\n<!-- suite:masks:begin -->\nm\n<!-- suite:masks:end -->\ntail\n").unwrap();
+        write_results(&p, &[("flow", "new\n".into()), ("poses", "p\n".into())]).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            "head\n<!-- suite:flow:begin -->\nnew\n<!-- suite:flow:end -->\n<!-- suite:masks:begin -->\nm\n<!-- suite:masks:end -->\ntail\n\n## Held-out suite\n\n<!-- suite:poses:begin -->\np\n<!-- suite:poses:end -->\n"
+        );
+    }
+}
