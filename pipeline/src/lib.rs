@@ -16,7 +16,7 @@ pub mod python;
 pub mod stage;
 
 pub use progress::{Progress, ProgressSet};
-pub use python::{PythonEnv, PythonLayout, WorkerBundle, WorkerError};
+pub use python::{Kind, PythonEnv, PythonLayout, ResultSchema, WorkerBundle, WorkerError};
 pub use stage::{Stage, StageContext, StageError};
 pub mod cache;
 pub mod freshness;

@@ -30,7 +30,14 @@ pub struct Plan {
     /// The overrides as given (config and `--set`), for the record: one entry per key, the last
     /// given (an earlier entry of the same key changes nothing the last one leaves).
     pub overrides: Vec<String>,
+    /// Per-stage worker timeouts in seconds (`--set <stage>.timeout_s=…`), for stages that run
+    /// Python workers. Not a param: it changes no output, so it stays out of the cache key.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub timeouts: BTreeMap<String, f64>,
 }
+
+/// The engine-owned key every Python stage takes besides its params.
+pub const TIMEOUT_KEY: &str = "timeout_s";
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum PlanError {
@@ -77,10 +84,12 @@ impl Plan {
             name: preset.to_string(),
             valid: presets.iter().map(|p| p.name).collect::<Vec<_>>().join(", "),
         })?;
-        for (k, v) in &chosen.overrides {
-            set_key(&mut params, k, v.clone())?;
-        }
-        for (k, v) in overrides {
+        let mut timeouts = BTreeMap::new();
+        for (k, v) in chosen.overrides.iter().chain(overrides) {
+            if let Some(stage) = timeout_stage(stages, k) {
+                timeouts.insert(stage.name().to_string(), check_timeout(stage, k, v)?);
+                continue;
+            }
             set_key(&mut params, k, v.clone())?;
         }
         for s in stages {
@@ -96,12 +105,40 @@ impl Plan {
                 .filter(|(i, (k, _))| !overrides[i + 1..].iter().any(|(later, _)| later == k))
                 .map(|(_, (k, v))| format!("{k}={}", crate::cache::canonical_json(v)))
                 .collect(),
+            timeouts,
         })
+    }
+
+    /// The worker timeout of `stage` (the engine's default unless the plan sets one).
+    pub fn worker_timeout(&self, stage: &str) -> std::time::Duration {
+        self.timeouts
+            .get(stage)
+            .map(|s| std::time::Duration::from_secs_f64(*s))
+            .unwrap_or(crate::python::DEFAULT_WORKER_TIMEOUT)
     }
 
     /// The params of one stage (`{}` for a stage the plan does not know).
     pub fn stage_params(&self, stage: &str) -> Value {
         self.params.get(stage).cloned().unwrap_or_else(|| Value::Object(Default::default()))
+    }
+}
+
+/// The stage of `key` when it is `<stage>.timeout_s` and the stage has no param of that name.
+fn timeout_stage<'a>(stages: &[&'a dyn Stage], key: &str) -> Option<&'a dyn Stage> {
+    let (stage, rest) = key.split_once('.')?;
+    if rest != TIMEOUT_KEY {
+        return None;
+    }
+    stages.iter().copied().find(|s| s.name() == stage && s.default_params().get(TIMEOUT_KEY).is_none())
+}
+
+fn check_timeout(stage: &dyn Stage, key: &str, v: &Value) -> Result<f64, PlanError> {
+    if !stage.uses_python() {
+        return Err(PlanError::Invalid(format!("{key}: stage {} runs no Python worker; timeouts apply to the stages that do", stage.name())));
+    }
+    match v.as_f64() {
+        Some(s) if s.is_finite() && s > 0.0 => Ok(s),
+        _ => Err(PlanError::Invalid(format!("{key}: expected a positive number of seconds, got {v}"))),
     }
 }
 

@@ -11,11 +11,18 @@
 //!   d2rf_workers <name>`, one JSON request on stdin, JSON progress lines and log lines on stderr,
 //!   one JSON result on stdout; on failure `{"error": …, "file": …}` and a non-zero exit.
 //!   No shell anywhere: every process gets an argument vector.
+//! * **Supervision.** Each worker runs in its own process group with a timeout (default
+//!   [`DEFAULT_WORKER_TIMEOUT`], per stage `--set <stage>.timeout_s=…`); on timeout, and on
+//!   Ctrl-C / SIGTERM / SIGHUP of the binary, the whole group is killed (so are threads' and
+//!   pools' children), and on Linux a worker also dies with the binary (`PR_SET_PDEATHSIG`, for
+//!   `kill -9`). A result must be one JSON object (no `error` key) holding the keys the caller's
+//!   [`ResultSchema`] requires, of the right types; anything else is an error naming the worker.
 
 use std::fs;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::time::Duration;
 
 use serde_json::Value;
 
@@ -150,10 +157,15 @@ pub enum WorkerError {
     Failed { worker: String, message: String, file: Option<PathBuf>, log_tail: String },
     #[error("worker '{worker}' crashed ({status}){}", tail_suffix(.log_tail))]
     Crashed { worker: String, status: String, log_tail: String },
-    #[error("could not run worker '{worker}' with {interpreter}: {source}")]
-    Spawn { worker: String, interpreter: PathBuf, source: std::io::Error },
-    #[error("{context}: {source}")]
-    Io { context: String, source: std::io::Error },
+    #[error("worker '{worker}' ran past its timeout of {seconds} s and was killed (with its process group); raise it with --set <stage>.timeout_s=SECONDS{}", tail_suffix(.log_tail))]
+    TimedOut { worker: String, seconds: f64, log_tail: String },
+    #[error("worker '{worker}' exited 0 but its result does not match what the stage expects: {problem}{}", tail_suffix(.log_tail))]
+    BadResult { worker: String, problem: String, log_tail: String },
+    // The OS's reason is part of each message, not a separate source, so it is printed once.
+    #[error("could not run worker '{worker}' with {interpreter}: {reason}")]
+    Spawn { worker: String, interpreter: PathBuf, reason: std::io::Error },
+    #[error("{context}: {reason}")]
+    Io { context: String, reason: std::io::Error },
 }
 
 fn tail_suffix(tail: &str) -> String {
@@ -166,13 +178,94 @@ fn tail_suffix(tail: &str) -> String {
 
 fn io_err(context: impl std::fmt::Display) -> impl FnOnce(std::io::Error) -> WorkerError {
     let context = context.to_string();
-    move |source| WorkerError::Io { context, source }
+    move |reason| WorkerError::Io { context, reason }
+}
+
+/// How long a worker may run unless the plan says otherwise (`<stage>.timeout_s`): generous,
+/// since a paper-sized SfM of a long clip takes hours on a CPU; it only catches hung workers.
+pub const DEFAULT_WORKER_TIMEOUT: Duration = Duration::from_secs(12 * 3600);
+
+/// The JSON type a result key must have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    Integer,
+    Number,
+    String,
+    Bool,
+    Array,
+    Object,
+    /// Present, any value (also `null`).
+    Any,
+}
+
+impl Kind {
+    fn matches(self, v: &Value) -> bool {
+        match self {
+            Kind::Integer => v.is_i64() || v.is_u64(),
+            Kind::Number => v.is_number(),
+            Kind::String => v.is_string(),
+            Kind::Bool => v.is_boolean(),
+            Kind::Array => v.is_array(),
+            Kind::Object => v.is_object(),
+            Kind::Any => true,
+        }
+    }
+    fn describe(self) -> &'static str {
+        match self {
+            Kind::Integer => "an integer",
+            Kind::Number => "a number",
+            Kind::String => "a string",
+            Kind::Bool => "a boolean",
+            Kind::Array => "a list",
+            Kind::Object => "an object",
+            Kind::Any => "any value",
+        }
+    }
+}
+
+/// What a worker's result must hold: required keys and their types. `ResultSchema::ANY_OBJECT`
+/// (no keys) still requires a JSON object without an `error` key.
+#[derive(Debug, Clone, Copy)]
+pub struct ResultSchema {
+    pub required: &'static [(&'static str, Kind)],
+}
+
+impl ResultSchema {
+    pub const ANY_OBJECT: ResultSchema = ResultSchema { required: &[] };
+
+    /// `Ok` or the first problem, in words (`missing key 'pairs' (an integer)`).
+    pub fn check(&self, v: &Value) -> Result<(), String> {
+        let Some(map) = v.as_object() else {
+            return Err(format!("expected a JSON object, got {}", short_json(v)));
+        };
+        if let Some(e) = map.get("error") {
+            return Err(format!("it carries an error ({})", short_json(e)));
+        }
+        for (key, kind) in self.required {
+            match map.get(*key) {
+                None => return Err(format!("missing key '{key}' ({})", kind.describe())),
+                Some(x) if !kind.matches(x) => return Err(format!("key '{key}' should be {}, got {}", kind.describe(), short_json(x))),
+                Some(_) => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+fn short_json(v: &Value) -> String {
+    let s = v.to_string();
+    if s.chars().count() > 80 {
+        format!("{}…", s.chars().take(80).collect::<String>())
+    } else {
+        s
+    }
 }
 
 /// A ready interpreter with the workers materialised.
 #[derive(Debug, Clone)]
 pub struct PythonEnv {
     layout: PythonLayout,
+    timeout: Duration,
 }
 
 impl PythonEnv {
@@ -195,19 +288,34 @@ impl PythonEnv {
                 }
             }
         }
-        Ok(PythonEnv { layout })
+        Ok(PythonEnv { layout, timeout: DEFAULT_WORKER_TIMEOUT })
     }
 
     pub fn layout(&self) -> &PythonLayout {
         &self.layout
     }
 
+    /// The same environment, its workers limited to `timeout` each (a stage's `timeout_s`).
+    pub fn with_timeout(&self, timeout: Duration) -> PythonEnv {
+        PythonEnv { layout: self.layout.clone(), timeout }
+    }
+
+    pub fn timeout(&self) -> Duration {
+        self.timeout
+    }
+
     /// Runs worker `name` on `request`; its progress lines drive `progress`, its other stderr
     /// lines are appended to `log_file` when given and kept (the tail) for error messages.
+    /// The result must be a JSON object without `error` ([`ResultSchema::ANY_OBJECT`]).
     pub fn run_worker(&self, name: &str, request: &Value, progress: &Progress, log_file: Option<&Path>) -> Result<Value, WorkerError> {
+        self.run_worker_expect(name, request, &ResultSchema::ANY_OBJECT, progress, log_file)
+    }
+
+    /// [`Self::run_worker`], the result checked against `schema`.
+    pub fn run_worker_expect(&self, name: &str, request: &Value, schema: &ResultSchema, progress: &Progress, log_file: Option<&Path>) -> Result<Value, WorkerError> {
         let python = self.layout.python();
-        let mut child = Command::new(python)
-            .arg("-m")
+        let mut cmd = Command::new(python);
+        cmd.arg("-m")
             .arg("d2rf_workers")
             .arg(name)
             .env("PYTHONPATH", &self.layout.workers_dir)
@@ -215,9 +323,11 @@ impl PythonEnv {
             .env("PYTHONDONTWRITEBYTECODE", "1")
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .map_err(|source| WorkerError::Spawn { worker: name.into(), interpreter: python.to_path_buf(), source })?;
+            .stderr(Stdio::piped());
+        supervise::prepare(&mut cmd);
+        let mut child = cmd.spawn().map_err(|reason| WorkerError::Spawn { worker: name.into(), interpreter: python.to_path_buf(), reason })?;
+        // From here on the worker's group is killed if the binary is interrupted.
+        let guard = supervise::Group::register(child.id());
 
         let mut stdin = child.stdin.take().expect("piped stdin");
         let body = serde_json::to_vec(request).expect("a JSON value serialises");
@@ -248,28 +358,185 @@ impl PythonEnv {
             }
             tail.join("\n")
         });
-        let mut out = String::new();
-        child
-            .stdout
-            .take()
-            .expect("piped stdout")
-            .read_to_string(&mut out)
+        let mut stdout = child.stdout.take().expect("piped stdout");
+        let out_reader = std::thread::spawn(move || {
+            let mut out = String::new();
+            stdout.read_to_string(&mut out).map(|_| out)
+        });
+        // The watchdog kills the group when the timeout passes first.
+        let (stop, stopped) = std::sync::mpsc::channel::<()>();
+        let timeout = self.timeout;
+        let group = guard.pgid();
+        let watchdog = std::thread::spawn(move || match stopped.recv_timeout(timeout) {
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                supervise::kill_group(group);
+                true
+            }
+            _ => false,
+        });
+        let status = child.wait().map_err(io_err(format!("waiting for worker '{name}'")));
+        let _ = stop.send(());
+        let timed_out = watchdog.join().unwrap_or(false);
+        // Whatever the worker left running in its group (a pool's processes) goes with it, and
+        // then its pipes close.
+        supervise::kill_group(group);
+        drop(guard);
+        let status = status?;
+        let out = out_reader
+            .join()
+            .unwrap_or_else(|_| Ok(String::new()))
             .map_err(io_err(format!("reading the output of worker '{name}'")))?;
-        let status = child.wait().map_err(io_err(format!("waiting for worker '{name}'")))?;
         let _ = writer.join();
         let log_tail = reader.join().unwrap_or_default();
+        if timed_out {
+            return Err(WorkerError::TimedOut { worker: name.into(), seconds: timeout.as_secs_f64(), log_tail });
+        }
 
-        let result: Option<Value> = out.lines().rev().find(|l| !l.trim().is_empty()).and_then(|l| serde_json::from_str(l).ok());
+        let last = out.lines().rev().find(|l| !l.trim().is_empty());
+        let result: Option<Value> = last.and_then(|l| serde_json::from_str(l).ok());
         match result {
-            Some(v) if status.success() => Ok(v),
+            Some(v) if status.success() => match schema.check(&v) {
+                Ok(()) => Ok(v),
+                Err(problem) => Err(WorkerError::BadResult { worker: name.into(), problem, log_tail }),
+            },
             Some(Value::Object(map)) if map.contains_key("error") => Err(WorkerError::Failed {
                 worker: name.into(),
                 message: map["error"].as_str().unwrap_or("unknown error").to_string(),
                 file: map.get("file").and_then(Value::as_str).map(PathBuf::from),
                 log_tail,
             }),
+            None if status.success() => Err(WorkerError::BadResult {
+                worker: name.into(),
+                problem: match last {
+                    Some(l) => format!("its last output line is not JSON: {}", l.chars().take(80).collect::<String>()),
+                    None => "it printed no result".into(),
+                },
+                log_tail,
+            }),
             _ => Err(WorkerError::Crashed { worker: name.into(), status: status.to_string(), log_tail }),
         }
+    }
+}
+
+/// Process groups of running workers: killed on timeout, after the worker exits, and when the
+/// binary gets SIGINT, SIGTERM or SIGHUP (then the signal's default action follows).
+mod supervise {
+    use std::process::Command;
+
+    #[cfg(unix)]
+    mod imp {
+        use std::os::unix::process::CommandExt;
+        use std::process::Command;
+        use std::sync::atomic::{AtomicI32, Ordering};
+        use std::sync::Once;
+
+        const SLOTS: usize = 128;
+        static GROUPS: [AtomicI32; SLOTS] = [const { AtomicI32::new(0) }; SLOTS];
+
+        extern "C" fn on_signal(sig: libc::c_int) {
+            for g in &GROUPS {
+                let pgid = g.load(Ordering::SeqCst);
+                if pgid > 0 {
+                    // SAFETY: kill, signal and raise are async-signal-safe.
+                    unsafe {
+                        libc::kill(-pgid, libc::SIGKILL);
+                    }
+                }
+            }
+            unsafe {
+                libc::signal(sig, libc::SIG_DFL);
+                libc::raise(sig);
+            }
+        }
+
+        fn install() {
+            static ONCE: Once = Once::new();
+            ONCE.call_once(|| {
+                for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+                    // SAFETY: a plain handler installed once; the previous one is only replaced
+                    // when it was the default (a parent's SIG_IGN, e.g. nohup, is kept).
+                    unsafe {
+                        let mut old: libc::sigaction = std::mem::zeroed();
+                        libc::sigaction(sig, std::ptr::null(), &mut old);
+                        if old.sa_sigaction != libc::SIG_DFL {
+                            continue;
+                        }
+                        let mut sa: libc::sigaction = std::mem::zeroed();
+                        sa.sa_sigaction = on_signal as extern "C" fn(libc::c_int) as usize;
+                        libc::sigemptyset(&mut sa.sa_mask);
+                        libc::sigaction(sig, &sa, std::ptr::null_mut());
+                    }
+                }
+            });
+        }
+
+        pub fn prepare(cmd: &mut Command) {
+            install();
+            cmd.process_group(0);
+            #[cfg(target_os = "linux")]
+            // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
+            unsafe {
+                cmd.pre_exec(|| {
+                    libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0);
+                    Ok(())
+                });
+            }
+        }
+
+        pub struct Group {
+            slot: Option<usize>,
+            pgid: i32,
+        }
+
+        impl Group {
+            pub fn register(pid: u32) -> Group {
+                let pgid = pid as i32;
+                let slot = GROUPS.iter().position(|g| g.compare_exchange(0, pgid, Ordering::SeqCst, Ordering::SeqCst).is_ok());
+                Group { slot, pgid }
+            }
+            pub fn pgid(&self) -> i32 {
+                self.pgid
+            }
+        }
+
+        impl Drop for Group {
+            fn drop(&mut self) {
+                if let Some(s) = self.slot {
+                    GROUPS[s].store(0, Ordering::SeqCst);
+                }
+            }
+        }
+
+        pub fn kill_group(pgid: i32) {
+            if pgid > 0 {
+                // SAFETY: signals a process group this process created.
+                unsafe {
+                    libc::kill(-pgid, libc::SIGKILL);
+                }
+            }
+        }
+    }
+
+    #[cfg(not(unix))]
+    mod imp {
+        use std::process::Command;
+        pub fn prepare(_: &mut Command) {}
+        pub struct Group(i32);
+        impl Group {
+            pub fn register(_: u32) -> Group {
+                Group(0)
+            }
+            pub fn pgid(&self) -> i32 {
+                self.0
+            }
+        }
+        pub fn kill_group(_: i32) {}
+    }
+
+    pub use imp::{kill_group, Group};
+
+    pub fn prepare(cmd: &mut Command) {
+        imp::prepare(cmd)
     }
 }
 

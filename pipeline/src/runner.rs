@@ -320,6 +320,9 @@ impl Runner<'_> {
                                 continue;
                             }
                             self.progress.println(&format!("{name}: {freshness} → building"));
+                            // A forced or damaged artifact is replaced; otherwise an artifact of
+                            // the key that another run publishes meanwhile is adopted.
+                            let replace = matches!(freshness, Freshness::Stale(StaleReason::Forced | StaleReason::Damaged { .. }));
                             before.insert(name.clone(), freshness);
                             running.insert(name.clone());
                             let tx = tx.clone();
@@ -329,9 +332,10 @@ impl Runner<'_> {
                                 .filter_map(|i| self.workspace.pointer(i).map(|p| (i.to_string(), self.workspace.artifact_dir(&p))))
                                 .collect();
                             let files = declared_files(s, plan);
+                            let timeout = plan.worker_timeout(s.name());
                             scope.spawn(move || {
                                 let t0 = now_s();
-                                let result = self.build(s, key_inputs, inputs, files);
+                                let result = self.build(s, key_inputs, inputs, files, timeout, replace);
                                 let _ = tx.send(Done { stage: s.name().to_string(), result, seconds: now_s() - t0 });
                             });
                         }
@@ -437,10 +441,10 @@ impl Runner<'_> {
         }
     }
 
-    fn build(&self, s: &dyn Stage, key_inputs: KeyInputs, inputs: BTreeMap<String, PathBuf>, files: BTreeMap<String, PathBuf>) -> Result<Manifest, String> {
+    fn build(&self, s: &dyn Stage, key_inputs: KeyInputs, inputs: BTreeMap<String, PathBuf>, files: BTreeMap<String, PathBuf>, timeout: std::time::Duration, replace: bool) -> Result<Manifest, String> {
         let key = key_inputs.key();
         let started = now_s();
-        let python = if s.uses_python() { Some(self.python.get(self.progress)?) } else { None };
+        let python = if s.uses_python() { Some(self.python.get(self.progress)?.with_timeout(timeout)) } else { None };
         let out_dir = self.workspace.store.new_build_dir(s.name(), &key).map_err(|e| e.to_string())?;
         let scratch = self.workspace.scratch_dir(s.name(), &key);
         fs::create_dir_all(&scratch).map_err(|e| format!("creating {}: {e}", scratch.display()))?;
@@ -458,7 +462,7 @@ impl Runner<'_> {
             inputs: &inputs,
             files: &files,
             progress: &progress,
-            python,
+            python: python.as_ref(),
             log_file: Some(&log_file),
         };
         let result = catch_unwind(AssertUnwindSafe(|| s.run(&ctx)))
@@ -473,13 +477,16 @@ impl Runner<'_> {
             .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
             .unwrap_or(Value::Null);
         let mut tools = self.tool_versions.clone();
-        if let Some(p) = python {
+        if let Some(p) = &python {
             tools.insert("python_env".into(), p.layout().fingerprint.clone());
         }
-        let manifest = self.workspace.store.commit(&out_dir, key_inputs, started, tools, summary).map_err(|e| {
+        let (manifest, published) = self.workspace.store.publish(&out_dir, key_inputs, started, tools, summary, replace).map_err(|e| {
             let _ = fs::remove_dir_all(&out_dir);
             format!("{}: {e}", s.name())
         })?;
+        if published == crate::cache::Published::Adopted {
+            self.progress.println(&format!("{}: another run published this artifact first (shared cache); using theirs", s.name()));
+        }
         self.workspace
             .set_pointer(&Pointer { stage: s.name().to_string(), version: s.version(), key: manifest.key.clone() })
             .map_err(|e| format!("{}: {e}", s.name()))?;

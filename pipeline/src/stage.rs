@@ -11,7 +11,7 @@ use serde::de::DeserializeOwned;
 use serde_json::Value;
 
 use crate::progress::Progress;
-use crate::python::{PythonEnv, WorkerError};
+use crate::python::{PythonEnv, ResultSchema, WorkerError};
 
 /// A concrete step of the pipeline.
 pub trait Stage: Send + Sync {
@@ -105,6 +105,12 @@ impl StageContext<'_> {
     /// Runs Python worker `name` with `params` and this stage's inputs, files and out_dir;
     /// its progress lines drive this stage's progress bar. Returns the worker's JSON result.
     pub fn run_worker(&self, name: &str, params: &Value) -> Result<Value, StageError> {
+        self.run_worker_expect(name, params, &ResultSchema::ANY_OBJECT)
+    }
+
+    /// [`Self::run_worker`], the result checked against `schema` (required keys and their
+    /// types); a result that does not match is an error, never taken as the stage's output.
+    pub fn run_worker_expect(&self, name: &str, params: &Value, schema: &ResultSchema) -> Result<Value, StageError> {
         let env = self
             .python
             .ok_or_else(|| StageError::Internal(format!("stage {} did not declare uses_python", self.stage)))?;
@@ -114,7 +120,7 @@ impl StageContext<'_> {
             "files": self.files,
             "out_dir": self.out_dir,
         });
-        Ok(env.run_worker(name, &request, self.progress, self.log_file)?)
+        Ok(env.run_worker_expect(name, &request, schema, self.progress, self.log_file)?)
     }
 }
 
@@ -128,8 +134,9 @@ pub enum StageError {
     Params(String),
     #[error(transparent)]
     Worker(#[from] WorkerError),
-    #[error("{context}: {source}")]
-    Io { context: String, source: std::io::Error },
+    /// The OS's reason is part of the message, not a separate source, so it is printed once.
+    #[error("{context}: {reason}")]
+    Io { context: String, reason: std::io::Error },
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -143,6 +150,6 @@ impl StageError {
 
     /// An I/O error with what was being done.
     pub fn io(context: impl std::fmt::Display, source: std::io::Error) -> Self {
-        StageError::Io { context: context.to_string(), source }
+        StageError::Io { context: context.to_string(), reason: source }
     }
 }

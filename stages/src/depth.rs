@@ -274,10 +274,15 @@ impl Stage for Depth {
             return Err(StageError::Params("depth: method=onnx needs a model (--depth-model FILE.onnx)".into()));
         }
         check_model_file("depth", ctx, "depth_model")?;
-        ctx.run_worker("depth", &serde_json::to_value(&p).expect("params serialise"))?;
+        ctx.run_worker_expect("depth", &serde_json::to_value(&p).expect("params serialise"), &WORKER_RESULT)?;
         Ok(())
     }
 }
+
+/// What the depth worker must return (its summary).
+const WORKER_RESULT: d2rf_pipeline::ResultSchema = d2rf_pipeline::ResultSchema {
+    required: &[("method", d2rf_pipeline::Kind::String), ("frames", d2rf_pipeline::Kind::Integer), ("width", d2rf_pipeline::Kind::Integer), ("height", d2rf_pipeline::Kind::Integer)],
+};
 
 #[cfg(test)]
 mod tests {

@@ -287,10 +287,15 @@ impl Stage for Flow {
             return Err(StageError::Params("flow: method=onnx needs a model (--flow-model FILE.onnx)".into()));
         }
         check_model_file("flow", ctx, "flow_model")?;
-        ctx.run_worker("flow", &serde_json::to_value(&p).expect("params serialise"))?;
+        ctx.run_worker_expect("flow", &serde_json::to_value(&p).expect("params serialise"), &WORKER_RESULT)?;
         Ok(())
     }
 }
+
+/// What the flow worker must return (its summary).
+const WORKER_RESULT: d2rf_pipeline::ResultSchema = d2rf_pipeline::ResultSchema {
+    required: &[("pairs", d2rf_pipeline::Kind::Integer), ("width", d2rf_pipeline::Kind::Integer), ("height", d2rf_pipeline::Kind::Integer)],
+};
 
 #[cfg(test)]
 mod tests {

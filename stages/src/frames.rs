@@ -60,7 +60,7 @@ impl Stage for Frames {
         if ctx.file("video").is_none() {
             return Err(StageError::Params("frames: no input video or image folder in the plan".into()));
         }
-        ctx.run_worker("frames", &serde_json::to_value(params).expect("params serialise"))?;
+        ctx.run_worker_expect("frames", &serde_json::to_value(params).expect("params serialise"), &WORKER_RESULT)?;
         Ok(())
     }
 }
@@ -90,3 +90,8 @@ impl FramesIndex {
         serde_json::from_slice(&bytes).map_err(|e| StageError::input(&path, format!("invalid frames.json: {e}")))
     }
 }
+
+/// What the frames worker must return (its summary).
+const WORKER_RESULT: d2rf_pipeline::ResultSchema = d2rf_pipeline::ResultSchema {
+    required: &[("frames", d2rf_pipeline::Kind::Integer), ("width", d2rf_pipeline::Kind::Integer), ("height", d2rf_pipeline::Kind::Integer)],
+};

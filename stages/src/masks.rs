@@ -196,7 +196,12 @@ impl Stage for Masks {
         let p: MasksParams = ctx.params()?;
         p.validate()?;
         check_model_file("masks", ctx, "seg_model")?;
-        ctx.run_worker("masks", &serde_json::to_value(&p).expect("params serialise"))?;
+        ctx.run_worker_expect("masks", &serde_json::to_value(&p).expect("params serialise"), &WORKER_RESULT)?;
         Ok(())
     }
 }
+
+/// What the masks worker must return (its summary).
+const WORKER_RESULT: d2rf_pipeline::ResultSchema = d2rf_pipeline::ResultSchema {
+    required: &[("frames", d2rf_pipeline::Kind::Integer), ("width", d2rf_pipeline::Kind::Integer), ("height", d2rf_pipeline::Kind::Integer), ("moving_fraction", d2rf_pipeline::Kind::Number)],
+};

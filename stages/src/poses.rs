@@ -348,9 +348,14 @@ fn moving_fraction(masks_dir: &Path) -> Result<Option<f64>, StageError> {
 }
 
 /// Runs the SfM worker and writes the artifact.
+/// What an SfM pass of the poses worker must return: the shared camera and the registered frames.
+const SFM_RESULT: d2rf_pipeline::ResultSchema = d2rf_pipeline::ResultSchema {
+    required: &[("camera", d2rf_pipeline::Kind::Object), ("frames", d2rf_pipeline::Kind::Array)],
+};
+
 fn run_sfm_pass(ctx: &StageContext, frames: &FramesMeta, p: &SfmParams, masked: bool, extra: Value) -> Result<(), StageError> {
     let t0 = std::time::Instant::now();
-    let result = ctx.run_worker("poses", &p.worker_params(masked))?;
+    let result = ctx.run_worker_expect("poses", &p.worker_params(masked), &SFM_RESULT)?;
     let cams = cameras_from_worker(&result, frames)?;
     let mut summary = result.get("summary").cloned().unwrap_or_else(|| json!({}));
     summary["params"] = serde_json::to_value(p).expect("params serialise");
