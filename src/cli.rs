@@ -9,6 +9,11 @@ use clap::{Args, Parser, Subcommand};
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+    /// Share artifacts between workspaces through this cache directory (any command). A
+    /// workspace records the cache it was run with, so later commands on it find it without
+    /// the flag; `--cache <workspace>/cache` goes back to its own.
+    #[arg(long, global = true, value_name = "DIR", env = "D2RF_CACHE")]
+    pub cache: Option<PathBuf>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -41,8 +46,23 @@ pub enum Command {
     /// Write a workspace's run report: one self-contained HTML page (renders, cameras, priors,
     /// training curves, the lens, decisions, scores, stage times).
     Report(ReportArgs),
+    /// Merge the summaries of a batch's shards (`pipeline batch --shard`) into one table and
+    /// `batch-summary.json`; names the shards that are missing.
+    BatchSummary(BatchSummaryArgs),
     /// Print a shell completion script: `d2rf completions bash > ~/.local/share/bash-completion/completions/d2rf`.
     Completions(CompletionsArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BatchSummaryArgs {
+    /// Batch output folders (their batch-summary*.json) or summary files.
+    #[arg(required = true)]
+    pub paths: Vec<PathBuf>,
+    /// Where the merged summary goes (default: batch-summary.json in the first folder).
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]
@@ -398,9 +418,6 @@ pub struct RunArgs {
     /// Wait for another run holding the workspace instead of exiting.
     #[arg(long)]
     pub wait: bool,
-    /// Share artifacts between workspaces through this cache directory.
-    #[arg(long, value_name = "DIR")]
-    pub cache: Option<PathBuf>,
     /// Stages built side by side.
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
@@ -436,15 +453,14 @@ pub struct BatchArgs {
     /// Start no further video after the first failure (running ones finish).
     #[arg(long)]
     pub fail_fast: bool,
-    /// Process only the i-th of n shards (0-based): --shard 0/4. Shards are independent jobs.
+    /// Process only the i-th of n shards (0-based): --shard 0/4, or --shard auto inside a Slurm,
+    /// SGE or LSF job array. Shards are independent jobs; each writes
+    /// batch-summary-I-of-N.json, merged by `d2rf batch-summary OUT`.
     #[arg(long, value_name = "I/N")]
     pub shard: Option<String>,
     /// Stop each video after this stage.
     #[arg(long, value_name = "STAGE")]
     pub until: Option<String>,
-    /// Share artifacts between the videos' workspaces.
-    #[arg(long, value_name = "DIR")]
-    pub cache: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
 }

@@ -306,9 +306,31 @@ impl Store {
         Ok(dir)
     }
 
-    /// Seals a finished build: digests its files, writes the manifest (complete last), syncs,
-    /// and renames it into the cache, replacing an older artifact of the same key (a forced rerun).
+    /// Seals a finished build and publishes it, replacing an artifact of the same key (a forced
+    /// rerun, a damaged artifact): [`Store::publish`] with `replace = true`.
     pub fn commit(&self, build_dir: &Path, key_inputs: KeyInputs, started: f64, tool_versions: BTreeMap<String, String>, summary: Value) -> Result<Manifest, CacheError> {
+        self.publish(build_dir, key_inputs, started, tool_versions, summary, true).map(|(m, _)| m)
+    }
+
+    /// Seals a finished build: digests its files, writes the manifest (complete last), syncs,
+    /// and renames it into the cache.
+    ///
+    /// Writers of one key on a shared cache converge on one artifact: when a complete artifact
+    /// of the key is already there (another run published it first) and `replace` is false, this
+    /// build is discarded and the one there is returned ([`Published::Adopted`]), so whatever is
+    /// built next is built from the artifact that is kept. The rename is atomic; one that loses a
+    /// race to another writer's rename finds that writer's artifact and adopts it (or, with
+    /// `replace`, moves it aside and tries again). The manifest returned is read back from the
+    /// cache after publishing.
+    pub fn publish(
+        &self,
+        build_dir: &Path,
+        key_inputs: KeyInputs,
+        started: f64,
+        tool_versions: BTreeMap<String, String>,
+        summary: Value,
+        replace: bool,
+    ) -> Result<(Manifest, Published), CacheError> {
         let key = key_inputs.key();
         let run_path = build_dir.join(RUN_FACTS);
         let run = match fs::read(&run_path) {
@@ -343,19 +365,59 @@ impl Store {
         let dest = self.artifact_dir(&key_inputs.stage, key_inputs.version, &key);
         let parent = dest.parent().expect("artifact dirs have a parent");
         fs::create_dir_all(parent).map_err(io(format!("creating {}", parent.display())))?;
-        if dest.exists() {
-            let trash = self.tmp_path(&format!("trash-{}", &key.0[..16]));
-            fs::rename(&dest, &trash).map_err(io(format!("moving aside {}", dest.display())))?;
-            fs::rename(build_dir, &dest).map_err(io(format!("moving {} into the cache", build_dir.display())))?;
-            let _ = fs::remove_dir_all(&trash);
-        } else {
-            fs::rename(build_dir, &dest).map_err(io(format!("moving {} into the cache", build_dir.display())))?;
+        let mut replaced = false;
+        for _attempt in 0..8 {
+            if dest.exists() {
+                match read_manifest(&dest) {
+                    Ok(Some(theirs)) if !replace => {
+                        let _ = fs::remove_dir_all(build_dir);
+                        return Ok((theirs, Published::Adopted));
+                    }
+                    // Ours replaces it (forced, damaged, or no complete manifest there).
+                    _ => {
+                        let trash = self.tmp_path(&format!("trash-{}", &key.0[..16]));
+                        let _ = fs::remove_dir_all(&trash);
+                        match fs::rename(&dest, &trash) {
+                            Ok(()) => {
+                                replaced = true;
+                                let _ = fs::remove_dir_all(&trash);
+                            }
+                            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                            Err(e) => return Err(io(format!("moving aside {}", dest.display()))(e)),
+                        }
+                    }
+                }
+            }
+            match fs::rename(build_dir, &dest) {
+                Ok(()) => {
+                    if let Ok(d) = fs::File::open(parent) {
+                        let _ = d.sync_all();
+                    }
+                    // Read back what the cache holds now.
+                    let kept = read_manifest(&dest)?.unwrap_or(manifest);
+                    return Ok((kept, if replaced { Published::Replaced } else { Published::New }));
+                }
+                // Another writer's rename came first (the target is a non-empty directory now).
+                Err(_) if dest.exists() && build_dir.exists() => continue,
+                Err(e) => return Err(io(format!("moving {} into the cache", build_dir.display()))(e)),
+            }
         }
-        if let Ok(d) = fs::File::open(parent) {
-            let _ = d.sync_all();
-        }
-        Ok(manifest)
+        Err(CacheError::Io {
+            context: format!("publishing {}", dest.display()),
+            reason: std::io::Error::other("other writers kept replacing it"),
+        })
     }
+}
+
+/// How [`Store::publish`] placed a build.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Published {
+    /// The first artifact of its key.
+    New,
+    /// It replaced an artifact of its key (forced or damaged).
+    Replaced,
+    /// Another writer published the key first; this build was discarded for theirs.
+    Adopted,
 }
 
 /// Reads `dir/manifest.json`: `Ok(None)` when absent or incomplete.

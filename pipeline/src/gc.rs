@@ -53,6 +53,9 @@ pub struct GcReport {
     pub artifacts: Vec<PathBuf>,
     /// Bytes freed.
     pub bytes: u64,
+    /// The cache is shared with other workspaces (`--cache`): their pointers are not seen
+    /// here, so no artifact was removed.
+    pub shared_cache_kept: bool,
 }
 
 /// One artifact directory of the cache: `<cache>/<stage>-v<N>/<key>/`.
@@ -110,8 +113,12 @@ fn dir_size(path: &Path) -> u64 {
 /// `current/` pointer uses except the `keep` newest of each stage (so a reverted param can still
 /// find them).
 pub fn collect(ws: &Workspace, keep: usize) -> Result<GcReport, CacheError> {
-    let mut report = GcReport::default();
-    report.tmp = clean_tmp(ws);
+    let mut report = GcReport { tmp: clean_tmp(ws), ..Default::default() };
+    if ws.shared_cache() {
+        // Another workspace's current artifact looks unused from here.
+        report.shared_cache_kept = true;
+        return Ok(report);
+    }
     let mut unused: BTreeMap<String, Vec<(f64, PathBuf)>> = BTreeMap::new();
     for e in entries(ws)? {
         match e.manifest {

@@ -10,6 +10,7 @@
 //!   scratch/<stage>/<key>/ checkpoints of long stages, kept across interruptions
 //!   logs/<stage>.log       worker logs
 //!   state/digests.json     memo of input files' digests by path, size, mtime, inode
+//!   state/cache.json       the shared cache (`--cache`) the workspace uses, when it has one
 //! ```
 
 use std::collections::BTreeMap;
@@ -21,6 +22,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::cache::{self, io, CacheError, CacheKey, Store};
 use crate::plan::Plan;
+
+/// Where a workspace records the shared cache it was given (`--cache`).
+pub const CACHE_RECORD: &str = "state/cache.json";
 
 /// `current/<stage>.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,15 +51,28 @@ struct FileStamp {
 
 impl Workspace {
     /// Opens (creating if needed) a workspace; `cache_root` shares artifacts between workspaces.
+    /// A cache given once is recorded (`state/cache.json`) and used by every later command on
+    /// the workspace that names none (`status`, `stage run`, `render`, `eval`, `export`, …);
+    /// giving `<workspace>/cache` goes back to the workspace's own.
     pub fn open(root: &Path, cache_root: Option<&Path>) -> Result<Self, CacheError> {
         fs::create_dir_all(root).map_err(io(format!("creating workspace {}", root.display())))?;
         let root = root.canonicalize().map_err(io(format!("resolving {}", root.display())))?;
+        let recorded = root.join(CACHE_RECORD);
         let cache_root = match cache_root {
             Some(c) => {
                 fs::create_dir_all(c).map_err(io(format!("creating {}", c.display())))?;
-                c.canonicalize().map_err(io(format!("resolving {}", c.display())))?
+                let c = c.canonicalize().map_err(io(format!("resolving {}", c.display())))?;
+                if c == root.join("cache") {
+                    if recorded.exists() {
+                        fs::remove_file(&recorded).map_err(io(format!("removing {}", recorded.display())))?;
+                    }
+                } else if Self::recorded_cache(&root).as_ref() != Some(&c) {
+                    let text = serde_json::to_vec_pretty(&serde_json::json!({"cache_root": c})).expect("JSON serialises");
+                    cache::write_atomic(&recorded, &text)?;
+                }
+                c
             }
-            None => root.join("cache"),
+            None => Self::recorded_cache(&root).unwrap_or_else(|| root.join("cache")),
         };
         let store = Store { cache_root, tmp_root: root.join("tmp") };
         let digests = fs::read(root.join("state/digests.json"))
@@ -63,6 +80,17 @@ impl Workspace {
             .and_then(|b| serde_json::from_slice(&b).ok())
             .unwrap_or_default();
         Ok(Workspace { root, store, digests: Mutex::new(digests) })
+    }
+
+    /// The shared cache recorded in the workspace, if any.
+    pub fn recorded_cache(root: &Path) -> Option<PathBuf> {
+        let v: serde_json::Value = serde_json::from_slice(&fs::read(root.join(CACHE_RECORD)).ok()?).ok()?;
+        v.get("cache_root")?.as_str().map(PathBuf::from)
+    }
+
+    /// Whether the artifacts live in a cache other than the workspace's own `cache/`.
+    pub fn shared_cache(&self) -> bool {
+        self.store.cache_root != self.root.join("cache")
     }
 
     /// Whether `path` looks like a workspace (has a plan or pointers).

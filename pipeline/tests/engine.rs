@@ -570,3 +570,38 @@ fn verify_all_names_each_damaged_artifact_and_file() {
     assert!(bad[0].current);
     assert_eq!(bad[0].result.as_ref().unwrap_err().to_string(), "len.txt: content differs from the manifest's digest");
 }
+
+/// Two writers of one key on a shared cache: the second finds the first's artifact and adopts
+/// it (its own build discarded), unless it replaces on purpose (forced, damaged); the manifest
+/// returned is the one the cache holds.
+#[test]
+fn a_second_writer_of_a_key_adopts_the_published_artifact() {
+    use d2rf_pipeline::cache::Published;
+    let dir = tempfile::tempdir().unwrap();
+    let shared = dir.path().join("shared");
+    let (a, b) = (Workspace::open(&dir.path().join("a"), Some(&shared)).unwrap(), Workspace::open(&dir.path().join("b"), Some(&shared)).unwrap());
+    let ki = d2rf_pipeline::KeyInputs { stage: "s".into(), version: 1, params: json!({}), inputs: Default::default(), files: Default::default(), python: None };
+    let build = |ws: &Workspace, text: &str| {
+        let d = ws.store.new_build_dir("s", &ki.key()).unwrap();
+        fs::write(d.join("out.txt"), text).unwrap();
+        d
+    };
+    let (first, how) = a.store.publish(&build(&a, "first"), ki.clone(), 0.0, BTreeMap::new(), Value::Null, false).unwrap();
+    assert_eq!(how, Published::New);
+    let second_dir = build(&b, "second, different");
+    let (second, how) = b.store.publish(&second_dir, ki.clone(), 0.0, BTreeMap::new(), Value::Null, false).unwrap();
+    assert_eq!(how, Published::Adopted);
+    assert_eq!(second.content_digest, first.content_digest);
+    assert!(!second_dir.exists(), "the losing build is discarded");
+    let art = a.store.artifact_dir("s", 1, &ki.key());
+    assert_eq!(fs::read_to_string(art.join("out.txt")).unwrap(), "first");
+    let (third, how) = b.store.publish(&build(&b, "third"), ki.clone(), 0.0, BTreeMap::new(), Value::Null, true).unwrap();
+    assert_eq!(how, Published::Replaced);
+    assert_ne!(third.content_digest, first.content_digest);
+    assert_eq!(fs::read_to_string(art.join("out.txt")).unwrap(), "third");
+    // Both workspaces recorded the shared cache: opened without it, they still use it.
+    assert_eq!(Workspace::open(&dir.path().join("a"), None).unwrap().store.cache_root, shared.canonicalize().unwrap());
+    // And gc of a workspace on a shared cache removes no artifact (others may use it).
+    let r = d2rf_pipeline::gc::collect(&b, 0).unwrap();
+    assert!(r.shared_cache_kept && r.artifacts.is_empty() && art.exists());
+}

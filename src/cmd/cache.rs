@@ -20,12 +20,15 @@ pub fn gc(a: CacheGcArgs) -> Result<ExitCode> {
     let ws = open_workspace(&a.workspace)?;
     let r = gc::collect(&ws, a.keep)?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json!({"tmp": r.tmp, "artifacts": r.artifacts, "bytes": r.bytes}))?);
+        println!("{}", serde_json::to_string_pretty(&json!({"tmp": r.tmp, "artifacts": r.artifacts, "bytes": r.bytes, "shared_cache_kept": r.shared_cache_kept}))?);
     } else {
         for p in r.tmp.iter().chain(&r.artifacts) {
             println!("removed {}", relative(p, &ws.root));
         }
         println!("{} leftover(s) of dead runs, {} unused artifact(s); {:.1} MiB freed", r.tmp.len(), r.artifacts.len(), r.bytes as f64 / (1 << 20) as f64);
+        if r.shared_cache_kept {
+            println!("note: the cache {} is shared with other workspaces; no artifact was removed from it", ws.store.cache_root.display());
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -23,7 +23,20 @@ mod tools;
 #[error("{0}")]
 pub struct UsageError(pub String);
 
+/// The `--cache` of this invocation (`D2RF_CACHE`), if given.
+static CACHE: std::sync::OnceLock<Option<PathBuf>> = std::sync::OnceLock::new();
+
+pub(crate) fn cache_dir() -> Option<&'static Path> {
+    CACHE.get().and_then(|c| c.as_deref())
+}
+
+/// Opens (creating) a workspace with this invocation's `--cache`, else the one it recorded.
+pub(crate) fn open_or_create(path: &Path) -> Result<Workspace> {
+    Workspace::open(path, cache_dir()).with_context(|| format!("opening the workspace {}", path.display()))
+}
+
 pub fn dispatch(cli: Cli) -> Result<ExitCode> {
+    let _ = CACHE.set(cli.cache.clone());
     match cli.command {
         Command::Pipeline(PipelineCmd::Run(a)) => pipeline::run(a),
         Command::Pipeline(PipelineCmd::Status(a)) => pipeline::status(a),
@@ -46,6 +59,7 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Bench(BenchCmd::Suite(a)) => bench::suite(a),
         Command::Doctor(a) => doctor::run(a),
         Command::Report(a) => report::run(a),
+        Command::BatchSummary(a) => pipeline::merge_summaries(a),
         Command::Completions(a) => completions::run(a),
     }
 }
@@ -100,7 +114,19 @@ pub(crate) fn open_workspace(path: &Path) -> Result<Workspace> {
     if !Workspace::exists(path) {
         return Err(UsageError(format!("{}: not a d2rf workspace (run `d2rf pipeline run` first)", path.display())).into());
     }
-    Workspace::open(path, None).with_context(|| format!("opening the workspace {}", path.display()))
+    open_or_create(path)
+}
+
+/// An ONNX model is a protobuf `ModelProto` whose first field is `ir_version` (field 1, varint:
+/// byte 0x08); anything else (a text file, a PyTorch checkpoint, a zip) is refused up front.
+fn check_onnx(path: &Path, flag: &str) -> Result<()> {
+    let mut head = [0u8; 1];
+    let read = std::fs::File::open(path).and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head));
+    match read {
+        Ok(()) if head[0] == 0x08 => Ok(()),
+        Ok(()) => Err(UsageError(format!("{flag} {}: not an ONNX model (an ONNX file starts with its ir_version field)", path.display())).into()),
+        Err(e) => Err(UsageError(format!("{flag} {}: {e}", path.display())).into()),
+    }
 }
 
 /// Resolves a plan from arguments for `input`.
@@ -109,7 +135,15 @@ fn resolve_plan(input: &Path, plan: &PlanArgs) -> Result<Plan> {
     files.insert("video".to_string(), existing(input, "input")?);
     for (name, p) in [("poses", &plan.poses), ("depth_model", &plan.depth_model), ("flow_model", &plan.flow_model), ("seg_model", &plan.seg_model)] {
         if let Some(p) = p {
-            files.insert(name.to_string(), existing(p, &format!("--{}", name.replace('_', "-")))?);
+            let flag = format!("--{}", name.replace('_', "-"));
+            let path = existing(p, &flag)?;
+            // Read and checked in full now, so a bad file fails before the first stage runs.
+            if name == "poses" {
+                d2rf_stages::cameras::Cameras::read_any(&path).map_err(|e| UsageError(format!("{flag} {e}")))?;
+            } else {
+                check_onnx(&path, &flag)?;
+            }
+            files.insert(name.to_string(), path);
         }
     }
     let graph = d2rf_stages::graph();

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use d2rf_pipeline::{ProgressSet, Workspace};
 
 use super::{python_provider, runner, UsageError};
@@ -26,7 +26,7 @@ pub fn run(a: ReportArgs) -> Result<ExitCode> {
 /// `<workspace>/report.html` before any run has published results), with each stage's state as
 /// `pipeline status` sees it.
 pub(crate) fn write(workspace: &std::path::Path, out: Option<PathBuf>) -> Result<crate::report::Written> {
-    let ws = Workspace::open(workspace, None).context("opening the workspace")?;
+    let ws = super::open_or_create(workspace)?;
     let root = std::path::absolute(&ws.root)?;
     let results = root.join("results");
     let out = out.unwrap_or_else(|| if results.is_dir() { results.join(crate::results::REPORT) } else { root.join(crate::results::REPORT) });
