@@ -6,6 +6,7 @@ use clap::Parser;
 
 mod cli;
 mod cmd;
+mod render_names;
 mod report;
 mod results;
 mod suggest;

@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
-use d2rf_pipeline::{ProgressSet, Workspace};
+use d2rf_pipeline::ProgressSet;
 use d2rf_stages::synth::{self, SynthOptions};
 use serde_json::json;
 
@@ -19,19 +19,50 @@ pub(crate) fn current_artifact(workspace: &Path, stage: &str) -> Result<PathBuf>
 }
 
 pub fn render(a: RenderArgs) -> Result<ExitCode> {
-    let train = current_artifact(&a.workspace, "train")?;
+    let ws = super::open_workspace(&a.workspace)?;
+    // The cameras first: a bad file is refused before the model is loaded.
+    let (cameras, given) = match &a.cameras {
+        Some(c) => (super::existing(c, "--cameras")?, true),
+        None => (current_artifact(&a.workspace, "poses")?.join("transforms.json"), false),
+    };
+    let cams = d2rf_stages::cameras::Cameras::read_transforms(&cameras).map_err(|e| UsageError(e.to_string()))?;
+    if cams.frames.is_empty() {
+        return Err(UsageError(format!("{}: no frames to render", cameras.display())).into());
+    }
+    let mut views = d2rf_stages::render::views_from_cameras(&cams);
+    // --cameras: each frame's file_path, sub-folders kept, under --out. The training cameras
+    // (no --cameras) are written under their frame names.
+    let mut added_png = Vec::new();
+    if given {
+        let paths: Vec<&str> = cams.frames.iter().map(|f| f.file_path.as_str()).collect();
+        let names = crate::render_names::output_names(&paths, cameras.parent().unwrap_or(Path::new("/")))
+            .map_err(|e| UsageError(format!("{}: {e}", cameras.display())))?;
+        for (v, n) in views.iter_mut().zip(names) {
+            if n.added_png {
+                added_png.push(n.rel.display().to_string());
+            }
+            v.name = n.rel.to_string_lossy().into_owned();
+        }
+    }
+    let p = ws.pointer("train").ok_or_else(|| UsageError(format!("{}: no train artifact yet; run `d2rf pipeline run` first", a.workspace.display())))?;
+    let train = ws.artifact_dir(&p);
     let progress = ProgressSet::new(!a.json);
     let bar = progress.stage("render");
-    let cameras = match &a.cameras {
-        Some(c) => c.clone(),
-        None => current_artifact(&a.workspace, "poses")?.join("transforms.json"),
-    };
-    let n = d2rf_stages::render::render_cameras(&train, &cameras, &a.out, a.chunk, &a.device, &bar)?;
+    let device = d2rf_stages::train::device(&a.device)?;
+    let model = d2rf_stages::render::load_model(&train, &device)?;
+    d2rf_stages::render::render_views(&model, &views, &a.out, None, a.chunk, &bar)?;
     bar.finish();
+    // What was written, counted on disk.
+    let files: Vec<&str> = views.iter().map(|v| v.name.as_str()).filter(|n| a.out.join(n).is_file()).collect();
+    let in_sub_folders = files.iter().filter(|n| Path::new(n).components().count() > 1).count();
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json!({"views": n, "out": a.out, "cameras": cameras}))?);
+        println!("{}", serde_json::to_string_pretty(&json!({"views": files.len(), "files": files, "png_added": added_png, "out": a.out, "cameras": cameras}))?);
     } else {
-        println!("rendered {n} views into {}", a.out.display());
+        let sub = if in_sub_folders > 0 { format!(" ({in_sub_folders} in sub-folders)") } else { String::new() };
+        println!("rendered {} views into {}{sub}", files.len(), a.out.display());
+        if !added_png.is_empty() {
+            println!("note: {} file_path(s) had no image extension; .png added (e.g. {})", added_png.len(), added_png[0]);
+        }
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -185,7 +216,7 @@ pub fn import(a: ImportArgs) -> Result<ExitCode> {
     use d2rf_pipeline::{cache, KeyInputs, Plan, WorkspaceLock};
     let scene = super::existing(&a.scene, "scene folder")?;
     let _lock = WorkspaceLock::acquire(&a.workspace, false, &format!("d2rf import {}", scene.display()))?;
-    let ws = Workspace::open(&a.workspace, None)?;
+    let ws = super::open_or_create(&a.workspace)?;
     let graph = d2rf_stages::graph();
     let stages: Vec<_> = graph.stages().collect();
     let plan = Plan::resolve(&stages, &d2rf_stages::presets(), &a.preset, &[], Default::default())?;

@@ -132,7 +132,16 @@ fn save_rgb(path: &Path, w: usize, h: usize, rgb: &[f32]) -> Result<(), StageErr
         std::fs::create_dir_all(d).map_err(|e| StageError::io(format!("creating {}", d.display()), e))?;
     }
     let bytes: Vec<u8> = rgb.iter().map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8).collect();
-    image::save_buffer(path, &bytes, w as u32, h as u32, image::ColorType::Rgb8).map_err(|e| StageError::Internal(format!("writing {}: {e}", path.display())))
+    // Encoded in memory, then written and flushed here: `image::save_buffer` flushes its
+    // buffered writer on drop, where a failed write (disk full, file-size limit) goes unseen.
+    let format = image::ImageFormat::from_path(path).map_err(|e| StageError::Internal(format!("writing {}: {e}", path.display())))?;
+    let mut encoded = std::io::Cursor::new(Vec::new());
+    image::write_buffer_with_format(&mut encoded, &bytes, w as u32, h as u32, image::ColorType::Rgb8, format)
+        .map_err(|e| StageError::Internal(format!("encoding {}: {e}", path.display())))?;
+    std::fs::write(path, encoded.into_inner()).map_err(|e| {
+        let _ = std::fs::remove_file(path); // no truncated image left behind
+        StageError::io(format!("writing {}", path.display()), e)
+    })
 }
 
 /// A spiral around the mean training camera, at the middle time, keeping its orientation
