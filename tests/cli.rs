@@ -47,12 +47,6 @@ fn make_video(path: &Path, frames: usize, w: u32, h: u32) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
-fn make_image(path: &Path, w: u32, h: u32) {
-    let code = format!("import cv2, numpy as np\ncv2.imwrite({:?}, (np.random.default_rng(2).random(({h}, {w}, 3)) * 255).astype(np.uint8))\n", path.to_str().unwrap());
-    let o = Command::new(python()).args(["-c", &code]).output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
-
 /// Replaces what differs between runs: temp paths, cache keys, seconds.
 fn redact(s: &str, tmp: &Path) -> String {
     let s = s.replace(&tmp.canonicalize().unwrap().display().to_string(), "[TMP]").replace(&tmp.display().to_string(), "[TMP]");
@@ -208,99 +202,7 @@ fn completions_for_each_shell_name_the_commands() {
     assert_eq!(o.status.code(), Some(2));
 }
 
-/// Each bad input: a clear error naming the file, a non-zero exit, nothing cached.
-#[test]
-fn bad_inputs_name_the_file_and_cache_nothing() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path();
-    let empty = dir.join("empty.mp4");
-    std::fs::write(&empty, b"").unwrap();
-    let textfile = dir.join("notes.mp4");
-    std::fs::write(&textfile, b"this is not a video\n").unwrap();
-    let good = dir.join("good.mp4");
-    make_video(&good, 30, 96, 64);
-    let truncated = dir.join("truncated.mp4");
-    let bytes = std::fs::read(&good).unwrap();
-    std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
-    let no_images = dir.join("no_images");
-    std::fs::create_dir(&no_images).unwrap();
-    std::fs::write(no_images.join("readme.txt"), b"hi").unwrap();
-    let mixed = dir.join("mixed");
-    std::fs::create_dir(&mixed).unwrap();
-    make_image(&mixed.join("a.png"), 32, 24);
-    make_image(&mixed.join("b.png"), 40, 24);
-    let cases: Vec<(PathBuf, &str)> = vec![
-        (dir.join("missing.mp4"), "no such file"),
-        (empty.clone(), "empty"),
-        (textfile.clone(), "not a video"),
-        (truncated.clone(), "truncated"),
-        (no_images.clone(), "no images"),
-        (mixed.clone(), "differs"),
-    ];
-    for (i, (input, expect)) in cases.iter().enumerate() {
-        let ws = dir.join(format!("ws{i}"));
-        let o = d2rf(&["pipeline", "run", input.to_str().unwrap(), "-w", ws.to_str().unwrap(), "--until", "frames"]);
-        let (out, err) = text(&o);
-        assert!(!o.status.success(), "{}: expected failure\n{out}\n{err}", input.display());
-        let name = input.file_name().unwrap().to_str().unwrap();
-        assert!(err.contains(name), "{}: the error does not name the file:\n{err}", input.display());
-        assert!(err.to_lowercase().contains(expect), "{}: expected '{expect}' in:\n{err}", input.display());
-        assert_eq!(artifacts(&ws, "frames"), 0, "{}: something was cached", input.display());
-        assert!(!ws.join("current/frames.json").exists());
-    }
-}
-
-/// Errors found before any stage runs: each exits with its code, names the file or key, prints
-/// the OS's reason once, and creates nothing (no workspace, no artifact). No Python is needed.
-#[test]
-fn plan_and_workspace_errors_exit_with_their_code_and_create_nothing() {
-    let tmp = tempfile::tempdir().unwrap();
-    let dir = tmp.path();
-    let video = dir.join("x.mp4");
-    std::fs::write(&video, b"x").unwrap();
-    let empty = dir.join("empty.mp4");
-    std::fs::write(&empty, b"").unwrap();
-    let a_file = dir.join("a-file");
-    std::fs::write(&a_file, b"not a folder").unwrap();
-    let p = |p: &Path| p.to_str().unwrap().to_string();
-    let (v, ws, missing) = (p(&video), p(&dir.join("ws")), p(&dir.join("missing")));
-    let out = p(&dir.join("out"));
-    // (args, exit code, what the error names)
-    let cases: Vec<(Vec<String>, i32, Vec<&str>)> = vec![
-        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), p(&a_file)], 1, vec!["cannot create the workspace", "a-file", "File exists"]),
-        // /sys refuses new files even to root: a read-only workspace.
-        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), "/sys".into()], 1, vec!["/sys/.lock", "denied"]),
-        (vec!["eval".into(), "-w".into(), missing.clone(), "--gt".into(), p(dir)], 2, vec!["missing", "not a d2rf workspace"]),
-        (vec!["render".into(), "-w".into(), missing.clone(), "--out".into(), out.clone()], 2, vec!["missing", "not a d2rf workspace"]),
-        (vec!["export".into(), "-w".into(), missing.clone(), "--out".into(), out.clone()], 2, vec!["missing", "not a d2rf workspace"]),
-        (vec!["pipeline".into(), "status".into(), "-w".into(), missing.clone()], 2, vec!["missing", "not a d2rf workspace"]),
-        (vec!["cache".into(), "gc".into(), "-w".into(), missing.clone()], 2, vec!["missing", "not a d2rf workspace"]),
-        (vec!["cache".into(), "verify".into(), "-w".into(), missing.clone()], 2, vec!["missing", "not a d2rf workspace"]),
-        (vec!["pipeline".into(), "run".into(), p(&empty), "-w".into(), ws.clone()], 2, vec!["empty.mp4", "empty file"]),
-        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), ws.clone(), "--config".into(), p(&dir.join("nope.json"))], 2, vec!["--config", "nope.json", "no such file"]),
-        (vec!["pipeline".into(), "batch".into(), missing.clone(), "--out".into(), out.clone()], 2, vec!["batch folder", "missing", "no such file"]),
-        (vec!["pipeline".into(), "batch".into(), v.clone(), "--out".into(), out.clone()], 2, vec!["batch folder", "x.mp4", "not a folder"]),
-        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), ws.clone(), "--ablation".into(), "no-blur".into()], 2, vec!["train.ablation", "no-blur", "no-defocus"]),
-        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), ws.clone(), "--set".into(), "frames.max_frames=-5".into()], 2, vec!["frames.max_frames", "-5"]),
-        (vec!["pipeline".into(), "run".into(), v.clone(), "-w".into(), ws.clone(), "--set".into(), "flow.scale=9.0".into()], 2, vec!["flow", "scale", "9"]),
-    ];
-    for (args, code, names) in &cases {
-        let args: Vec<&str> = args.iter().map(String::as_str).collect();
-        let o = d2rf(&args);
-        let (stdout, err) = text(&o);
-        let shown = args.join(" ");
-        assert_eq!(o.status.code(), Some(*code), "d2rf {shown}\n{stdout}\n{err}");
-        for n in names {
-            assert!(err.contains(n), "d2rf {shown}: the error does not name '{n}':\n{err}");
-        }
-        assert!(err.matches("os error").count() <= 1, "d2rf {shown}: the OS's reason is printed more than once:\n{err}");
-        assert!(!err.contains("panicked"), "{err}");
-        for made in [&ws, &missing, &out] {
-            assert!(!Path::new(made).exists(), "d2rf {shown} created {made}");
-        }
-    }
-    assert_eq!(std::fs::read(&a_file).unwrap(), b"not a folder");
-}
+// Bad inputs and plan-level errors: one table in tests/faults.rs (`bad_input_corpus`).
 
 /// A workspace with two artifacts of stage `frames` (the second one current) and a leftover of a
 /// dead run in tmp/, made with the engine directly (no Python).

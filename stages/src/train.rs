@@ -81,7 +81,10 @@ impl Stage for Train {
         d2rf_models::export(ctx.scratch_dir, &ctx.out_dir.join("model")).map_err(|e| StageError::Internal(format!("exporting the model: {e}")))?;
         let log = ctx.scratch_dir.join(d2rf_models::LOG_FILE);
         if log.exists() {
-            std::fs::copy(&log, ctx.out_dir.join("train_log.jsonl")).map_err(|e| StageError::io("copying the training log", e))?;
+            // As an uninterrupted run logs it (no timings, no resumes): the artifact's content.
+            let text = std::fs::read_to_string(&log).map_err(|e| StageError::io(format!("reading {}", log.display()), e))?;
+            let out = ctx.out_dir.join("train_log.jsonl");
+            std::fs::write(&out, d2rf_models::canonical_log(&text)).map_err(|e| StageError::io(format!("writing {}", out.display()), e))?;
         }
         let mut s = serde_json::to_value(&summary).expect("summaries serialise");
         s["frames"] = Value::from(dataset.frames.len());

@@ -44,6 +44,7 @@ use crate::optim::Adam;
 
 pub use checkpoint::latest_checkpoint;
 pub use export::{export, ModelMeta};
+pub use log::canonical_log;
 pub use trainer::scene_normalization;
 
 use checkpoint::{load_checkpoint, save_checkpoint, RunState};

@@ -1,5 +1,6 @@
 """Entry point: ``python -m d2rf_workers <name>`` runs ``d2rf_workers.<name>.run(request)``."""
 import importlib
+import os
 import sys
 import traceback
 
@@ -18,6 +19,12 @@ def main(argv):
         result = module.run(read_request())
     except WorkerError as e:
         write_result({"error": e.message, "file": e.file})
+        return 1
+    except OSError as e:  # a file that could not be read or written: name it and the OS's reason
+        traceback.print_exc(file=sys.stderr)
+        reason = os.strerror(e.errno) if e.errno else str(e)
+        where = f"{e.filename}: " if e.filename else ""
+        write_result({"error": f"worker '{argv[1]}': {where}{reason}", "file": e.filename})
         return 1
     except Exception as e:  # a bug in the worker, not the user's fault: keep the traceback
         traceback.print_exc(file=sys.stderr)

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from .protocol import WorkerError, log, progress
+from .vision_io import write_failed
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
@@ -41,8 +42,15 @@ def run(request):
         if (img.shape[1], img.shape[0]) != (w, h):
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         name = f"frames/{i:06d}.png"
-        if not cv2.imwrite(os.path.join(out_dir, name), img, [cv2.IMWRITE_PNG_COMPRESSION, 1]):
-            raise WorkerError(f"could not write {name}")
+        path = os.path.join(out_dir, name)
+        ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        if not ok:
+            raise WorkerError(f"could not encode {name}")
+        try:
+            with open(path, "wb") as fh:
+                fh.write(buf.tobytes())
+        except OSError as e:
+            raise write_failed(path, e) from None
         t = f.get("time")
         if t is None:
             t = i / (n - 1) if n > 1 else 0.0

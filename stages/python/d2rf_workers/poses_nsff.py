@@ -51,6 +51,12 @@ def _left_only(names):
     return names, False
 
 
+def _finite(a, path, what):
+    bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+    if bad:
+        raise WorkerError(f"{path}: {bad} value(s) of the {what} are NaN or Inf; it must be finite everywhere", path)
+
+
 def run(request):
     params = request.get("params", {})
     scene = params.get("scene_dir")
@@ -115,6 +121,7 @@ def run(request):
             os.makedirs(os.path.join(od, "depth"), exist_ok=True)
             for i, nm in enumerate(dn):
                 d = np.load(os.path.join(ddir, nm)).astype(np.float32)
+                _finite(d, os.path.join(ddir, nm), "disparity map")
                 d = np.squeeze(d)
                 if d.shape != (h, w):
                     d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
@@ -139,6 +146,7 @@ def run(request):
                 continue
             z = np.load(os.path.join(fl, nm))
             f = z["flow"].astype(np.float32)
+            _finite(f, os.path.join(fl, nm), "flow map")
             fh_, fw_ = f.shape[:2]
             if (fh_, fw_) != (h, w):
                 f = cv2.resize(f, (w, h), interpolation=cv2.INTER_LINEAR)

@@ -6,6 +6,7 @@ Conventions
 - Cameras: nerfstudio ``transforms.json`` (c2w, OpenGL axes) is converted to OpenCV w2c here;
   ``K`` is scaled to the training resolution when the file's ``w``/``h`` differ from the frames'.
 """
+import errno
 import json
 import math
 import os
@@ -124,9 +125,21 @@ def set_cv_threads(pool_threads):
 
 # --------------------------------------------------------------------------- writing
 
+def write_failed(path, e):
+    """A WorkerError naming the file and the OS's reason (disk full, permission, file-size limit)."""
+    reason = os.strerror(e.errno) if getattr(e, "errno", None) else str(e)
+    if getattr(e, "errno", None) == errno.EFBIG:
+        reason += " (the file-size limit, ulimit -f)"
+    return WorkerError(f"cannot write {path}: {reason}", path)
+
+
 def save_npy(path, arr):
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    np.save(path, np.ascontiguousarray(arr))
+    try:
+        with open(path, "wb") as f:
+            np.save(f, np.ascontiguousarray(arr))
+    except OSError as e:
+        raise write_failed(path, e) from None
 
 
 def save_png(path, img):
@@ -135,8 +148,14 @@ def save_png(path, img):
     os.makedirs(os.path.dirname(path), exist_ok=True)
     if img.ndim == 3:
         img = c.cvtColor(img, c.COLOR_RGB2BGR)
-    if not c.imwrite(path, img):
-        raise WorkerError(f"cannot write {path}", path)
+    ok, buf = c.imencode(os.path.splitext(path)[1] or ".png", img)
+    if not ok:
+        raise WorkerError(f"cannot encode {path}", path)
+    try:
+        with open(path, "wb") as f:
+            f.write(buf.tobytes())
+    except OSError as e:
+        raise write_failed(path, e) from None
 
 
 def write_json(path, obj):
