@@ -365,6 +365,19 @@ impl Store {
         let dest = self.artifact_dir(&key_inputs.stage, key_inputs.version, &key);
         let parent = dest.parent().expect("artifact dirs have a parent");
         fs::create_dir_all(parent).map_err(io(format!("creating {}", parent.display())))?;
+        // A cache on another file system than the workspace's tmp/ (a shared cache on NFS, the
+        // workspace on local disk): the build is copied beside the cache first, so the rename
+        // that publishes it stays atomic.
+        let staged;
+        let build_dir = if same_device(build_dir, parent) {
+            build_dir
+        } else {
+            staged = parent.join(format!(".incoming-{}-{}", &key.0[..16], std::process::id()));
+            let _ = fs::remove_dir_all(&staged);
+            copy_tree(build_dir, &staged)?;
+            let _ = fs::remove_dir_all(build_dir);
+            staged.as_path()
+        };
         let mut replaced = false;
         for _attempt in 0..8 {
             if dest.exists() {
@@ -407,6 +420,38 @@ impl Store {
             reason: std::io::Error::other("other writers kept replacing it"),
         })
     }
+}
+
+#[cfg(unix)]
+fn same_device(a: &Path, b: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (fs::metadata(a), fs::metadata(b)) {
+        (Ok(x), Ok(y)) => x.dev() == y.dev(),
+        _ => true,
+    }
+}
+
+#[cfg(not(unix))]
+fn same_device(_: &Path, _: &Path) -> bool {
+    true
+}
+
+/// Copies a directory tree (files synced), for a move across file systems.
+fn copy_tree(from: &Path, to: &Path) -> Result<(), CacheError> {
+    fs::create_dir_all(to).map_err(io(format!("creating {}", to.display())))?;
+    for e in fs::read_dir(from).map_err(io(format!("listing {}", from.display())))? {
+        let e = e.map_err(io(format!("listing {}", from.display())))?;
+        let (src, dst) = (e.path(), to.join(e.file_name()));
+        if e.file_type().map_err(io(format!("reading {}", src.display())))?.is_dir() {
+            copy_tree(&src, &dst)?;
+        } else {
+            fs::copy(&src, &dst).map_err(io(format!("copying {} to {}", src.display(), dst.display())))?;
+            if let Ok(f) = fs::File::open(&dst) {
+                let _ = f.sync_all();
+            }
+        }
+    }
+    Ok(())
 }
 
 /// How [`Store::publish`] placed a build.

@@ -605,3 +605,27 @@ fn a_second_writer_of_a_key_adopts_the_published_artifact() {
     let r = d2rf_pipeline::gc::collect(&b, 0).unwrap();
     assert!(r.shared_cache_kept && r.artifacts.is_empty() && art.exists());
 }
+
+/// A shared cache on another file system than the workspace (here tmpfs `/dev/shm` against the
+/// temp dir's disk, when they differ): the artifact is published all the same.
+#[test]
+fn a_cache_on_another_file_system_is_published_to() {
+    use std::os::unix::fs::MetadataExt;
+    let shm = std::path::Path::new("/dev/shm");
+    let dir = tempfile::tempdir().unwrap();
+    let Ok(cache) = tempfile::tempdir_in(shm) else { return };
+    if fs::metadata(dir.path()).unwrap().dev() == fs::metadata(cache.path()).unwrap().dev() {
+        return; // one file system here: nothing to show
+    }
+    let ws = Workspace::open(&dir.path().join("ws"), Some(cache.path())).unwrap();
+    let ki = d2rf_pipeline::KeyInputs { stage: "s".into(), version: 1, params: json!({}), inputs: Default::default(), files: Default::default(), python: None };
+    let build = ws.store.new_build_dir("s", &ki.key()).unwrap();
+    fs::create_dir_all(build.join("sub")).unwrap();
+    fs::write(build.join("sub/out.txt"), "across").unwrap();
+    let (m, _) = ws.store.publish(&build, ki.clone(), 0.0, BTreeMap::new(), Value::Null, false).unwrap();
+    let art = ws.store.artifact_dir("s", 1, &ki.key());
+    assert_eq!(fs::read_to_string(art.join("sub/out.txt")).unwrap(), "across");
+    assert_eq!(d2rf_pipeline::cache::read_manifest(&art).unwrap().unwrap().content_digest, m.content_digest);
+    assert!(!build.exists());
+    assert!(fs::read_dir(art.parent().unwrap()).unwrap().flatten().all(|e| !e.file_name().to_string_lossy().starts_with(".incoming")));
+}
