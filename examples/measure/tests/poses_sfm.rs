@@ -129,9 +129,16 @@ fn an_implausible_reconstruction_is_not_trusted() {
     assert!(matches!(err, StageError::Worker(_)), "{msg}");
     assert!(msg.contains("not trusted") && msg.contains("implausible focal (0.90"), "{msg}");
     assert!(msg.contains("sfm.focal_factor"), "the advice names the setting: {msg}");
-    // The same clip with the default gate is trusted.
-    run_stage(e, &Sfm, json!({"ladder": [{"name": "sequential"}], "num_threads": 1}), &[("frames", &sc)], &[], &dir.path().join("ok")).expect("sfm");
+    // The same clip with the default gate is trusted (by the first rung, or by the second, which
+    // holds the distortion at zero where the first one's is implausible).
+    run_stage(e, &Sfm, json!({"num_threads": 1}), &[("frames", &sc)], &[], &dir.path().join("ok")).expect("sfm");
     assert_eq!(summary(&dir.path().join("ok"))["focal_factor"].as_f64().map(|f| (f * 100.0).round()), Some(90.0));
+    // A distortion above the gate (here any: max_abs_k1 = 0) fails the first rung; the built-in
+    // ladder's second rung holds k1 at zero on the same matches and is trusted.
+    run_stage(e, &Sfm, json!({"max_abs_k1": 0.0, "num_threads": 1}), &[("frames", &sc)], &[], &dir.path().join("k1")).expect("sfm");
+    let s = summary(&dir.path().join("k1"));
+    assert_eq!(s["chosen_attempt"], json!("sequential-no-distortion"), "{s}");
+    assert!(s["attempts"][0]["quality"][0].as_str().unwrap().contains("implausible lens distortion"), "{s}");
 }
 
 /// A frame registered far off the camera path (here frame 2 is a copy of the last frame, so COLMAP

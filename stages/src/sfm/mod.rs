@@ -58,11 +58,15 @@ impl Stage for Sfm {
     }
 }
 
+/// What an SfM pass of the sfm worker must return: the shared camera and the registered frames.
+const SFM_RESULT: d2rf_pipeline::ResultSchema = d2rf_pipeline::ResultSchema {
+    required: &[("camera", d2rf_pipeline::Kind::Object), ("frames", d2rf_pipeline::Kind::Array)],
+};
 
 /// Runs the SfM worker and writes the artifact.
 pub(crate) fn run_pass(ctx: &StageContext, frames: &FramesIndex, p: &SfmParams, masked: bool, extra: Value) -> Result<(), StageError> {
     let t0 = std::time::Instant::now();
-    let result = ctx.run_worker("sfm", &p.worker_params(masked))?;
+    let result = ctx.run_worker_expect("sfm", &p.worker_params(masked), &SFM_RESULT)?;
     let cams = cameras_from_worker(&result, frames)?;
     let mut summary = result.get("summary").cloned().unwrap_or_else(|| json!({}));
     summary["params"] = serde_json::to_value(p).expect("params serialise");

@@ -50,6 +50,9 @@ pub struct LadderRung {
     pub focal_factor: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub refine_focal: Option<bool>,
+    /// Refine the lens distortion (k1) in bundle adjustment (default true; false keeps it at 0).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub refine_distortion: Option<bool>,
 }
 
 /// Params of the `sfm` stage (and of the masked pass of `poses`, which reuses them).
@@ -128,7 +131,7 @@ impl Default for SfmParams {
             max_path_outliers: 0.1,
             min_focal_factor: 0.4,
             max_focal_factor: 3.0,
-            max_abs_k1: 0.5,
+            max_abs_k1: 0.25,
             time_budget_s: Some(300.0),
             num_threads: -1,
             max_runtime_s: None,

@@ -41,6 +41,9 @@ RELAXED = {"matching": "exhaustive", "init_min_tri_angle": 4.0, "init_min_num_in
            "refine_focal": True}
 DEFAULT_LADDER = [
     {"name": "sequential"},
+    # The same matches, the distortion held at zero: a wrong reconstruction often bends itself
+    # into a strong distortion (|k1| > max_abs_k1), and most videos' lenses are corrected.
+    {"name": "sequential-no-distortion", "refine_distortion": False},
     dict(RELAXED, name="relaxed"),
     dict(RELAXED, name="focal-1.2", focal_factor=1.2),    # COLMAP's default prior (narrow lens)
     dict(RELAXED, name="focal-0.6", focal_factor=0.6),    # wide lens
@@ -55,7 +58,7 @@ RUNG_KEYS = {
     "name", "matching", "overlap", "mapper", "max_num_features", "peak_threshold", "feature_min_size",
     "init_min_tri_angle", "init_min_num_inliers", "abs_pose_min_num_inliers",
     "abs_pose_min_inlier_ratio", "min_num_matches", "subsample_init", "seed_offset",
-    "filter_min_tri_angle", "min_model_size", "focal_factor", "refine_focal",
+    "filter_min_tri_angle", "min_model_size", "focal_factor", "refine_focal", "refine_distortion",
 }
 
 # The base settings of every rung that the sfm stage's params do not give (those are PARAM_KEYS).
@@ -71,6 +74,7 @@ BASE = {
     "seed_offset": 0,
     "filter_min_tri_angle": 1.5,
     "min_model_size": 0,  # 0 = automatic (min(10, a third of the frames))
+    "refine_distortion": True,
 }
 
 # Rung settings whose base value is the sfm stage's param of the same name (SfmParams, params.rs).
@@ -298,8 +302,9 @@ def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
         o.max_runtime_seconds = float(max_runtime)
     if fixed or not s["refine_focal"]:
         o.ba_refine_focal_length = False
-    if fixed:
+    if fixed or not s["refine_distortion"]:
         o.ba_refine_extra_params = False
+    if fixed:
         o.ba_refine_principal_point = False
     m = o.mapper
     m.random_seed = seed
@@ -310,7 +315,7 @@ def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
     m.filter_min_tri_angle = float(s["filter_min_tri_angle"])
     if fixed or not s["refine_focal"]:
         m.abs_pose_refine_focal_length = False
-    if fixed:
+    if fixed or not s["refine_distortion"]:
         m.abs_pose_refine_extra_params = False
     o.mapper = m
     t = o.triangulation
