@@ -4,63 +4,26 @@
 //! Each prints a `FAULTS …` line with its counts (what `examples/bench/RESULTS.md` quotes):
 //! `cargo test --release --test faults -- --nocapture 2>&1 | grep FAULTS`.
 
+mod common;
+use common::*;
+
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
-use std::sync::OnceLock;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_d2rf"))
-}
 
-fn d2rf(args: &[&str]) -> Output {
-    bin().args(args).output().expect("the binary runs")
-}
 
-fn text(o: &Output) -> (String, String) {
-    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
-}
 
 fn s(p: &Path) -> String {
     p.to_str().unwrap().to_string()
 }
 
-/// The worker environment's interpreter (bootstrapping the managed one if needed, once).
-fn python() -> &'static Path {
-    static PY: OnceLock<PathBuf> = OnceLock::new();
-    PY.get_or_init(|| {
-        let o = d2rf(&["doctor", "--install", "--json"]);
-        let (out, err) = text(&o);
-        assert!(o.status.success(), "d2rf doctor --install failed:\n{out}\n{err}");
-        let v: Value = serde_json::from_str(&out).unwrap();
-        PathBuf::from(v["python_path"].as_str().unwrap())
-    })
-}
 
-fn py(code: &str) {
-    let o = Command::new(python()).args(["-c", code]).output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
 
-/// A small test video (mp4v) of a textured image panning: `frames` frames of w×h.
-fn make_video(path: &Path, frames: usize, w: u32, h: u32) {
-    py(&format!(
-        "import cv2, numpy as np\n\
-         rng = np.random.default_rng(1)\n\
-         base = (rng.random(({hh}, {ww}, 3)) * 255).astype(np.uint8)\n\
-         vw = cv2.VideoWriter({p:?}, cv2.VideoWriter_fourcc(*'mp4v'), 10, ({w}, {h}))\n\
-         assert vw.isOpened()\n\
-         for i in range({frames}):\n    vw.write(np.ascontiguousarray(base[:{h}, i:i + {w}]))\n\
-         vw.release()\n",
-        hh = h + 4,
-        ww = w as usize + frames + 4,
-        p = path.to_str().unwrap(),
-    ));
-}
 
 fn make_image(path: &Path, w: u32, h: u32) {
     py(&format!("import cv2, numpy as np\ncv2.imwrite({:?}, (np.random.default_rng(2).random(({h}, {w}, 3)) * 255).astype(np.uint8))\n", path.to_str().unwrap()));
