@@ -114,7 +114,7 @@ fn dry_run_shows_the_resolved_methods_and_refuses_an_impossible_one() {
     let tmp = tempfile::tempdir().unwrap();
     let (f, model) = (tmp.path().join("x.mp4"), tmp.path().join("flow.onnx"));
     std::fs::write(&f, b"x").unwrap();
-    std::fs::write(&model, b"x").unwrap();
+    std::fs::write(&model, [0x08, 0x07]).unwrap(); // the ir_version field an ONNX file starts with (the plan checks it)
     let ws = tmp.path().join("ws");
     let run = |extra: &[&str]| {
         let mut args = vec!["pipeline", "run", f.to_str().unwrap(), "-w", ws.to_str().unwrap(), "--dry-run", "--json"];

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from .protocol import WorkerError, log, progress
-from .vision_io import write_failed
+from .common.io import write_failed
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
