@@ -247,14 +247,23 @@ fn a_stage_timeout_comes_from_the_plan_and_stays_out_of_the_cache_key() {
 /// The "binary" is this test executable re-run as a child on the hidden test below.
 #[test]
 fn sigint_kills_the_workers_process_group() {
+    use std::os::unix::process::CommandExt;
     let tmp = tempfile::tempdir().unwrap();
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_runs_a_hung_worker", "--nocapture", "--include-ignored"])
+    let mut cmd = Command::new(std::env::current_exe().unwrap());
+    cmd.args(["--exact", "child_runs_a_hung_worker", "--nocapture", "--include-ignored"])
         .env("D2RF_TEST_PID_DIR", tmp.path())
         .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+        .stderr(std::process::Stdio::null());
+    // A shell runs background jobs with SIGINT ignored, and an ignored signal is inherited (and left
+    // alone by the engine, as it should be): give the child the default disposition a terminal has.
+    // SAFETY: only async-signal-safe calls between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            libc::signal(libc::SIGINT, libc::SIG_DFL);
+            Ok(())
+        });
+    }
+    let mut child = cmd.spawn().unwrap();
     let mut waited = 0;
     while !tmp.path().join("pids").exists() {
         std::thread::sleep(Duration::from_millis(50));
@@ -266,7 +275,22 @@ fn sigint_kills_the_workers_process_group() {
     unsafe {
         libc::kill(child.id() as i32, libc::SIGINT);
     }
-    let status = child.wait().unwrap();
+    let mut status = None;
+    for _ in 0..600 {
+        status = child.try_wait().unwrap();
+        if status.is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let Some(status) = status else {
+        // SAFETY: cleans up the processes this test started before failing.
+        unsafe {
+            libc::kill(child.id() as i32, libc::SIGKILL);
+            libc::kill(-(worker as i32), libc::SIGKILL);
+        }
+        panic!("the child did not end within 60 s of its SIGINT");
+    };
     use std::os::unix::process::ExitStatusExt;
     assert_eq!(status.signal(), Some(libc::SIGINT), "{status}");
     assert!(wait_gone(worker), "the worker {worker} outlived the interrupted binary");
