@@ -11,18 +11,13 @@ use d2rf_pipeline::StageError;
 use ndarray::{Array2, Array3};
 use serde_json::{json, Value};
 
+use d2rf_stages::analyze::measure::gray;
 use d2rf_stages::analyze::{self, blur, AnalyzeParams};
 use crate::synth::{BenchScene, Motion};
 
 fn read_json(path: &Path) -> Result<Value, StageError> {
     let text = std::fs::read_to_string(path).map_err(|e| StageError::io(format!("reading {}", path.display()), e))?;
     serde_json::from_str(&text).map_err(|e| StageError::input(path, format!("not JSON: {e}")))
-}
-
-fn gray(path: &Path) -> Result<Array2<f32>, StageError> {
-    let img = image::open(path).map_err(|e| StageError::input(path, format!("unreadable image: {e}")))?.to_luma32f();
-    let (w, h) = img.dimensions();
-    Ok(Array2::from_shape_vec((h as usize, w as usize), img.into_raw()).expect("w·h pixels"))
 }
 
 /// The blur estimate (the 90th percentile of the tiles' CoC, as the stage measures it) and the

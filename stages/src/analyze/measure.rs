@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::blur::{self, quantile};
+use crate::common::arrays::stem;
 use crate::common::pose_files::PosesArtifact;
 use crate::flow::FlowArtifact;
 use crate::masks::MasksArtifact;
@@ -60,12 +61,8 @@ pub struct Redundancy {
     pub near_duplicate_pairs: usize,
 }
 
-/// The stem of `frames/000012.png` → `000012` (the name every per-frame artifact uses).
-pub fn stem(file: &str) -> String {
-    Path::new(file).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
-}
-
-fn gray(path: &Path) -> Result<Array2<f32>, StageError> {
+/// A frame as grey levels in [0, 1], (height, width): what the blur estimate reads.
+pub fn gray(path: &Path) -> Result<Array2<f32>, StageError> {
     let img = image::open(path).map_err(|e| StageError::input(path, format!("unreadable image: {e}")))?.to_luma32f();
     let (w, h) = img.dimensions();
     Ok(Array2::from_shape_vec((h as usize, w as usize), img.into_raw()).expect("w·h pixels"))

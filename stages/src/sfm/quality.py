@@ -8,11 +8,12 @@ from .protocol import log
 from .sfm_result import _camera_dict
 
 
-def _evaluate(rec, names, long_side, gate):
+def _evaluate(rec, names, long_side, gate, lens_known):
     """Registered count, reprojection error, the baseline/depth ratio and the quality signals of a
     reconstruction: the focal as a factor of the frames' longer side (`long_side`, px at the SIFT
     scale) and the camera path's outlier frames (see `_path_outliers`). `gate` holds the limits
-    (max_path_outliers, min/max_focal_factor, max_abs_k1); "quality" lists what fails them (empty:
+    (max_path_outliers, min/max_focal_factor, max_abs_k1; the lens limits unchecked when
+    `lens_known`: given intrinsics are the user's word); "quality" lists what fails them (empty:
     trusted)."""
     if rec is None:
         return {"registered": 0, "reproj_error": None, "baseline_ratio": None, "points": 0,
@@ -21,8 +22,8 @@ def _evaluate(rec, names, long_side, gate):
     for img in rec.images.values():
         if img.has_pose:
             reg[img.name] = img
-    ordered = [nm for nm in names if nm in reg]
-    centres = np.array([reg[nm].projection_center().ravel() for nm in ordered])
+    ordered = [(i, nm) for i, nm in enumerate(names) if nm in reg]
+    centres = np.array([reg[nm].projection_center().ravel() for _, nm in ordered])
     depths = []
     for img in reg.values():
         P = img.cam_from_world().matrix()
@@ -37,12 +38,12 @@ def _evaluate(rec, names, long_side, gate):
     err = rec.compute_mean_reprojection_error() if rec.num_points3D() else None
     cam = _camera_dict(next(iter(rec.cameras.values())), 1)
     focal = cam["fx"] / long_side
-    outliers = [ordered[i] for i in _path_outliers(centres, [names.index(nm) for nm in ordered])]
+    outliers = [ordered[k][1] for k in _path_outliers(centres, [i for i, _ in ordered])]
     quality = []
-    if not gate["min_focal_factor"] <= focal <= gate["max_focal_factor"]:
+    if not lens_known and not gate["min_focal_factor"] <= focal <= gate["max_focal_factor"]:
         quality.append(f"implausible focal ({focal:.2f} x the longer side, expected "
                        f"{gate['min_focal_factor']:g}-{gate['max_focal_factor']:g})")
-    if cam["k1"] is not None and abs(cam["k1"]) > gate["max_abs_k1"]:
+    if not lens_known and cam["k1"] is not None and abs(cam["k1"]) > gate["max_abs_k1"]:
         quality.append(f"implausible lens distortion (k1 = {cam['k1']:.2f}, expected within "
                        f"±{gate['max_abs_k1']:g})")
     if len(outliers) > gate["max_path_outliers"] * max(len(ordered), 1):

@@ -372,10 +372,7 @@ def _run_sfm(request, pycolmap):
                 raise
             except Exception as e:  # a mapper failure is a failed attempt, not a crash
                 rec, failure = None, f"{type(e).__name__}: {e}"
-            # Known intrinsics are the user's word: no focal plausibility check.
-            ev = _evaluate(rec, names, max(w0, h0) * scale,
-                           dict(gate, min_focal_factor=0.0, max_focal_factor=math.inf, max_abs_k1=math.inf)
-                           if fixed else gate)
+            ev = _evaluate(rec, names, max(w0, h0) * scale, gate, lens_known=fixed)
             ok = (ev["registered"] >= min_reg * n and (ev["baseline_ratio"] or 0.0) >= min_ratio
                   and not ev["quality"])
             att = {"name": s["name"], "settings": {k: s[k] for k in sorted(s) if k != "name"},
