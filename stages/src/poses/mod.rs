@@ -42,7 +42,7 @@ impl Stage for Poses {
         "poses"
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "sfm", "masks"]

@@ -28,7 +28,7 @@ impl Stage for Sfm {
         "sfm"
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames"]

@@ -99,11 +99,18 @@ pub struct SfmParams {
     pub min_focal_factor: f64,
     pub max_focal_factor: f64,
     pub max_abs_k1: f64,
-    /// No further rung starts after this many seconds of the ladder (None: no limit).
+    /// No further rung starts after this many seconds of the ladder (None: no limit). The one
+    /// input besides the frames and params that can change the result: a rerun on a slower machine
+    /// may stop the ladder at another rung (the summary's attempts say where it stopped).
     pub time_budget_s: Option<f64>,
-    /// Threads of pycolmap (-1: all).
+    /// Threads of pycolmap's matching, and with `reproducible` false of its extraction and mapping
+    /// too (-1: all).
     pub num_threads: i32,
-    /// Time limit of one mapping run (None: none).
+    /// Feature extraction and mapping on one thread, and two-view RANSAC seeded, so that a rerun on
+    /// the same frames gives the same cameras bit for bit (with several threads COLMAP's results
+    /// vary from run to run). False: faster on many cores, not reproducible.
+    pub reproducible: bool,
+    /// Time limit of one mapping run (None: none). Like `time_budget_s`, a wall-clock limit.
     pub max_runtime_s: Option<f64>,
     /// The retry ladder (empty: the built-in one, `DEFAULT_LADDER` in worker.py).
     pub ladder: Vec<LadderRung>,
@@ -134,6 +141,7 @@ impl Default for SfmParams {
             max_abs_k1: 0.25,
             time_budget_s: Some(300.0),
             num_threads: -1,
+            reproducible: true,
             max_runtime_s: None,
             ladder: Vec::new(),
             triangulate_imported: true,

@@ -174,22 +174,31 @@ def _set_focal_prior(pycolmap, db_path, f):
         db.close()
 
 
-def _extract(pycolmap, db_path, img_dir, names, reader, s, num_threads):
+def _threads(params):
+    """Threads per phase. Matching with seeded RANSAC is reproducible on any number of threads;
+    extraction (the database's order) and mapping are only on one."""
+    n = int(params["num_threads"])
+    one = 1 if params["reproducible"] else n
+    return {"extract": one, "match": n, "map": one}
+
+
+def _extract(pycolmap, db_path, img_dir, names, reader, s, threads):
     ext = pycolmap.FeatureExtractionOptions()
     ext.use_gpu = False
-    ext.num_threads = num_threads
+    ext.num_threads = threads["extract"]
     ext.sift.max_num_features = int(s["max_num_features"])
     ext.sift.peak_threshold = float(s["peak_threshold"])
     pycolmap.extract_features(db_path, img_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
 
 
-def _match(pycolmap, db_path, s, num_threads, n):
+def _match(pycolmap, db_path, s, threads, seed, n):
     mo = pycolmap.FeatureMatchingOptions()
     mo.use_gpu = False
-    mo.num_threads = num_threads
+    mo.num_threads = threads["match"]
     vo = pycolmap.TwoViewGeometryOptions()
     vo.min_num_inliers = int(s["min_num_matches"])
+    vo.ransac.random_seed = seed  # unseeded, each pair's RANSAC draws from whichever thread ran it
     if s["matching"] == "exhaustive":
         pycolmap.match_exhaustive(db_path, matching_options=mo, verification_options=vo,
                                   device=pycolmap.Device.cpu)
@@ -203,10 +212,10 @@ def _match(pycolmap, db_path, s, num_threads, n):
         raise WorkerError(f"poses: matching must be sequential or exhaustive, got {s['matching']!r}")
 
 
-def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
+def _incremental_options(pycolmap, s, seed, n, fixed, threads, max_runtime):
     o = pycolmap.IncrementalPipelineOptions()
     o.random_seed = seed
-    o.num_threads = num_threads
+    o.num_threads = threads["map"]
     o.min_num_matches = int(s["min_num_matches"])
     o.min_model_size = int(s["min_model_size"]) or max(2, min(10, n // 3))
     o.multiple_models = True
@@ -243,13 +252,13 @@ def _largest(recs):
     return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
 
 
-def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, num_threads, max_runtime):
+def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, threads, max_runtime):
     out = tempfile.mkdtemp(prefix="map-", dir=work)
     n = len(names)
     if s["mapper"] == "global":
         o = pycolmap.GlobalPipelineOptions()
         o.random_seed = seed
-        o.num_threads = num_threads
+        o.num_threads = threads["map"]
         o.min_num_matches = int(s["min_num_matches"])
         o.min_model_size = max(2, min(10, n // 3))
         m = o.mapper
@@ -258,7 +267,7 @@ def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, num_threads, m
         return _largest(pycolmap.global_mapping(db_path, img_dir, out, o))
     if s["mapper"] != "incremental":
         raise WorkerError(f"poses: mapper must be incremental or global, got {s['mapper']!r}")
-    o = _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime)
+    o = _incremental_options(pycolmap, s, seed, n, fixed, threads, max_runtime)
     k = int(s["subsample_init"])
     if k > 1 and n >= 3 * k:
         # Map every k-th frame first (more baseline between neighbours), then register the rest.
@@ -270,7 +279,7 @@ def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, num_threads, m
         seed_dir = os.path.join(work, f"init-{os.path.basename(out)}")
         os.makedirs(seed_dir, exist_ok=True)
         first.write(seed_dir)
-        o2 = _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime)
+        o2 = _incremental_options(pycolmap, s, seed, n, fixed, threads, max_runtime)
         out2 = tempfile.mkdtemp(prefix="map-", dir=work)
         recs = pycolmap.incremental_mapping(db_path, img_dir, out2, o2, input_path=seed_dir)
         best = _largest(recs)
@@ -292,7 +301,7 @@ def _run_sfm(request, pycolmap):
     n = len(frames)
     masks_dir = inputs.get("masks") if params["use_masks"] else None
     seed = int(params["seed"])
-    num_threads = int(params["num_threads"])
+    threads = _threads(params)
     min_reg = float(params["min_registered"])
     min_ratio = float(params["min_baseline_ratio"])
     max_runtime = params["max_runtime_s"]
@@ -337,7 +346,7 @@ def _run_sfm(request, pycolmap):
             progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): features")
             if ekey not in extracted:
                 db = os.path.join(work, f"features-{len(extracted)}.db")
-                _extract(pycolmap, db, img_dir, names, reader, s, num_threads)
+                _extract(pycolmap, db, img_dir, names, reader, s, threads)
                 extracted[ekey] = db
             # The focal prior enters matching: with a prior, two-view geometry is verified with an
             # essential matrix (calibrated), which is what makes blurred low-res clips register.
@@ -349,7 +358,7 @@ def _run_sfm(request, pycolmap):
                 if not fixed:
                     _set_focal_prior(pycolmap, db, float(s["focal_factor"]) * max(w0, h0) * scale)
                 progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): matching")
-                _match(pycolmap, db, s, num_threads, n)
+                _match(pycolmap, db, s, threads, seed, n)
                 matched[mkey] = db
             db = matched[mkey]
             if parallax is None:
@@ -365,7 +374,7 @@ def _run_sfm(request, pycolmap):
             run_seed = seed + int(s["seed_offset"])
             pycolmap.set_random_seed(run_seed)
             try:
-                rec = _map(pycolmap, db, img_dir, work, s, run_seed, names, fixed, num_threads,
+                rec = _map(pycolmap, db, img_dir, work, s, run_seed, names, fixed, threads,
                            max_runtime)
                 failure = None
             except WorkerError:
@@ -442,6 +451,7 @@ def _run_triangulate(request, pycolmap):
     scale = max(1, int(math.ceil(float(params["feature_min_size"]) / max(w0, h0))))
     s = _rung_settings({}, params)
     t0 = time.monotonic()
+    pycolmap.set_random_seed(int(params["seed"]))
     work = tempfile.mkdtemp(prefix="d2rf-tri-")
     try:
         img_dir, _, w, h = _prepare_images(frames_dir, [{"file": f["file_path"]} for f in frames], scale,
@@ -456,8 +466,9 @@ def _run_triangulate(request, pycolmap):
             reader.camera_model = "SIMPLE_RADIAL"
             reader.camera_params = f"{(fx + fy) / 2},{cx},{cy},{float(cams['k1'])}"
         db_path = os.path.join(work, "db.db")
-        _extract(pycolmap, db_path, img_dir, names, reader, s, int(params["num_threads"]))
-        _match(pycolmap, db_path, s, int(params["num_threads"]), len(names))
+        threads = _threads(params)
+        _extract(pycolmap, db_path, img_dir, names, reader, s, threads)
+        _match(pycolmap, db_path, s, threads, int(params["seed"]), len(names))
         # A reconstruction with the given poses, built from the database's camera and images.
         db = pycolmap.Database.open(db_path)
         rec = pycolmap.Reconstruction()
