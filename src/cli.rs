@@ -217,6 +217,29 @@ pub enum BenchCmd {
     /// The model: full D²RF, each ablation and the sharp-video oracle on the main synth scene
     /// (the pipeline's own priors, ground-truth camera import), scored on the sharp right views.
     Model(BenchModelArgs),
+    /// One training step: its phases, its FLOP rate beside the machine's, and its time with 1 and
+    /// 2 threads, 1 and 2 shards, and two runs side by side. Writes RESULTS.md's step section.
+    Step(BenchStepArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchStepArgs {
+    /// Where the scene, the prepared workspace and the runs go.
+    #[arg(long, default_value = "runs/bench-step")]
+    pub dir: PathBuf,
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+    /// Steps per timed run.
+    #[arg(long, default_value_t = 30)]
+    pub steps: usize,
+    /// Runs of each configuration (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// The results file whose step section is rewritten (`-`: none).
+    #[arg(long, default_value = "examples/bench/RESULTS.md")]
+    pub results: PathBuf,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

@@ -10,6 +10,7 @@ mod render_names;
 mod report;
 mod results;
 mod suggest;
+mod threads;
 
 // glibc malloc costs 15–25 % on the large, short-lived tensors of training (measured in candle).
 #[global_allocator]
@@ -23,6 +24,7 @@ pub const EXIT_USAGE: u8 = 2;
 pub const EXIT_LOCKED: u8 = 3;
 
 fn main() -> ExitCode {
+    threads::init();
     // `println!` panics when stdout is a closed pipe (`d2rf stage list | head -1`): that is the
     // reader's choice, not an error, so such a panic ends the program quietly and successfully.
     let default_hook = std::panic::take_hook();

@@ -101,6 +101,10 @@ pub struct TrainConfig {
     pub late_rays: usize,
     /// Samples per ray (linear in NDC depth).
     pub samples: usize,
+    /// A step's rays as this many independent batches (each its own frame, `1/shards` of every
+    /// ray count, its own random stream), whose losses and gradients are computed side by side on
+    /// the thread pool and averaged. The result depends on `shards`, never on the thread count.
+    pub shards: usize,
     /// Adam learning rate, decayed as lr · 0.1^(step / lr_decay_steps).
     pub lr: f64,
     /// 0 = `iterations` (the paper: 300k of 300k).
@@ -183,6 +187,7 @@ impl TrainConfig {
             kernel_rays: 512,
             late_rays: 384,
             samples: 128,
+            shards: 1,
             lr: 5e-4,
             lr_decay_steps: 0,
             grad_clip: 0.0,
@@ -308,6 +313,9 @@ impl TrainConfig {
         }
         if self.rays == 0 || self.kernel_rays == 0 || self.late_rays == 0 {
             return bad("ray counts must be > 0");
+        }
+        if self.shards == 0 || self.shards > self.rays.min(self.kernel_rays).min(self.late_rays) {
+            return bad("shards must be ≥ 1 and at most the smallest ray count");
         }
         if self.decay_iter == 0 {
             return bad("decay_iter must be > 0");

@@ -22,7 +22,7 @@ pub struct FieldRaw {
 }
 
 /// A field representation: pts (N, 3), unit dirs (N, 3), time (N, 1) in [−1, 1] if time-varying.
-pub trait Field {
+pub trait Field: Send + Sync {
     fn forward(&self, pts: &Tensor, dirs: &Tensor, time: Option<&Tensor>) -> Result<FieldRaw>;
 
     /// A smoothness penalty on the representation's own parameters (planes: total variation),

@@ -127,6 +127,22 @@ impl CustomOp2 for Lookup {
     }
 
     fn cpu_fwd(&self, gs: &CpuStorage, gl: &Layout, cs: &CpuStorage, cl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        crate::profile::time("plane lookup", || self.cpu_lookup(gs, gl, cs, cl))
+    }
+
+    fn bwd(&self, grid: &Tensor, coords: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        crate::profile::time("plane lookup backward", || {
+            let grad = grad.contiguous()?;
+            let coords = coords.contiguous()?;
+            let g_grid = coords.apply_op2_no_bwd(&grad, &GridGrad { op: *self })?;
+            let g_coords = grid.contiguous()?.apply_op3_no_bwd(&coords, &grad, &CoordGrad { op: *self })?;
+            Ok((Some(g_grid), Some(g_coords)))
+        })
+    }
+}
+
+impl Lookup {
+    fn cpu_lookup(&self, gs: &CpuStorage, gl: &Layout, cs: &CpuStorage, cl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let grid = contiguous(gs, gl, "grid lookup: the grid")?;
         let coords = contiguous(cs, cl, "grid lookup: the coordinates")?;
         let (_, c) = dims2(gl, "the grid")?;
@@ -141,14 +157,6 @@ impl CustomOp2 for Lookup {
             }
         }
         Ok((CpuStorage::F32(out), Shape::from((n, c))))
-    }
-
-    fn bwd(&self, grid: &Tensor, coords: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
-        let coords = coords.contiguous()?;
-        let g_grid = coords.apply_op2_no_bwd(&grad, &GridGrad { op: *self })?;
-        let g_coords = grid.contiguous()?.apply_op3_no_bwd(&coords, &grad, &CoordGrad { op: *self })?;
-        Ok((Some(g_grid), Some(g_coords)))
     }
 }
 

@@ -16,9 +16,8 @@
 //! - `paper`: the published configuration (8×256 MLPs, 128 samples, 300k steps), for a GPU.
 //!
 //! Their timings and scores are in `examples/bench/RESULTS.md`, written by `d2rf bench model`.
-//! On a shared, oversubscribed CPU candle's spinning thread pool wastes much of each step; run
-//! with `CANDLE_NUM_THREADS=1 RAYON_NUM_THREADS=1` there (`d2rf bench model` sets them for its
-//! side-by-side runs).
+//! Threads: a step's `shards` run side by side on rayon's pool; candle splits a matrix product
+//! over `RAYON_NUM_THREADS` threads, which the `d2rf` binary sets to 1 (see its `threads.rs`).
 //!
 //! Modules, in the order a reader meets them: [`camera`] (rays, NDC, scene normalisation),
 //! [`encoding`], [`field`] (the `Field` trait, static and dynamic fields), [`grid`] (the plane
@@ -38,6 +37,7 @@ pub mod kernel;
 pub mod loss;
 pub mod optim;
 pub mod params;
+pub mod profile;
 pub mod render;
 pub mod scene;
 pub mod train;

@@ -103,6 +103,10 @@ impl Linear {
 
     /// x: (N, in) -> (N, out)
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?)
+        crate::profile::time("decoder matmuls", || {
+            let (out_dim, in_dim) = self.weight.dims2()?;
+            crate::profile::matmul(x.elem_count() / in_dim.max(1), in_dim, out_dim);
+            Ok(x.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?)
+        })
     }
 }

@@ -10,14 +10,14 @@ use serde_json::json;
 use crate::cli::{BenchEngineArgs, BenchPosesArgs, BenchPriorsArgs, BenchSuiteArgs};
 use super::UsageError;
 
-fn median(mut v: Vec<f64>) -> f64 {
+pub(super) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
 }
 
 /// Runs this very binary with `args` and extra environment `envs`: its stdout and wall seconds;
 /// fails with its stderr when it fails.
-fn run_d2rf<S: AsRef<std::ffi::OsStr>>(args: &[S], envs: &[(&str, &str)]) -> Result<(String, f64)> {
+pub(super) fn run_d2rf<S: AsRef<std::ffi::OsStr>>(args: &[S], envs: &[(&str, &str)]) -> Result<(String, f64)> {
     let exe = std::env::current_exe().context("locating the d2rf binary")?;
     let t0 = Instant::now();
     let o = Command::new(exe).args(args).envs(envs.iter().copied()).output().context("running d2rf")?;
@@ -150,7 +150,7 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     );
     let sections = bench_suite::report(&rows, &header);
     if a.results.as_os_str() != "-" {
-        bench_suite::write_results(&a.results, &sections).with_context(|| format!("writing {}", a.results.display()))?;
+        bench_suite::write_results(&a.results, "## Held-out suite", &sections.iter().map(|(k, v)| (format!("suite:{k}"), v.clone())).collect::<Vec<_>>()).with_context(|| format!("writing {}", a.results.display()))?;
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({"rows": rows, "params": params}))?);
@@ -181,10 +181,10 @@ pub fn poses(a: BenchPosesArgs) -> Result<ExitCode> {
 
 /// Runs this binary with `args`, single-threaded candle (so variants can run side by side): its stdout.
 fn d2rf_output(args: &[String]) -> Result<String> {
-    Ok(run_d2rf(args, &[("CANDLE_NUM_THREADS", "1"), ("RAYON_NUM_THREADS", "1")])?.0)
+    Ok(run_d2rf(args, &[("D2RF_THREADS", "1")])?.0)
 }
 
-fn read_json(path: &Path) -> Result<serde_json::Value> {
+pub(super) fn read_json(path: &Path) -> Result<serde_json::Value> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }

@@ -10,6 +10,7 @@ use d2rf_pipeline::{Plan, PythonProvider, Runner, RunReport, Workspace};
 use crate::cli::{BenchCmd, CacheCmd, Cli, Command, PipelineCmd, PlanArgs, StageCmd};
 
 mod bench;
+mod bench_step;
 mod cache;
 mod completions;
 mod doctor;
@@ -57,6 +58,7 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Bench(BenchCmd::Masks(a)) => bench::priors("masks", a),
         Command::Bench(BenchCmd::Model(a)) => bench::model(a),
         Command::Bench(BenchCmd::Suite(a)) => bench::suite(a),
+        Command::Bench(BenchCmd::Step(a)) => bench_step::step(a),
         Command::Doctor(a) => doctor::run(a),
         Command::Report(a) => report::run(a),
         Command::BatchSummary(a) => pipeline::merge_summaries(a),

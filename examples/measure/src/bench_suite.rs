@@ -281,18 +281,19 @@ fn ratio_to_best(stage: &str, r: &Value, names: &[String]) -> Option<f64> {
     (best.is_finite() && best != 0.0).then(|| o / best)
 }
 
-/// Replaces each stage's section of `path` — the text between `<!-- suite:STAGE:begin -->` and
-/// `<!-- suite:STAGE:end -->` — leaving the other stages' sections as they are; a section not there
-/// yet is added at the end (under a "Held-out suite" heading when the file has none).
-pub fn write_results(path: &Path, sections: &[(&str, String)]) -> std::io::Result<()> {
+/// Replaces each section of `path` — the text between `<!-- MARKER:begin -->` and
+/// `<!-- MARKER:end -->` — leaving the others as they are; a section not there yet is added at
+/// the end (under `heading` when the file has none).
+pub fn write_results<S: AsRef<str>>(path: &Path, heading: &str, sections: &[(S, String)]) -> std::io::Result<()> {
     let mut text = std::fs::read_to_string(path).unwrap_or_default();
-    for (stage, body) in sections {
-        let (begin, end) = (format!("<!-- suite:{stage}:begin -->"), format!("<!-- suite:{stage}:end -->"));
+    for (marker, body) in sections {
+        let marker = marker.as_ref();
+        let (begin, end) = (format!("<!-- {marker}:begin -->"), format!("<!-- {marker}:end -->"));
         text = match (text.find(&begin), text.find(&end)) {
             (Some(b), Some(e)) if e > b => format!("{}{begin}\n{body}{end}{}", &text[..b], &text[e + end.len()..]),
             _ => {
-                if !text.contains("## Held-out suite") {
-                    text.push_str("\n## Held-out suite\n");
+                if !text.contains(heading) {
+                    text.push_str(&format!("\n{heading}\n"));
                 }
                 format!("{text}\n{begin}\n{body}{end}\n")
             }
@@ -341,7 +342,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("R.md");
         std::fs::write(&p, "head\n<!-- suite:flow:begin -->\nold\n<!-- suite:flow:end -->\n<!-- suite:masks:begin -->\nm\n<!-- suite:masks:end -->\ntail\n").unwrap();
-        write_results(&p, &[("flow", "new\n".into()), ("poses", "p\n".into())]).unwrap();
+        write_results(&p, "## Held-out suite", &[("suite:flow", "new\n".into()), ("suite:poses", "p\n".into())]).unwrap();
         assert_eq!(
             std::fs::read_to_string(&p).unwrap(),
             "head\n<!-- suite:flow:begin -->\nnew\n<!-- suite:flow:end -->\n<!-- suite:masks:begin -->\nm\n<!-- suite:masks:end -->\ntail\n\n## Held-out suite\n\n<!-- suite:poses:begin -->\np\n<!-- suite:poses:end -->\n"

@@ -46,23 +46,25 @@ pub(super) fn uniform(rng: &mut StdRng, n: usize) -> Vec<f32> {
 }
 
 impl Trainer<'_> {
-    /// The batch of `step`: a random frame; random pixels (or patches with `kernel.aperture =
-    /// "dense"`) then hard-mined ones from the motion mask, in the schedule's counts.
-    pub(super) fn sample_batch(&self, step: usize, rng: &mut StdRng) -> Batch {
+    /// Shard `shard` of the batch of `step`: a random frame; random pixels (or patches with
+    /// `kernel.aperture = "dense"`) then hard-mined ones from the motion mask, in the schedule's
+    /// counts divided among the `cfg.shards` shards.
+    pub(super) fn sample_batch(&self, step: usize, shard: usize, rng: &mut StdRng) -> Batch {
         let cfg = self.cfg;
+        let share = |n: usize| n / cfg.shards + usize::from(shard < n % cfg.shards);
         let (w, h) = (self.data.width, self.data.height);
         let frame = rng.gen_range(0..self.data.frames.len());
         let pf = &self.frames[frame];
         // Without a kernel (warm-up, or `no-defocus`: NSFF keeps its ray count) the warm-up count.
-        let n_rand = if !cfg.kernel_active(step) {
+        let n_rand = share(if !cfg.kernel_active(step) {
             cfg.rays
         } else if step < 2 * cfg.decay_iter {
             cfg.kernel_rays
         } else {
             cfg.late_rays
-        };
+        });
         // Hard mining from the motion masks until `decay_iter`, with or without the kernel.
-        let n_hard = if pf.motion_pixels.is_empty() || step >= cfg.decay_iter { 0 } else { cfg.hard_rays };
+        let n_hard = if pf.motion_pixels.is_empty() || step >= cfg.decay_iter { 0 } else { share(cfg.hard_rays) };
         let (idx, patches) = if cfg.dense_blur(step) {
             // As many `patch`² squares as the random ray count asks for (at least one); then the
             // hard-mined pixels, scattered over the mover as without patches (with a single hard
@@ -73,7 +75,7 @@ impl Trainer<'_> {
             let pi = p as i64;
             let patches: Vec<(i64, i64, usize)> = (0..n_patches).map(|_| (rng.gen_range(1 - pi..w as i64), rng.gen_range(1 - pi..h as i64), p)).collect();
             let mut extra: Vec<u32> = (0..n_hard).map(|_| pf.motion_pixels[rng.gen_range(0..pf.motion_pixels.len())]).collect();
-            extra.extend((0..(cfg.rays / 2).max(2)).map(|_| rng.gen_range(0..w * h) as u32));
+            extra.extend((0..(share(cfg.rays) / 2).max(2)).map(|_| rng.gen_range(0..w * h) as u32));
             let layout = PatchLayout::new(w, h, cfg.kernel.margin(w), &patches, extra.len());
             (layout.supervised.iter().chain(&extra).map(|&j| j as usize).collect(), Some(layout))
         } else {

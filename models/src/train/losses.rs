@@ -109,8 +109,10 @@ impl Trainer<'_> {
         if self.model.dynamic.is_none() {
             return self.static_only_losses(b, step, rng);
         }
-        let c = self.centre_renders(b, rng)?;
-        let ph = self.photometric_renders(b, step, &c, rng)?;
+        use crate::profile::time;
+        let c = time("centre renders", || self.centre_renders(b, rng))?;
+        let ph = time("kernel renders", || self.photometric_renders(b, step, &c, rng))?;
+        let t = std::time::Instant::now();
         let (mut sum, mse) = self.photometric_terms(b, step, &c, &ph)?;
         self.scene_flow_priors(&mut sum, &c)?;
         self.blend_priors(&mut sum, b, &c)?;
@@ -120,6 +122,7 @@ impl Trainer<'_> {
                 sum.add_weighted("align", a, self.cfg.weights.align)?;
             }
         }
+        crate::profile::since("loss terms", t);
         Ok(StepLoss { total: sum.total, terms: sum.terms, mse })
     }
 

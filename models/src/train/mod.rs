@@ -30,7 +30,9 @@ mod trainer;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::Device;
+use rayon::prelude::*;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
@@ -41,6 +43,7 @@ use crate::error::{io_err, Error, Result};
 use crate::kernel::FixedLens;
 use crate::loss::psnr;
 use crate::optim::Adam;
+use crate::profile;
 
 pub use checkpoint::latest_checkpoint;
 pub use export::{export, ModelMeta};
@@ -48,6 +51,7 @@ pub use log::canonical_log;
 pub use trainer::scene_normalization;
 
 use checkpoint::{load_checkpoint, save_checkpoint, RunState};
+use losses::Terms;
 use trainer::Trainer;
 
 pub const LOG_FILE: &str = "train_log.jsonl";
@@ -136,39 +140,20 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
     let mut events = 0usize;
     let (mut last_loss, mut last_psnr) = (f32::NAN, f32::NAN);
     let stop = cfg.stop_after.unwrap_or(usize::MAX).min(cfg.iterations);
-    // Per-step timings on stderr (forward, backward, update) for profiling.
-    let profile = std::env::var_os("D2RF_PROFILE_STEPS").is_some();
     while st.step < stop {
         let step = st.step;
-        let mut rng = step_rng(cfg.seed, step);
-        let batch = trainer.sample_batch(step, &mut rng);
-        let t_fwd = Instant::now();
-        let losses = trainer.losses(&batch, step, &mut rng)?;
-        let loss_v = if cfg.poison_steps.contains(&step) { f32::NAN } else { losses.total.to_scalar::<f32>()? };
-        let t_fwd = t_fwd.elapsed().as_secs_f64();
-        let t_bwd = Instant::now();
-        // The gradients and their norm, or what was not finite.
-        let grads = if !loss_v.is_finite() {
-            Err(format!("loss {loss_v}"))
-        } else {
-            let g = losses.total.backward()?;
-            let norm = adam.grad_norm(&g)?;
-            if norm.is_finite() {
-                Ok((g, norm))
-            } else {
-                Err(format!("gradient norm {norm}"))
-            }
-        };
-        let t_bwd = t_bwd.elapsed().as_secs_f64();
-        let t_opt = Instant::now();
+        let t_step = Instant::now();
+        let sg = step_gradients(&trainer, &adam, step)?;
+        let loss_v = sg.loss;
+        let grads = sg.grads;
         let lr = cfg.lr_at(step) * st.lr_scale;
         match grads {
             Ok((mut g, norm)) => {
                 let scale = if cfg.grad_clip > 0.0 && norm > cfg.grad_clip { cfg.grad_clip / norm } else { 1.0 };
                 trainer.hold_lens_scale(&mut g, step);
-                adam.step(&g, lr, scale)?;
+                profile::time("adam", || adam.step(&g, lr, scale / cfg.shards as f64))?;
                 last_loss = loss_v;
-                last_psnr = psnr(losses.mse.to_scalar::<f32>()?);
+                last_psnr = psnr(sg.mse);
             }
             Err(what) => {
                 events += 1;
@@ -179,9 +164,7 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
                 }
             }
         }
-        if profile {
-            eprintln!("step {step}: forward {t_fwd:.3}s backward {t_bwd:.3}s update {:.3}s", t_opt.elapsed().as_secs_f64());
-        }
+        profile::since("step", t_step);
         st.step += 1;
         // Only finite parameters become the rollback target (an update can overflow them even
         // when the loss and gradient it came from were finite).
@@ -198,7 +181,7 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
                 stage: stage_name(cfg, step),
                 elapsed_s: start.elapsed().as_secs_f64(),
             };
-            log.step(&progress, &losses.terms, trainer.learned_lens()?.map(|l| l.coc_px));
+            log.step(&progress, &sg.terms, trainer.learned_lens()?.map(|l| l.coc_px));
             on_progress(&progress);
         }
         if every(st.step, cfg.checkpoint_every) || st.step == stop {
@@ -234,6 +217,68 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
     })
 }
 
+/// One step's mean loss over its `cfg.shards` batches and the sum of their gradients (with the
+/// norm of their mean), or what was not finite.
+struct StepGradients {
+    loss: f32,
+    mse: f32,
+    terms: Terms,
+    grads: std::result::Result<(GradStore, f64), String>,
+}
+
+/// The shards of `step` side by side on the thread pool (one shard: on this thread), each its own
+/// batch, loss and backward pass; then their gradients summed in shard order.
+fn step_gradients(trainer: &Trainer, adam: &Adam, step: usize) -> Result<StepGradients> {
+    let cfg = trainer.cfg;
+    let shard = |s: usize| -> Result<(f32, f32, Terms, Option<GradStore>)> {
+        let mut rng = shard_rng(cfg.seed, step, s);
+        let batch = profile::time("sampling", || trainer.sample_batch(step, s, &mut rng));
+        let l = profile::time("forward", || trainer.losses(&batch, step, &mut rng))?;
+        let v = if cfg.poison_steps.contains(&step) { f32::NAN } else { l.total.to_scalar::<f32>()? };
+        let g = if v.is_finite() { Some(profile::time("backward", || l.total.backward())?) } else { None };
+        Ok((v, l.mse.to_scalar::<f32>()?, l.terms, g))
+    };
+    let parts = if cfg.shards == 1 { vec![shard(0)?] } else { (0..cfg.shards).into_par_iter().map(shard).collect::<Result<Vec<_>>>()? };
+    let n = parts.len() as f32;
+    let loss = parts.iter().map(|p| p.0).sum::<f32>() / n;
+    let mse = parts.iter().map(|p| p.1).sum::<f32>() / n;
+    let mut terms = parts[0].2.clone();
+    for (i, (_, t)) in terms.iter_mut().enumerate() {
+        for p in &parts[1..] {
+            *t = (&*t + &p.2[i].1)?;
+        }
+        *t = (&*t / n as f64)?;
+    }
+    let merge = std::time::Instant::now();
+    let mut stores = parts.into_iter().map(|p| p.3);
+    let grads = match stores.next().flatten() {
+        None => Err(format!("loss {loss}")),
+        Some(mut sum) => {
+            for g in stores {
+                let Some(g) = g else { return Ok(StepGradients { loss, mse, terms, grads: Err(format!("loss {loss}")) }) };
+                for (_, var) in adam.vars() {
+                    if let Some(x) = g.get(var.as_tensor()) {
+                        let total = match sum.get(var.as_tensor()) {
+                            Some(acc) => (acc + x)?,
+                            None => x.clone(),
+                        };
+                        sum.insert(var.as_tensor(), total);
+                    }
+                }
+            }
+            let norm = adam.grad_norm(&sum)? / n as f64;
+            profile::since("gradient sum and norm", merge);
+            if norm.is_finite() { Ok((sum, norm)) } else { Err(format!("gradient norm {norm}")) }
+        }
+    };
+    Ok(StepGradients { loss, mse, terms, grads })
+}
+
+/// The RNG of shard `shard` of `step` (shard 0: the step's own stream).
+fn shard_rng(seed: u64, step: usize, shard: usize) -> StdRng {
+    step_rng(seed ^ (shard as u64).wrapping_mul(0xD1B5_4A32_D192_ED03), step)
+}
+
 /// The RNG of `step`: splitmix64 of (seed, step), an independent stream per step.
 fn step_rng(seed: u64, step: usize) -> StdRng {
     let mut z = seed ^ (step as u64).wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
@@ -267,9 +312,10 @@ pub fn gradient_norms(dataset: &Dataset, cfg: &TrainConfig, step: usize, device:
     cfg.validate()?;
     dataset.validate()?;
     let trainer = Trainer::new(dataset, cfg, device)?;
-    let mut rng = step_rng(cfg.seed, step);
-    let batch = trainer.sample_batch(step, &mut rng);
-    let grads = trainer.losses(&batch, step, &mut rng)?.total.backward()?;
+    let grads = match step_gradients(&trainer, &Adam::new(trainer.model.named_vars())?, step)?.grads {
+        Ok((g, _)) => g,
+        Err(what) => return Err(Error::Diverged(what)),
+    };
     let mut out = Vec::new();
     for (name, var) in trainer.model.named_vars() {
         let n = match grads.get(var.as_tensor()) {

@@ -113,12 +113,15 @@ pub fn load_model(train_artifact: &Path, device: &d2rf_models::Device) -> Result
     TrainedModel::load(&train_artifact.join("model"), device).map_err(|e| StageError::input(train_artifact.join("model"), format!("cannot load the model: {e}")))
 }
 
-/// Renders `views` into `out/<name>`; with `extras`, also `depth/`, `static/`, `dynamic/` there.
+/// Renders `views` into `out/<name>`, side by side on the thread pool (one view per thread);
+/// with `extras`, also `depth/`, `static/`, `dynamic/` there.
 pub fn render_views(model: &TrainedModel, views: &[View], out: &Path, extras: Option<PathBuf>, chunk: usize, progress: &Progress) -> Result<(), StageError> {
+    use rayon::prelude::*;
     std::fs::create_dir_all(out).map_err(|e| StageError::io(format!("creating {}", out.display()), e))?;
     progress.set_length(views.len() as u64);
     progress.set_position(0);
-    for (i, v) in views.iter().enumerate() {
+    let done = std::sync::atomic::AtomicU64::new(0);
+    views.par_iter().try_for_each(|v| {
         let r = model.render(&v.camera, v.time, chunk).map_err(|e| StageError::Internal(format!("rendering {}: {e}", v.name)))?;
         save_rgb(&out.join(&v.name), r.width, r.height, &r.rgb)?;
         if let Some(x) = &extras {
@@ -129,9 +132,9 @@ pub fn render_views(model: &TrainedModel, views: &[View], out: &Path, extras: Op
             save_rgb(&x.join("static").join(&v.name), r.width, r.height, &r.rgb_static)?;
             save_rgb(&x.join("dynamic").join(&v.name), r.width, r.height, &r.rgb_dynamic)?;
         }
-        progress.set_position(i as u64 + 1);
-    }
-    Ok(())
+        progress.set_position(done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1);
+        Ok(())
+    })
 }
 
 fn save_rgb(path: &Path, w: usize, h: usize, rgb: &[f32]) -> Result<(), StageError> {

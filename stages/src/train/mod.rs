@@ -71,6 +71,9 @@ impl Stage for Train {
             ctx.progress.set_position(p.step as u64);
             ctx.progress.set_message(format!("{} loss {:.4} psnr {:.2}", p.stage, p.loss, p.psnr));
         };
+        // `D2RF_PROFILE=1`: where the steps' time went, in the manifest's run facts (`d2rf bench step`).
+        let profiling = std::env::var_os("D2RF_PROFILE").is_some_and(|v| v == "1");
+        d2rf_models::profile::enable(profiling);
         let summary = d2rf_models::train(&dataset, &cfg, ctx.scratch_dir, &device, &mut on_progress).map_err(|e| match e {
             // A config the model rejects once it knows the data (e.g. a `kernel.lens` focus list
             // for another frame count) is the user's parameter, not an internal failure.
@@ -104,6 +107,11 @@ impl Stage for Train {
             }
         }
         run.insert("peak_rss_mib".into(), peak_rss_mib().map_or(Value::Null, Value::from));
+        run.insert("threads".into(), Value::from(rayon::current_num_threads()));
+        if profiling {
+            run.insert("profile".into(), serde_json::to_value(d2rf_models::profile::take()).expect("profiles serialise"));
+            d2rf_models::profile::enable(false);
+        }
         crate::write_run_facts(ctx.out_dir, &Value::Object(run))?;
         std::fs::write(ctx.out_dir.join("summary.json"), serde_json::to_vec_pretty(&s).expect("JSON")).map_err(|e| StageError::io("writing summary.json", e))?;
         Ok(())

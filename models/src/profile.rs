@@ -1,0 +1,102 @@
+//! Where a training step's time goes: wall seconds and calls per named phase, and the
+//! floating-point operations of the decoders' matrix products. Off (one atomic load per phase)
+//! unless [`enable`]d; phases running on several threads at once add up, so with shards on a
+//! pool the phases can sum to more than the step.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+static ENABLED: AtomicBool = AtomicBool::new(false);
+static MATMUL_FLOPS: AtomicU64 = AtomicU64::new(0);
+static PHASES: Mutex<BTreeMap<&'static str, (f64, u64)>> = Mutex::new(BTreeMap::new());
+
+/// Starts (or stops) recording, from zero.
+pub fn enable(on: bool) {
+    take();
+    ENABLED.store(on, Ordering::SeqCst);
+}
+
+pub fn enabled() -> bool {
+    ENABLED.load(Ordering::Relaxed)
+}
+
+/// Runs `f`, adding its wall time to `phase` when recording.
+pub fn time<T>(phase: &'static str, f: impl FnOnce() -> T) -> T {
+    if !enabled() {
+        return f();
+    }
+    let t = Instant::now();
+    let r = f();
+    since(phase, t);
+    r
+}
+
+/// Adds the wall time from `start` to now to `phase` when recording.
+pub fn since(phase: &'static str, start: Instant) {
+    if !enabled() {
+        return;
+    }
+    let dt = start.elapsed().as_secs_f64();
+    let mut p = PHASES.lock().unwrap_or_else(|e| e.into_inner());
+    let e = p.entry(phase).or_insert((0.0, 0));
+    e.0 += dt;
+    e.1 += 1;
+}
+
+/// Counts a forward matrix product of (m×k)·(k×n) when recording.
+pub fn matmul(m: usize, k: usize, n: usize) {
+    if enabled() {
+        MATMUL_FLOPS.fetch_add(2 * (m * k * n) as u64, Ordering::Relaxed);
+    }
+}
+
+/// What was recorded since the last `take` (or `enable`), and a fresh start.
+pub fn take() -> StepProfile {
+    let phases = std::mem::take(&mut *PHASES.lock().unwrap_or_else(|e| e.into_inner()));
+    StepProfile {
+        phases: phases.into_iter().map(|(name, (seconds, calls))| Phase { name: name.to_string(), seconds, calls }).collect(),
+        forward_matmul_flops: MATMUL_FLOPS.swap(0, Ordering::Relaxed),
+    }
+}
+
+/// The recorded phases, by name.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+pub struct StepProfile {
+    pub phases: Vec<Phase>,
+    /// 2·m·k·n summed over the forward products (their backward costs about twice as much).
+    pub forward_matmul_flops: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Phase {
+    pub name: String,
+    pub seconds: f64,
+    pub calls: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_only_when_enabled() {
+        enable(false);
+        time("x", || ());
+        matmul(2, 3, 4);
+        assert_eq!(take(), StepProfile::default());
+        enable(true);
+        time("x", || std::thread::sleep(std::time::Duration::from_millis(2)));
+        time("x", || ());
+        matmul(2, 3, 4);
+        let p = take();
+        enable(false);
+        assert_eq!(p.phases.len(), 1);
+        assert_eq!((p.phases[0].name.as_str(), p.phases[0].calls), ("x", 2));
+        assert!(p.phases[0].seconds >= 0.002);
+        assert_eq!(p.forward_matmul_flops, 48);
+    }
+}
