@@ -235,6 +235,10 @@ pub struct BenchStepArgs {
     /// Runs of each configuration (the median is reported).
     #[arg(long, default_value_t = 3)]
     pub repeats: usize,
+    /// A Python with PyTorch (a bench-only environment): also time the PyTorch twin of the step,
+    /// eager and with torch.compile (`examples/bench/torch_twin.py`).
+    #[arg(long, value_name = "PYTHON")]
+    pub torch: Option<PathBuf>,
     /// The results file whose step section is rewritten (`-`: none).
     #[arg(long, default_value = "examples/bench/RESULTS.md")]
     pub results: PathBuf,

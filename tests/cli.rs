@@ -467,3 +467,26 @@ fn bench_model_trains_and_scores_each_variant() {
     let o = d2rf(&["bench", "model", "--dir", dir.to_str().unwrap(), "--variants", "full,bogus"]);
     assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+/// `d2rf bench step` on the smoke preset: every configuration timed, the step's phases and its
+/// products recorded, the results file's step section written.
+#[test]
+fn bench_step_profiles_and_times_each_configuration() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (dir, results) = (tmp.path().join("bench"), tmp.path().join("RESULTS.md"));
+    let o = d2rf(&["bench", "step", "--dir", dir.to_str().unwrap(), "--preset", "smoke", "--steps", "3", "--repeats", "1", "--results", results.to_str().unwrap(), "--json"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}\n{err}");
+    let v: Value = serde_json::from_str(&out).unwrap();
+    let configs = v["configs"].as_array().unwrap();
+    assert_eq!(configs.len(), 5);
+    assert!(configs.iter().all(|c| c["median"].as_f64().unwrap() > 0.0), "{v}");
+    let phases: Vec<&str> = v["profile"]["phases"].as_array().unwrap().iter().map(|p| p["name"].as_str().unwrap()).collect();
+    for p in ["step", "sampling", "forward", "backward", "adam", "decoder matmuls"] {
+        assert!(phases.contains(&p), "{p} missing from {phases:?}");
+    }
+    assert!(v["profile"]["forward_matmul_flops"].as_u64().unwrap() > 0);
+    assert!(v["profile"]["first_step"].as_array().unwrap().iter().any(|o| o["op"] == "matmul"));
+    let md = std::fs::read_to_string(&results).unwrap();
+    assert!(md.contains("<!-- step:begin -->") && md.contains("| 2 threads, 2 shards |"), "{md}");
+}

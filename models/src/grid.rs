@@ -127,6 +127,7 @@ impl CustomOp2 for Lookup {
     }
 
     fn cpu_fwd(&self, gs: &CpuStorage, gl: &Layout, cs: &CpuStorage, cl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        crate::profile::lookup(cl.shape().dims()[0], self.res[..self.n].to_vec(), gl.shape().dims()[1]);
         crate::profile::time("plane lookup", || self.cpu_lookup(gs, gl, cs, cl))
     }
 

@@ -13,6 +13,8 @@ use serde::{Deserialize, Serialize};
 static ENABLED: AtomicBool = AtomicBool::new(false);
 static MATMUL_FLOPS: AtomicU64 = AtomicU64::new(0);
 static PHASES: Mutex<BTreeMap<&'static str, (f64, u64)>> = Mutex::new(BTreeMap::new());
+/// The first recorded step's operations, in order (for `examples/bench/torch_twin.py`).
+static FIRST_STEP: Mutex<(Vec<Op>, bool)> = Mutex::new((Vec::new(), false));
 
 /// Starts (or stops) recording, from zero.
 pub fn enable(on: bool) {
@@ -51,13 +53,35 @@ pub fn since(phase: &'static str, start: Instant) {
 pub fn matmul(m: usize, k: usize, n: usize) {
     if enabled() {
         MATMUL_FLOPS.fetch_add(2 * (m * k * n) as u64, Ordering::Relaxed);
+        op(Op::Matmul { m, k, n });
+    }
+}
+
+/// Records a grid lookup of `points` points in a grid of `dims` grid points × `channels`.
+pub fn lookup(points: usize, dims: Vec<usize>, channels: usize) {
+    if enabled() {
+        op(Op::Lookup { points, dims, channels });
+    }
+}
+
+/// Ends the first step's record.
+pub fn end_step() {
+    FIRST_STEP.lock().unwrap_or_else(|e| e.into_inner()).1 = true;
+}
+
+fn op(o: Op) {
+    let mut f = FIRST_STEP.lock().unwrap_or_else(|e| e.into_inner());
+    if !f.1 {
+        f.0.push(o);
     }
 }
 
 /// What was recorded since the last `take` (or `enable`), and a fresh start.
 pub fn take() -> StepProfile {
     let phases = std::mem::take(&mut *PHASES.lock().unwrap_or_else(|e| e.into_inner()));
+    let first_step = std::mem::take(&mut *FIRST_STEP.lock().unwrap_or_else(|e| e.into_inner())).0;
     StepProfile {
+        first_step,
         phases: phases.into_iter().map(|(name, (seconds, calls))| Phase { name: name.to_string(), seconds, calls }).collect(),
         forward_matmul_flops: MATMUL_FLOPS.swap(0, Ordering::Relaxed),
     }
@@ -69,6 +93,16 @@ pub struct StepProfile {
     pub phases: Vec<Phase>,
     /// 2·m·k·n summed over the forward products (their backward costs about twice as much).
     pub forward_matmul_flops: u64,
+    /// The first step's lookups and products in order, with their shapes.
+    pub first_step: Vec<Op>,
+}
+
+/// One operation of a step's forward pass.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "op", rename_all = "snake_case")]
+pub enum Op {
+    Lookup { points: usize, dims: Vec<usize>, channels: usize },
+    Matmul { m: usize, k: usize, n: usize },
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -98,5 +132,6 @@ mod tests {
         assert_eq!((p.phases[0].name.as_str(), p.phases[0].calls), ("x", 2));
         assert!(p.phases[0].seconds >= 0.002);
         assert_eq!(p.forward_matmul_flops, 48);
+        assert_eq!(p.first_step, vec![Op::Matmul { m: 2, k: 3, n: 4 }]);
     }
 }

@@ -64,13 +64,17 @@ pub fn step(a: BenchStepArgs) -> Result<ExitCode> {
     }
     let profile = profile.context("no profile")?;
     let gemm = gemm_rates()?;
+    let torch = match &a.torch {
+        Some(python) => Some(torch_twin(&a, python, &profile)?),
+        None => None,
+    };
     let medians: Vec<f64> = seconds.iter().map(|s| super::bench::median(s.clone())).collect();
     let report = json!({
         "preset": a.preset, "steps": a.steps, "repeats": a.repeats, "wall_s": t0.elapsed().as_secs_f64(),
         "configs": CONFIGS.iter().zip(&seconds).zip(&medians).map(|((c, s), m)| json!({
             "name": c.name, "threads": c.threads, "shards": c.shards, "side_by_side": c.side_by_side, "s_per_step": s, "median": m,
         })).collect::<Vec<_>>(),
-        "profile": profile, "gemm_gflops": gemm,
+        "profile": profile, "gemm_gflops": gemm, "torch_twin": torch,
     });
     std::fs::write(a.dir.join("results.json"), serde_json::to_vec_pretty(&report)?)?;
     let md = markdown(&a, &report, &profile, &medians);
@@ -116,6 +120,24 @@ fn train(a: &BenchStepArgs, dir: &Path, c: &Config) -> Result<Child> {
     cmd.spawn().context("starting a training")
 }
 
+/// The PyTorch twin (`examples/bench/torch_twin.py`) of the recorded first step, on one thread.
+fn torch_twin(a: &BenchStepArgs, python: &Path, profile: &StepProfile) -> Result<Value> {
+    let ops = a.dir.join("first-step.json");
+    std::fs::write(&ops, serde_json::to_vec(&profile.first_step)?)?;
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/bench/torch_twin.py");
+    let samples = d2rf_models::TrainConfig::preset(&a.preset)?.samples;
+    let o = Command::new(python)
+        .arg(&script)
+        .arg(&ops)
+        .args(["--samples", &samples.to_string(), "--threads", "1", "--steps", &a.steps.to_string()])
+        .output()
+        .with_context(|| format!("running {}", python.display()))?;
+    if !o.status.success() {
+        bail!("{} {} failed: {}", python.display(), script.display(), String::from_utf8_lossy(&o.stderr));
+    }
+    serde_json::from_slice(&o.stdout).context("parsing the twin's JSON")
+}
+
 /// GFLOP/s of candle's single-thread matrix product at the decoder's shape and at 512².
 fn gemm_rates() -> Result<Value> {
     use candle_core::{Device, Tensor};
@@ -150,6 +172,13 @@ fn markdown(a: &BenchStepArgs, report: &Value, profile: &StepProfile, medians: &
     md.push_str("| configuration | s/step | vs 1 thread, 1 shard |\n|---|---|---|\n");
     for (c, m) in CONFIGS.iter().zip(medians) {
         md.push_str(&format!("| {} | {m:.3} | {:.2}× the time |\n", c.name, m / medians[0]));
+    }
+    if let Some(t) = report.get("torch_twin").filter(|t| !t.is_null()) {
+        let f = |k: &str| t[k].as_f64().map_or("—".to_string(), |x| format!("{x:.3}"));
+        md.push_str(&format!(
+            "| PyTorch twin (`examples/bench/torch_twin.py`, torch {}), 1 thread, eager | {} | |\n| the same, `torch.compile` | {} | |\n",
+            t["torch"].as_str().unwrap_or("?"), f("eager_s"), f("compiled_s")
+        ));
     }
     md.push_str(&format!(
         "\nPhases of the first 1-thread, 1-shard run ({:.0} ms per step in all; nested phases indented, a phase's share is of the step):\n\n| phase | ms/step | share | calls/step |\n|---|---|---|---|\n",

@@ -165,6 +165,7 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
             }
         }
         profile::since("step", t_step);
+        profile::end_step();
         st.step += 1;
         // Only finite parameters become the rollback target (an update can overflow them even
         // when the loss and gradient it came from were finite).
