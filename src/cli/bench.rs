@@ -1,0 +1,144 @@
+//! `d2rf bench …`'s arguments.
+
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand};
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCmd {
+    /// The engine: no-op rerun and status of a complete workspace, frames on a 640×360 10 s clip.
+    Engine(BenchEngineArgs),
+    /// Camera poses: registered fraction, ATE after Sim(3) alignment, focal error and time on synth scenes.
+    Poses(BenchPosesArgs),
+    /// Optical flow: EPE and seconds per pair on Middlebury Motorcycle and synth scenes.
+    Flow(BenchPriorsArgs),
+    /// Classical depth: AbsRel (scale-shift aligned) and seconds per frame.
+    Depth(BenchPriorsArgs),
+    /// Motion masks: IoU against synth ground truth, seconds per frame, a real clip's masks.
+    Masks(BenchPriorsArgs),
+    /// The prior stages over the benchmark suite, each beside the plain library baseline on the
+    /// same frames; per scene, and per half the mean and the worst scene. Writes RESULTS.md's suite section.
+    Suite(BenchSuiteArgs),
+    /// The model: full D²RF, each ablation and the sharp-video oracle on the main synth scene
+    /// (the pipeline's own priors, ground-truth camera import), scored on the sharp right views.
+    Model(BenchModelArgs),
+    /// One training step: its phases, its FLOP rate beside the machine's, and its time with 1 and
+    /// 2 threads, 1 and 2 shards, and two runs side by side. Writes RESULTS.md's step section.
+    Step(BenchStepArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchStepArgs {
+    /// Where the scene, the prepared workspace and the runs go.
+    #[arg(long, default_value = "runs/bench-step")]
+    pub dir: PathBuf,
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+    /// Steps per timed run.
+    #[arg(long, default_value_t = 30)]
+    pub steps: usize,
+    /// Runs of each configuration (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// A Python with PyTorch (a bench-only environment): also time the PyTorch twin of the step,
+    /// eager and with torch.compile (`examples/bench/torch_twin.py`).
+    #[arg(long, value_name = "PYTHON")]
+    pub torch: Option<PathBuf>,
+    /// The results file whose step section is rewritten (`-`: none).
+    #[arg(long, default_value = "examples/bench/RESULTS.md")]
+    pub results: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchModelArgs {
+    /// Where the scenes, workspaces and results go.
+    #[arg(long, default_value = "runs/bench-model")]
+    pub dir: PathBuf,
+    /// Variants to train: full, no-layered, no-kernel-opt, no-static, no-cross-time, no-defocus, oracle.
+    #[arg(long, value_delimiter = ',', default_value = "full,no-defocus,oracle,no-layered,no-kernel-opt,no-static,no-cross-time")]
+    pub variants: Vec<String>,
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+    /// Extra plan overrides for every variant (STAGE.KEY=VALUE).
+    #[arg(long = "set", value_name = "STAGE.KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Variants trained side by side (each single-threaded).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// The synth scene's seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Training seeds (`train.seed`): every variant is trained once per seed, and the table and
+    /// the goals' differences use the means over them (one run's PSNR swings by a few tenths).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub train_seeds: Vec<u64>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchSuiteArgs {
+    /// The suite file.
+    #[arg(long, default_value = "examples/bench/suite.json")]
+    pub suite: PathBuf,
+    /// tuning | check | all.
+    #[arg(long, default_value = "all")]
+    pub half: String,
+    /// Only these scenes (repeatable).
+    #[arg(long = "scene", value_name = "NAME")]
+    pub scenes: Vec<String>,
+    /// The stages to measure: flow, depth, masks, poses (the sfm stage's whole ladder: minutes a scene), analyze (its measurements and decisions from ground-truth inputs).
+    #[arg(long, value_delimiter = ',', default_value = "flow,depth,masks")]
+    pub stages: Vec<String>,
+    /// Plan overrides for the measured stages (STAGE.KEY=VALUE), over the `fast` preset.
+    #[arg(long = "set", value_name = "STAGE.KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Where the scenes and the stages' outputs go.
+    #[arg(long, default_value = "runs/bench-suite")]
+    pub dir: PathBuf,
+    /// The results file whose suite section is regenerated (`-` = none).
+    #[arg(long, default_value = "examples/bench/RESULTS.md")]
+    pub results: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchPosesArgs {
+    /// Synth scene folders (frames/ and ground-truth transforms.json), e.g. made by `d2rf synth`.
+    #[arg(long = "scene", value_name = "DIR", required = true)]
+    pub scenes: Vec<PathBuf>,
+    #[arg(long, default_value = "runs/bench-poses")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchPriorsArgs {
+    /// Synth scene folders to measure on (default: scenes generated at 192×108 and 480×270).
+    #[arg(long = "scene", value_name = "DIR")]
+    pub scenes: Vec<PathBuf>,
+    /// A real clip with a moving subject (masks), e.g. opencv-doc's vtest.avi.
+    #[arg(long, value_name = "FILE")]
+    pub video: Option<PathBuf>,
+    /// Where previews and the JSON go.
+    #[arg(long, default_value = "runs/bench-priors")]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct BenchEngineArgs {
+    /// Where the bench's clip and workspace go.
+    #[arg(long, default_value = "runs/bench-engine")]
+    pub dir: PathBuf,
+    /// Repetitions of each timed command (the median is reported).
+    #[arg(long, default_value_t = 7)]
+    pub repeat: usize,
+    #[arg(long)]
+    pub json: bool,
+}
