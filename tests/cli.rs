@@ -197,7 +197,7 @@ fn completions_for_each_shell_name_the_commands() {
     assert_eq!(o.status.code(), Some(2));
 }
 
-// Bad inputs and plan-level errors: one table in tests/faults.rs (`bad_input_corpus`).
+// Bad inputs and plan-level errors: one table in tests/faults/inputs.rs (`bad_input_corpus`).
 
 /// A workspace with two artifacts of stage `frames` (the second one current) and a leftover of a
 /// dead run in tmp/, made with the engine directly (no Python).

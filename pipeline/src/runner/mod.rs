@@ -1,98 +1,29 @@
 //! Runs a plan: decides each stage's freshness in graph order, reuses fresh artifacts, builds the
 //! rest side by side (up to `jobs` at once), and lets a failure stop only what depends on it.
+//!
+//! `graph` checks and orders the stages, `decide` tells each one's freshness from its cache key,
+//! `build` builds one, and `report` is what a run says happened.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::fs;
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::{mpsc, OnceLock};
 
-use serde::Serialize;
-use serde_json::Value;
-
-use crate::cache::{now_s, read_manifest, verify, CacheKey, KeyInputs, Manifest};
-use crate::freshness::{explain, Freshness, StaleReason};
+use crate::cache::{now_s, verify, CacheKey, KeyInputs, Manifest};
+use crate::freshness::{Freshness, StaleReason};
 use crate::plan::Plan;
 use crate::progress::{Progress, ProgressSet};
 use crate::python::{PythonEnv, PythonLayout, WorkerBundle};
-use crate::stage::{Stage, StageContext, StageError};
 use crate::workspace::{Pointer, Workspace};
 
-/// The stages of a pipeline, checked once: unique names, inputs that exist, no cycles.
-pub struct Graph {
-    stages: Vec<Box<dyn Stage>>,
-}
+mod build;
+mod decide;
+mod graph;
+mod report;
 
-#[derive(Debug, thiserror::Error)]
-pub enum GraphError {
-    #[error("unknown stage '{name}'; stages: {valid}")]
-    UnknownStage { name: String, valid: String },
-    #[error("invalid stage graph: {0}")]
-    Invalid(String),
-}
+pub use graph::{Graph, GraphError};
+pub use report::{Outcome, RunReport, StageReport};
 
-impl Graph {
-    /// `stages` in any order; they are sorted so that every stage follows its inputs.
-    pub fn new(stages: Vec<Box<dyn Stage>>) -> Result<Self, GraphError> {
-        let names: BTreeSet<&str> = stages.iter().map(|s| s.name()).collect();
-        if names.len() != stages.len() {
-            return Err(GraphError::Invalid("two stages share a name".into()));
-        }
-        for s in &stages {
-            for i in s.inputs() {
-                if !names.contains(i) {
-                    return Err(GraphError::Invalid(format!("stage {} needs unknown stage {i}", s.name())));
-                }
-            }
-        }
-        let mut pending = stages;
-        let mut sorted: Vec<Box<dyn Stage>> = Vec::new();
-        while !pending.is_empty() {
-            let done: BTreeSet<&str> = sorted.iter().map(|s| s.name()).collect();
-            let Some(pos) = pending.iter().position(|s| s.inputs().iter().all(|i| done.contains(i))) else {
-                return Err(GraphError::Invalid("the stages' inputs form a cycle".into()));
-            };
-            sorted.push(pending.remove(pos));
-        }
-        Ok(Graph { stages: sorted })
-    }
-
-    /// In graph order.
-    pub fn stages(&self) -> impl Iterator<Item = &dyn Stage> {
-        self.stages.iter().map(|s| s.as_ref())
-    }
-
-    pub fn get(&self, name: &str) -> Result<&dyn Stage, GraphError> {
-        self.stages().find(|s| s.name() == name).ok_or_else(|| GraphError::UnknownStage {
-            name: name.to_string(),
-            valid: self.stages().map(|s| s.name()).collect::<Vec<_>>().join(", "),
-        })
-    }
-
-    /// `name` and everything it needs, transitively.
-    pub fn ancestors_and_self(&self, name: &str) -> Result<BTreeSet<String>, GraphError> {
-        let mut out = BTreeSet::new();
-        let mut todo = vec![name.to_string()];
-        while let Some(n) = todo.pop() {
-            let s = self.get(&n)?;
-            if out.insert(n) {
-                todo.extend(s.inputs().iter().map(|i| i.to_string()));
-            }
-        }
-        Ok(out)
-    }
-
-    /// Stages that need `name`, transitively.
-    pub fn dependants(&self, name: &str) -> BTreeSet<String> {
-        let mut out = BTreeSet::new();
-        for s in self.stages() {
-            if s.inputs().iter().any(|i| *i == name || out.contains(*i)) {
-                out.insert(s.name().to_string());
-            }
-        }
-        out
-    }
-}
+use decide::declared_files;
 
 /// The Python environment, opened on first need and shared by every stage of a run.
 pub struct PythonProvider {
@@ -141,50 +72,6 @@ pub struct RunRequest {
     pub jobs: usize,
     /// Check every reused artifact's file digests, not only sizes and mtimes.
     pub verify: bool,
-}
-
-/// What happened to one stage.
-#[derive(Debug, Clone, Serialize)]
-#[serde(tag = "outcome", rename_all = "snake_case")]
-pub enum Outcome {
-    /// Fresh: its artifact was reused. `after_rebuild_of` names inputs rebuilt in this run whose
-    /// content came out the same (early cutoff).
-    Reused {
-        #[serde(skip_serializing_if = "Vec::is_empty")]
-        after_rebuild_of: Vec<String>,
-    },
-    /// Would be built (dry run).
-    WouldBuild,
-    Built { seconds: f64 },
-    Failed { error: String },
-    /// Not run because an input failed or is missing.
-    Skipped { because: String },
-    /// Not part of this request (`--until`, `stage run`).
-    NotRequested,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct StageReport {
-    pub stage: String,
-    pub freshness: Freshness,
-    #[serde(flatten)]
-    pub outcome: Outcome,
-    pub key: Option<CacheKey>,
-    pub artifact: Option<PathBuf>,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct RunReport {
-    pub stages: Vec<StageReport>,
-}
-
-impl RunReport {
-    pub fn failed(&self) -> bool {
-        self.stages.iter().any(|s| matches!(s.outcome, Outcome::Failed { .. } | Outcome::Skipped { .. }))
-    }
-    pub fn get(&self, stage: &str) -> Option<&StageReport> {
-        self.stages.iter().find(|s| s.stage == stage)
-    }
 }
 
 /// Ties a graph to a workspace.
@@ -365,143 +252,4 @@ impl Runner<'_> {
         });
         RunReport { stages: self.graph.stages().filter_map(|s| reports.remove(s.name())).collect() }
     }
-
-    /// The directory and manifest of `stage`'s current artifact.
-    fn current_manifest(&self, stage: &str) -> Option<(PathBuf, Manifest)> {
-        let dir = self.workspace.artifact_dir(&self.workspace.pointer(stage)?);
-        let m = read_manifest(&dir).ok().flatten()?;
-        Some((dir, m))
-    }
-
-    fn not_requested(&self, s: &dyn Stage) -> StageReport {
-        let (key, artifact) = match self.workspace.pointer(s.name()) {
-            Some(p) => (Some(p.key.clone()), Some(self.workspace.artifact_dir(&p))),
-            None => (None, None),
-        };
-        let freshness = if key.is_some() { Freshness::Unchecked } else { Freshness::Missing };
-        StageReport { stage: s.name().to_string(), freshness, outcome: Outcome::NotRequested, key, artifact }
-    }
-
-    /// Freshness of a stage whose input `pending` is not settled yet.
-    fn pending_freshness(&self, s: &dyn Stage, pending: &str) -> Freshness {
-        match self.workspace.pointer(s.name()) {
-            Some(_) => Freshness::Stale(StaleReason::InputPending { inputs: vec![pending.to_string()] }),
-            None => Freshness::Missing,
-        }
-    }
-
-    fn key_inputs(&self, s: &dyn Stage, plan: &Plan, digests: &BTreeMap<String, String>) -> Result<KeyInputs, String> {
-        let mut files = BTreeMap::new();
-        for (name, path) in declared_files(s, plan) {
-            let d = self.workspace.file_digest(&path).map_err(|e| e.to_string())?;
-            files.insert(name, d);
-        }
-        Ok(KeyInputs {
-            stage: s.name().to_string(),
-            version: s.version(),
-            params: plan.stage_params(s.name()),
-            inputs: s.inputs().iter().map(|i| (i.to_string(), digests[*i].clone())).collect(),
-            files,
-            python: s.uses_python().then(|| self.python.fingerprint().to_string()),
-        })
-    }
-
-    fn decide(&self, s: &dyn Stage, plan: &Plan, digests: &BTreeMap<String, String>, req: &RunRequest) -> Decision {
-        let key_inputs = match self.key_inputs(s, plan, digests) {
-            Ok(k) => k,
-            Err(e) => {
-                let freshness = if self.workspace.pointer(s.name()).is_some() { Freshness::Stale(StaleReason::FileChanged { files: vec![] }) } else { Freshness::Missing };
-                return Decision::Blocked(Outcome::Failed { error: e }, freshness);
-            }
-        };
-        let key = key_inputs.key();
-        let mut existing = self.workspace.store.lookup(s.name(), s.version(), &key);
-        let dir = self.workspace.store.artifact_dir(s.name(), s.version(), &key);
-        let damage = existing.as_ref().and_then(|m| verify(&dir, m, req.verify).err());
-        if damage.is_some() {
-            existing = None; // reported and rebuilt, never used
-        }
-        let freshness = if let Some(d) = damage {
-            Freshness::Stale(StaleReason::Damaged { problem: d.to_string() })
-        } else if req.force.contains(s.name()) {
-            Freshness::Stale(StaleReason::Forced)
-        } else if existing.is_some() {
-            Freshness::Fresh
-        } else {
-            self.explain_against_current(s.name(), &key_inputs)
-        };
-        Decision::Ready { freshness, key_inputs, key, existing }
-    }
-
-    fn explain_against_current(&self, stage: &str, new: &KeyInputs) -> Freshness {
-        let Some(p) = self.workspace.pointer(stage) else { return Freshness::Missing };
-        match read_manifest(&self.workspace.artifact_dir(&p)) {
-            Ok(Some(old)) => Freshness::Stale(explain(&old.key_inputs, new).unwrap_or(StaleReason::ArtifactGone)),
-            _ => Freshness::Stale(StaleReason::ArtifactGone),
-        }
-    }
-
-    fn build(&self, s: &dyn Stage, key_inputs: KeyInputs, inputs: BTreeMap<String, PathBuf>, files: BTreeMap<String, PathBuf>, timeout: std::time::Duration, replace: bool) -> Result<Manifest, String> {
-        let key = key_inputs.key();
-        let started = now_s();
-        let python = if s.uses_python() { Some(self.python.get(self.progress)?.with_timeout(timeout)) } else { None };
-        let out_dir = self.workspace.store.new_build_dir(s.name(), &key).map_err(|e| e.to_string())?;
-        let scratch = self.workspace.scratch_dir(s.name(), &key);
-        fs::create_dir_all(&scratch).map_err(|e| format!("creating {}: {e}", scratch.display()))?;
-        let log_file = self.workspace.log_file(s.name());
-        if let Some(d) = log_file.parent() {
-            let _ = fs::create_dir_all(d);
-        }
-        let progress = self.progress.stage(s.name());
-        let params = key_inputs.params.clone();
-        let ctx = StageContext {
-            stage: s.name(),
-            out_dir: &out_dir,
-            scratch_dir: &scratch,
-            params: &params,
-            inputs: &inputs,
-            files: &files,
-            progress: &progress,
-            python: python.as_ref(),
-            log_file: Some(&log_file),
-        };
-        let result = catch_unwind(AssertUnwindSafe(|| s.run(&ctx)))
-            .unwrap_or_else(|panic| Err(StageError::Internal(format!("the stage panicked: {}", panic_message(&panic)))));
-        progress.finish();
-        if let Err(e) = result {
-            let _ = fs::remove_dir_all(&out_dir); // a failed build leaves nothing that looks like a result
-            return Err(format!("{}: {e}", s.name()));
-        }
-        let summary = fs::read(out_dir.join("summary.json"))
-            .ok()
-            .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
-            .unwrap_or(Value::Null);
-        let mut tools = self.tool_versions.clone();
-        if let Some(p) = &python {
-            tools.insert("python_env".into(), p.layout().fingerprint.clone());
-        }
-        let (manifest, published) = self.workspace.store.publish(&out_dir, key_inputs, started, tools, summary, replace).map_err(|e| {
-            let _ = fs::remove_dir_all(&out_dir);
-            format!("{}: {e}", s.name())
-        })?;
-        if published == crate::cache::Published::Adopted {
-            self.progress.println(&format!("{}: another run published this artifact first (shared cache); using theirs", s.name()));
-        }
-        self.workspace
-            .set_pointer(&Pointer { stage: s.name().to_string(), version: s.version(), key: manifest.key.clone() })
-            .map_err(|e| format!("{}: {e}", s.name()))?;
-        let _ = fs::remove_dir_all(&scratch);
-        Ok(manifest)
-    }
-}
-
-fn declared_files(s: &dyn Stage, plan: &Plan) -> BTreeMap<String, PathBuf> {
-    s.file_inputs().iter().filter_map(|f| plan.files.get(*f).map(|p| (f.to_string(), p.clone()))).collect()
-}
-
-fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
-    p.downcast_ref::<&str>()
-        .map(|s| s.to_string())
-        .or_else(|| p.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "unknown panic".into())
 }

@@ -1,0 +1,92 @@
+//! Each stage's build time, state and cache key, and what this run did with it.
+
+use std::fmt::Write as _;
+
+use serde_json::Value;
+
+use crate::report::html::{escape, table};
+use crate::report::svg;
+use crate::report::{outcome_text, read_json, Sources};
+
+pub(super) fn stages(src: &Sources) -> Option<String> {
+    let mut rows = Vec::new();
+    let mut bars = Vec::new();
+    let (mut hits, mut built) = (0, 0);
+    for stage in &src.stages {
+        let report = src.run.and_then(|r| r.get(stage));
+        let manifest = src.artifact(stage).and_then(|a| read_json(&a.join("manifest.json")));
+        if manifest.is_none() && report.is_none() {
+            continue;
+        }
+        let duration = manifest.as_ref().and_then(|m| m.get("duration_s")).and_then(Value::as_f64);
+        let started = manifest.as_ref().and_then(|m| m.get("started")).and_then(Value::as_f64).map(unix_time).unwrap_or_default();
+        let key = src.ws.pointer(stage).map(|p| p.key.to_string().chars().take(12).collect::<String>()).unwrap_or_else(|| "—".into());
+        let (state, outcome) = match report {
+            Some(r) => {
+                match r.outcome {
+                    d2rf_pipeline::Outcome::Reused { .. } => hits += 1,
+                    d2rf_pipeline::Outcome::Built { .. } => built += 1,
+                    _ => {}
+                }
+                (r.freshness.to_string(), if src.is_run { outcome_text(&r.outcome) } else { "—".into() })
+            }
+            None => ("—".into(), "—".into()),
+        };
+        if let Some(d) = duration {
+            let note = match report.map(|r| &r.outcome) {
+                Some(d2rf_pipeline::Outcome::Reused { .. }) if src.is_run => "(reused)".to_string(),
+                _ => String::new(),
+            };
+            bars.push((stage.clone(), d, note));
+        }
+        let mut row = vec![escape(stage), duration.map(|d| format!("{d:.1} s")).unwrap_or_else(|| "—".into()), escape(&started), escape(&state)];
+        if src.is_run {
+            row.push(escape(&outcome));
+        }
+        row.push(format!("<code>{}</code>", escape(&key)));
+        rows.push(row);
+    }
+    if rows.is_empty() {
+        return None;
+    }
+    let mut body = String::new();
+    if src.is_run {
+        let _ = write!(body, "<p>This run: <b>{built}</b> stage(s) built, <b>{hits}</b> reused from the cache.</p>");
+    }
+    if !bars.is_empty() {
+        let _ = write!(body, r#"<div class="plots">{}</div>"#, svg::bars("Build time of each stage's current artifact", "s", &bars));
+    }
+    let header: &[&str] = if src.is_run { &["stage", "build time", "built at (UTC)", "state", "this run", "cache key"] } else { &["stage", "build time", "built at (UTC)", "state", "cache key"] };
+    body.push_str(&table(header, &rows));
+    let _ = write!(body, "<p>Logs: <code>{}</code>.</p>", escape(&src.ws.root.join("logs").display().to_string()));
+    Some(body)
+}
+
+/// Seconds since the Unix epoch as `YYYY-MM-DD HH:MM:SS` (UTC).
+fn unix_time(t: f64) -> String {
+    let secs = t as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil from days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}-{m:02}-{d:02} {:02}:{:02}:{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unix_times_read_as_utc_dates() {
+        assert_eq!(unix_time(0.0), "1970-01-01 00:00:00");
+        // `date -u -d @1700000000`: Tue Nov 14 22:13:20 UTC 2023.
+        assert_eq!(unix_time(1_700_000_000.0), "2023-11-14 22:13:20");
+    }
+}
