@@ -27,6 +27,13 @@ pub enum Error {
 
 pub type Result<T> = std::result::Result<T, Error>;
 
+/// A failed atomic write is an i/o error at its path.
+impl From<d2rf_pipeline::atomic::AtomicError> for Error {
+    fn from(e: d2rf_pipeline::atomic::AtomicError) -> Self {
+        Error::Io { path: e.path, source: e.reason }
+    }
+}
+
 /// Attach a path to an i/o error.
 pub(crate) fn io_err(path: impl Into<std::path::PathBuf>) -> impl FnOnce(std::io::Error) -> Error {
     let path = path.into();

@@ -27,12 +27,14 @@
 
 use std::collections::BTreeMap;
 use std::fs;
-use std::io::{Read, Write};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
+
+use crate::atomic::{fresh_dir, write_atomic, AtomicError};
 
 /// Bump when the recipe in the table above changes.
 pub const KEY_SCHEMA: u32 = 1;
@@ -144,6 +146,12 @@ pub enum CacheError {
     Io { context: String, reason: std::io::Error },
     #[error("{path}: corrupt manifest: {message}")]
     Corrupt { path: PathBuf, message: String },
+}
+
+impl From<AtomicError> for CacheError {
+    fn from(e: AtomicError) -> Self {
+        CacheError::Io { context: format!("{} {}", e.action, e.path.display()), reason: e.reason }
+    }
 }
 
 pub(crate) fn io(context: impl std::fmt::Display) -> impl FnOnce(std::io::Error) -> CacheError {
@@ -262,17 +270,6 @@ pub fn verify(dir: &Path, manifest: &Manifest, full: bool) -> Result<(), Damage>
     Ok(())
 }
 
-/// Writes `bytes` to `path` atomically: a temporary file beside it, fsynced, renamed over.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CacheError> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    fs::create_dir_all(dir).map_err(io(format!("creating {}", dir.display())))?;
-    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(format!("creating a file in {}", dir.display())))?;
-    tmp.write_all(bytes).map_err(io(format!("writing {}", path.display())))?;
-    tmp.as_file().sync_all().map_err(io(format!("syncing {}", path.display())))?;
-    tmp.persist(path).map_err(|e| CacheError::Io { context: format!("replacing {}", path.display()), reason: e.error })?;
-    Ok(())
-}
-
 /// The artifact store: `cache/` (shareable between workspaces) plus a workspace's `tmp/`.
 #[derive(Debug, Clone)]
 pub struct Store {
@@ -299,10 +296,7 @@ impl Store {
     /// A fresh empty build directory for `stage`.
     pub fn new_build_dir(&self, stage: &str, key: &CacheKey) -> Result<PathBuf, CacheError> {
         let dir = self.tmp_path(&format!("{stage}-{}", &key.0[..16]));
-        if dir.exists() {
-            fs::remove_dir_all(&dir).map_err(io(format!("removing {}", dir.display())))?;
-        }
-        fs::create_dir_all(&dir).map_err(io(format!("creating {}", dir.display())))?;
+        fresh_dir(&dir)?;
         Ok(dir)
     }
 

@@ -2,6 +2,7 @@
 //!
 //! It knows stages, params, artifacts and processes — nothing about radiance fields.
 //! * [`stage`]: the interface a stage implements.
+//! * [`atomic`]: writes a reader never sees half done (files, build directories), for every crate.
 //! * [`cache`]: cache keys, artifacts and manifests (the key's ingredients are tabled there).
 //! * [`gc`]: cache upkeep (`tmp/` leftovers, unused artifacts, full verification).
 //! * [`freshness`]: `Fresh | Stale(reason) | Missing`.
@@ -18,6 +19,7 @@ pub mod stage;
 pub use progress::{Progress, ProgressSet};
 pub use python::{Kind, PythonEnv, PythonLayout, ResultSchema, WorkerBundle, WorkerError};
 pub use stage::{Stage, StageContext, StageError};
+pub mod atomic;
 pub mod cache;
 pub mod freshness;
 pub mod gc;

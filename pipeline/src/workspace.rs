@@ -20,6 +20,7 @@ use std::sync::Mutex;
 
 use serde::{Deserialize, Serialize};
 
+use crate::atomic::write_atomic;
 use crate::cache::{self, io, CacheError, CacheKey, Store};
 use crate::plan::Plan;
 
@@ -68,7 +69,7 @@ impl Workspace {
                     }
                 } else if Self::recorded_cache(&root).as_ref() != Some(&c) {
                     let text = serde_json::to_vec_pretty(&serde_json::json!({"cache_root": c})).expect("JSON serialises");
-                    cache::write_atomic(&recorded, &text)?;
+                    write_atomic(&recorded, &text)?;
                 }
                 c
             }
@@ -105,7 +106,7 @@ impl Workspace {
 
     pub fn set_pointer(&self, p: &Pointer) -> Result<(), CacheError> {
         let path = self.root.join("current").join(format!("{}.json", p.stage));
-        cache::write_atomic(&path, &serde_json::to_vec_pretty(p).expect("pointers serialise"))
+        Ok(write_atomic(&path, &serde_json::to_vec_pretty(p).expect("pointers serialise"))?)
     }
 
     pub fn artifact_dir(&self, p: &Pointer) -> PathBuf {
@@ -125,7 +126,7 @@ impl Workspace {
     }
 
     pub fn write_plan(&self, plan: &Plan) -> Result<(), CacheError> {
-        cache::write_atomic(&self.root.join("plan.json"), &serde_json::to_vec_pretty(plan).expect("plans serialise"))
+        Ok(write_atomic(&self.root.join("plan.json"), &serde_json::to_vec_pretty(plan).expect("plans serialise"))?)
     }
 
     /// Content digest of an input file or folder, memoised by path, size, mtime and inode.
@@ -144,7 +145,7 @@ impl Workspace {
         let digest = cache::digest_file(path)?;
         let mut memo = self.digests.lock().expect("digest memo");
         memo.insert(key, FileStamp { size: stamp.0, mtime_ns: stamp.1, inode: stamp.2, digest: digest.clone() });
-        let _ = cache::write_atomic(&self.root.join("state/digests.json"), &serde_json::to_vec(&*memo).expect("memo serialises"));
+        let _ = write_atomic(&self.root.join("state/digests.json"), &serde_json::to_vec(&*memo).expect("memo serialises"));
         Ok(digest)
     }
 }

@@ -253,7 +253,7 @@ pub fn batch(a: BatchArgs) -> Result<ExitCode> {
         None => a.out.join("batch-summary.json"),
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    d2rf_pipeline::cache::write_atomic(&summary_file, &serde_json::to_vec_pretty(&summary)?)?;
+    d2rf_pipeline::atomic::write_atomic(&summary_file, &serde_json::to_vec_pretty(&summary)?)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
@@ -328,7 +328,7 @@ pub fn merge_summaries(a: crate::cli::BatchSummaryArgs) -> Result<ExitCode> {
         let first = &a.paths[0];
         if first.is_dir() { first.join("batch-summary.json") } else { first.with_file_name("batch-summary.json") }
     });
-    d2rf_pipeline::cache::write_atomic(&out, &serde_json::to_vec_pretty(&summary)?)?;
+    d2rf_pipeline::atomic::write_atomic(&out, &serde_json::to_vec_pretty(&summary)?)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

@@ -5,12 +5,12 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use d2rf_pipeline::atomic::{fresh_dir, replace_dir, write_atomic};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{io_err, Error, Result};
 use crate::optim::{Adam, Snapshot};
 
-use super::atomic::{fresh_dir, replace_dir, write_atomic};
 use super::trainer::Trainer;
 use super::{CHECKPOINT_DIR, FORMAT_VERSION};
 

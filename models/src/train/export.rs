@@ -4,13 +4,13 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 
+use d2rf_pipeline::atomic::{fresh_dir, replace_dir, write_atomic};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{Camera, Intrinsics, SceneNormalization};
 use crate::config::TrainConfig;
 use crate::error::{io_err, Result};
 
-use super::atomic::{fresh_dir, replace_dir, write_atomic};
 use super::trainer::Trainer;
 use super::{FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
 

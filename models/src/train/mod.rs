@@ -17,7 +17,6 @@
 //! Determinism: every random number of step `i` comes from an RNG seeded by (seed, i), so a run
 //! resumed from a checkpoint draws the same batches, jitter and noise as an uninterrupted one.
 
-mod atomic;
 mod batch;
 mod checkpoint;
 mod export;
