@@ -20,7 +20,7 @@
 //! | canonical JSON of resolved params  | sorted keys, so `{a,b}` and `{b,a}` are one key             |
 //! | each input artifact's content digest, by input name | upstream *content*, not its key: a forced rebuild that changes bytes makes dependants stale |
 //! | each declared plan file's content digest, by name | the video, `--poses`, ONNX models: memoised by path, size, mtime, inode |
-//! | Python environment fingerprint (Python stages only) | pinned requirements + worker sources (+ `D2RF_PYTHON` path) |
+//! | Python environment fingerprint (Python stages only) | pinned requirements + the sources the stage's workers run: their modules, `common/` and what they import (+ `D2RF_PYTHON` path) |
 //!
 //! Not in the key, on purpose: paths of the workspace or of inputs (a moved workspace or a renamed
 //! video still hits), timestamps, the d2rf version (a stage's version says when output changes).

@@ -35,9 +35,15 @@ pub trait Stage: Send + Sync {
     fn resolve_params(&self, params: &Value, _files: &BTreeMap<String, PathBuf>) -> Result<Value, String> {
         Ok(params.clone())
     }
-    /// Whether the stage runs Python workers (then the worker environment's fingerprint enters its key).
+    /// The Python workers the stage runs (`python -m d2rf_workers <name>`): the sources they run
+    /// enter its key ([`crate::PythonLayout::worker_fingerprint`]), and the stage may run no other.
+    fn python_workers(&self) -> &'static [&'static str] {
+        &[]
+    }
+    /// Whether the stage runs Python workers (then the worker environment's fingerprint enters its
+    /// key: over its `python_workers`' sources, or every worker's when it names none).
     fn uses_python(&self) -> bool {
-        false
+        !self.python_workers().is_empty()
     }
     /// One line for `d2rf stage list`.
     fn about(&self) -> &'static str;

@@ -137,4 +137,42 @@ mod tests {
         }
         assert!(stale.is_empty(), "the embedded {stale:?} differ from {root} (stale build script output: `cargo clean -p d2rf-stages`)");
     }
+
+    /// Every Python stage names the workers it runs, each a module of the embedded package, and
+    /// its key covers what those run: its own folder's Python, `common/` and the protocol, not
+    /// another stage's worker (poses runs sfm's). So editing `flow/worker.py` re-keys flow (and,
+    /// through flow's artifact, what is built from it) but not depth.
+    #[test]
+    fn each_python_stage_is_keyed_on_its_own_workers() {
+        use d2rf_pipeline::WorkerBundle;
+        let stage = |name: &str| super::all_stages().into_iter().find(|s| s.name() == name).unwrap();
+        for s in super::all_stages().iter().filter(|s| s.uses_python()) {
+            assert!(!s.python_workers().is_empty(), "{} names no worker", s.name());
+            for w in s.python_workers() {
+                assert!(super::WORKERS.files.iter().any(|(p, _)| *p == format!("d2rf_workers/{w}.py")), "{}: no worker {w}", s.name());
+            }
+        }
+        let files = |name: &str| super::WORKERS.worker_files(stage(name).python_workers());
+        let (flow, depth) = (files("flow"), files("depth"));
+        for shared in ["d2rf_workers/__main__.py", "d2rf_workers/protocol.py", "d2rf_workers/common/io.py"] {
+            assert!(flow.contains(shared) && depth.contains(shared), "{shared}");
+        }
+        assert!(flow.contains("d2rf_workers/flow.py") && !flow.contains("d2rf_workers/depth.py"));
+        assert!(depth.contains("d2rf_workers/depth.py") && !depth.contains("d2rf_workers/flow.py"));
+        assert!(files("sfm").contains("d2rf_workers/sfm_quality.py"));
+        assert_eq!(files("poses"), files("sfm"));
+        assert!(!flow.iter().any(|p| p.contains("bench_priors") || p.contains("synth_photos")), "{flow:?}");
+
+        // The fingerprint in the key: flow's worker edited, only flow's changes.
+        let edited: Vec<(&'static str, &'static str)> = super::WORKERS
+            .files
+            .iter()
+            .map(|&(p, t)| if p == "d2rf_workers/flow.py" { (p, &*Box::leak(format!("{t}\n# edited\n").into_boxed_str())) } else { (p, t) })
+            .collect();
+        let edited = WorkerBundle { requirements: super::WORKERS.requirements, files: Box::leak(edited.into_boxed_slice()) };
+        let home = std::path::Path::new("/nonexistent");
+        let fingerprint = |b: &WorkerBundle, name: &str| d2rf_pipeline::PythonLayout::resolve(b, home, None).worker_fingerprint(b, stage(name).python_workers());
+        let changed: Vec<&str> = ["frames", "sfm", "flow", "depth", "masks", "poses"].into_iter().filter(|s| fingerprint(&super::WORKERS, s) != fingerprint(&edited, s)).collect();
+        assert_eq!(changed, ["flow"]);
+    }
 }

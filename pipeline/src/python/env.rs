@@ -27,8 +27,9 @@ pub struct PythonLayout {
     pub venv_dir: PathBuf,
     /// Where the worker package is materialised (goes on PYTHONPATH).
     pub workers_dir: PathBuf,
-    /// Enters the cache key of every Python stage: pinned requirements, worker sources and,
-    /// for `D2RF_PYTHON`, the interpreter's path (its packages are the user's to keep pinned).
+    /// The whole environment's fingerprint: pinned requirements, every worker source and, for
+    /// `D2RF_PYTHON`, the interpreter's path (its packages are the user's to keep pinned). A
+    /// stage's key takes [`Self::worker_fingerprint`] instead, over its own workers' sources.
     pub fingerprint: String,
 }
 
@@ -37,18 +38,24 @@ impl PythonLayout {
     pub fn resolve(bundle: &WorkerBundle, home: &Path, external: Option<PathBuf>) -> Self {
         let venv_dir = home.join(format!("venv-{}", bundle.requirements_digest()));
         let workers_dir = home.join(format!("workers-{}", bundle.files_digest()));
-        let mut h = blake3::Hasher::new();
-        h.update(bundle.requirements.as_bytes());
-        h.update(bundle.files_digest().as_bytes());
         let interpreter = match external {
-            Some(p) => {
-                h.update(b"external:");
-                h.update(p.to_string_lossy().as_bytes());
-                Interpreter::External(p)
-            }
+            Some(p) => Interpreter::External(p),
             None => Interpreter::Managed(venv_python(&venv_dir)),
         };
-        PythonLayout { interpreter, venv_dir, workers_dir, fingerprint: short(h.finalize()) }
+        let fingerprint = fingerprint(bundle.requirements, &bundle.files_digest(), &interpreter);
+        PythonLayout { interpreter, venv_dir, workers_dir, fingerprint }
+    }
+
+    /// What enters the cache key of a stage that runs `workers`: the pinned requirements, the
+    /// sources those workers run ([`WorkerBundle::worker_files`]) and, for `D2RF_PYTHON`, the
+    /// interpreter's path; so editing one stage's worker re-keys that stage (and, through its
+    /// artifact, what is built from it) only. No workers named: [`Self::fingerprint`].
+    pub fn worker_fingerprint(&self, bundle: &WorkerBundle, workers: &[&str]) -> String {
+        if workers.is_empty() {
+            return self.fingerprint.clone();
+        }
+        let files = bundle.worker_files(workers);
+        fingerprint(bundle.requirements, &bundle.digest_of(|p| files.contains(p)), &self.interpreter)
     }
 
     /// `$D2RF_HOME` or `~/.cache/d2rf`.
@@ -82,6 +89,19 @@ impl PythonLayout {
             Interpreter::Managed(p) | Interpreter::External(p) => p,
         }
     }
+}
+
+/// The pinned requirements, the digest of the worker sources that count, and an external
+/// interpreter's path.
+fn fingerprint(requirements: &str, files_digest: &str, interpreter: &Interpreter) -> String {
+    let mut h = blake3::Hasher::new();
+    h.update(requirements.as_bytes());
+    h.update(files_digest.as_bytes());
+    if let Interpreter::External(p) = interpreter {
+        h.update(b"external:");
+        h.update(p.to_string_lossy().as_bytes());
+    }
+    short(h.finalize())
 }
 
 const COMPLETE_MARKER: &str = ".d2rf-complete";

@@ -21,6 +21,8 @@ pub enum WorkerError {
     TimedOut { worker: String, seconds: f64, log_tail: String },
     #[error("worker '{worker}' exited 0 but its result does not match what the stage expects: {problem}{}", tail_suffix(.log_tail))]
     BadResult { worker: String, problem: String, log_tail: String },
+    #[error("worker '{worker}' is not among the workers the stage declares ({declared}); a stage's cache key covers the sources of its declared workers only")]
+    Undeclared { worker: String, declared: String },
     // The OS's reason is part of each message, not a separate source, so it is printed once.
     #[error("could not run worker '{worker}' with {interpreter}: {reason}")]
     Spawn { worker: String, interpreter: PathBuf, reason: std::io::Error },

@@ -22,6 +22,8 @@ use crate::progress::Progress;
 pub struct PythonEnv {
     layout: PythonLayout,
     timeout: Duration,
+    /// The workers it may run (a stage's declared ones, which its key covers); empty: any.
+    workers: &'static [&'static str],
 }
 
 impl PythonEnv {
@@ -44,7 +46,7 @@ impl PythonEnv {
                 }
             }
         }
-        Ok(PythonEnv { layout, timeout: DEFAULT_WORKER_TIMEOUT })
+        Ok(PythonEnv { layout, timeout: DEFAULT_WORKER_TIMEOUT, workers: &[] })
     }
 
     pub fn layout(&self) -> &PythonLayout {
@@ -53,7 +55,13 @@ impl PythonEnv {
 
     /// The same environment, its workers limited to `timeout` each (a stage's `timeout_s`).
     pub fn with_timeout(&self, timeout: Duration) -> PythonEnv {
-        PythonEnv { layout: self.layout.clone(), timeout }
+        PythonEnv { timeout, ..self.clone() }
+    }
+
+    /// The same environment, running only `workers` (a stage's [`crate::Stage::python_workers`],
+    /// whose sources its cache key covers); none named: any worker.
+    pub fn for_workers(&self, workers: &'static [&'static str]) -> PythonEnv {
+        PythonEnv { workers, ..self.clone() }
     }
 
     pub fn timeout(&self) -> Duration {
@@ -69,6 +77,9 @@ impl PythonEnv {
 
     /// [`Self::run_worker`], the result checked against `schema`.
     pub fn run_worker_expect(&self, name: &str, request: &Value, schema: &ResultSchema, progress: &Progress, log_file: Option<&Path>) -> Result<Value, WorkerError> {
+        if !self.workers.is_empty() && !self.workers.contains(&name) {
+            return Err(WorkerError::Undeclared { worker: name.into(), declared: self.workers.join(", ") });
+        }
         let python = self.layout.python();
         let mut cmd = Command::new(python);
         cmd.arg("-m")
@@ -184,4 +195,21 @@ fn parse_progress(line: &str) -> Option<(u64, u64, Option<String>)> {
     let done = p.first()?.as_u64()?;
     let total = p.get(1)?.as_u64()?;
     Some((done, total, v.get("message").and_then(Value::as_str).map(str::to_string)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A stage's environment refuses a worker the stage does not declare, before starting anything
+    /// (its sources are not in the stage's key).
+    #[test]
+    fn an_undeclared_worker_is_refused() {
+        let bundle = WorkerBundle { requirements: "", files: &[] };
+        let layout = PythonLayout::resolve(&bundle, Path::new("/nonexistent"), Some(PathBuf::from("/nonexistent/python")));
+        let env = PythonEnv { layout, timeout: DEFAULT_WORKER_TIMEOUT, workers: &[] }.for_workers(&["flow"]);
+        let err = env.run_worker("depth", &Value::Null, &Progress::hidden(), None).unwrap_err();
+        assert!(matches!(&err, WorkerError::Undeclared { worker, declared } if worker == "depth" && declared == "flow"), "{err}");
+        assert!(matches!(env.run_worker("flow", &Value::Null, &Progress::hidden(), None), Err(WorkerError::Spawn { .. })));
+    }
 }

@@ -17,7 +17,7 @@ impl Runner<'_> {
     pub(super) fn build(&self, s: &dyn Stage, key_inputs: KeyInputs, inputs: BTreeMap<String, PathBuf>, files: BTreeMap<String, PathBuf>, timeout: std::time::Duration, replace: bool) -> Result<Manifest, String> {
         let key = key_inputs.key();
         let started = now_s();
-        let python = if s.uses_python() { Some(self.python.get(self.progress)?.with_timeout(timeout)) } else { None };
+        let python = if s.uses_python() { Some(self.python.get(self.progress)?.with_timeout(timeout).for_workers(s.python_workers())) } else { None };
         let out_dir = self.workspace.store.new_build_dir(s.name(), &key).map_err(|e| e.to_string())?;
         let scratch = self.workspace.scratch_dir(s.name(), &key);
         fs::create_dir_all(&scratch).map_err(|e| format!("creating {}: {e}", scratch.display()))?;

@@ -46,7 +46,7 @@ impl Runner<'_> {
             params: plan.stage_params(s.name()),
             inputs: s.inputs().iter().map(|i| (i.to_string(), digests[*i].clone())).collect(),
             files,
-            python: s.uses_python().then(|| self.python.fingerprint().to_string()),
+            python: s.uses_python().then(|| self.python.fingerprint(s.python_workers())),
         })
     }
 

@@ -37,8 +37,9 @@ impl PythonProvider {
     pub fn new(bundle: WorkerBundle, layout: PythonLayout, install: bool) -> Self {
         PythonProvider { bundle, layout, install, env: OnceLock::new() }
     }
-    pub fn fingerprint(&self) -> &str {
-        &self.layout.fingerprint
+    /// What enters the key of a stage running `workers` ([`PythonLayout::worker_fingerprint`]).
+    pub fn fingerprint(&self, workers: &[&str]) -> String {
+        self.layout.worker_fingerprint(&self.bundle, workers)
     }
     pub fn layout(&self) -> &PythonLayout {
         &self.layout

@@ -10,4 +10,5 @@ mod fixture;
 mod freshness;
 mod gc;
 mod plan;
+mod python_keys;
 mod writers;

@@ -283,8 +283,8 @@ impl Stage for Depth {
     fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
         resolve_params::<DepthParams>(self.name(), params, files)
     }
-    fn uses_python(&self) -> bool {
-        true
+    fn python_workers(&self) -> &'static [&'static str] {
+        &["depth"]
     }
     fn about(&self) -> &'static str {
         "per-frame disparity: a monocular ONNX model, or triangulated flow against the SfM poses"

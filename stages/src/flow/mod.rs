@@ -169,8 +169,8 @@ impl Stage for Flow {
     fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
         resolve_params::<FlowParams>(self.name(), params, files)
     }
-    fn uses_python(&self) -> bool {
-        true
+    fn python_workers(&self) -> &'static [&'static str] {
+        &["flow"]
     }
     fn about(&self) -> &'static str {
         "forward/backward optical flow between consecutive frames + consistency masks (OpenCV DIS… or an ONNX model)"

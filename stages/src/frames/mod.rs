@@ -57,8 +57,8 @@ impl Stage for Frames {
     fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
         resolve_params::<FramesParams>(self.name(), params, files)
     }
-    fn uses_python(&self) -> bool {
-        true
+    fn python_workers(&self) -> &'static [&'static str] {
+        &["frames"]
     }
     fn about(&self) -> &'static str {
         "video or image folder → evenly spaced frames at the working resolution"

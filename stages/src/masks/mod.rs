@@ -211,8 +211,8 @@ impl Stage for Masks {
     fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
         resolve_params::<MasksParams>(self.name(), params, files)
     }
-    fn uses_python(&self) -> bool {
-        true
+    fn python_workers(&self) -> &'static [&'static str] {
+        &["masks"]
     }
     fn about(&self) -> &'static str {
         "moving-region masks: flow against the camera's motion (epipolar + rigid flow), cleaned; COLMAP copies"

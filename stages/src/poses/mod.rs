@@ -53,8 +53,9 @@ impl Stage for Poses {
     fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
         resolve_params::<PosesParams>(self.name(), params, files)
     }
-    fn uses_python(&self) -> bool {
-        true
+    /// The masked pass is sfm's worker.
+    fn python_workers(&self) -> &'static [&'static str] {
+        &["sfm"]
     }
     fn about(&self) -> &'static str {
         "camera poses, second pass: SfM with moving regions masked when enough moves (else the sfm result)"

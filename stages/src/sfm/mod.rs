@@ -42,8 +42,8 @@ impl Stage for Sfm {
     fn resolve_params(&self, params: &Value, files: &PlanFiles) -> Result<Value, String> {
         resolve_params::<SfmParams>(self.name(), params, files)
     }
-    fn uses_python(&self) -> bool {
-        true
+    fn python_workers(&self) -> &'static [&'static str] {
+        &["sfm"]
     }
     fn about(&self) -> &'static str {
         "camera poses, first pass: pycolmap SfM of the frames (or an import of --poses FILE)"
