@@ -116,22 +116,23 @@ pub struct Phase {
 mod tests {
     use super::*;
 
+    /// Other tests of this crate run products beside this one: it looks only at its own phase
+    /// and asks at least its own product of what is global.
     #[test]
     fn records_only_when_enabled() {
+        let mine = |p: &StepProfile| p.phases.iter().find(|p| p.name == "profile-test").map(|p| (p.calls, p.seconds));
         enable(false);
-        time("x", || ());
-        matmul(2, 3, 4);
-        assert_eq!(take(), StepProfile::default());
+        time("profile-test", || ());
+        assert_eq!(mine(&take()), None);
         enable(true);
-        time("x", || std::thread::sleep(std::time::Duration::from_millis(2)));
-        time("x", || ());
+        time("profile-test", || std::thread::sleep(std::time::Duration::from_millis(2)));
+        time("profile-test", || ());
         matmul(2, 3, 4);
         let p = take();
         enable(false);
-        assert_eq!(p.phases.len(), 1);
-        assert_eq!((p.phases[0].name.as_str(), p.phases[0].calls), ("x", 2));
-        assert!(p.phases[0].seconds >= 0.002);
-        assert_eq!(p.forward_matmul_flops, 48);
-        assert_eq!(p.first_step, vec![Op::Matmul { m: 2, k: 3, n: 4 }]);
+        let (calls, seconds) = mine(&p).expect("the phase recorded");
+        assert_eq!(calls, 2);
+        assert!(seconds >= 0.002);
+        assert!(p.forward_matmul_flops >= 48);
     }
 }
