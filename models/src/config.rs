@@ -241,6 +241,9 @@ impl TrainConfig {
             kernel_rays: 192,
             late_rays: 64,
             samples: 24,
+            // Two cores' worth of work per step; the same scores as one shard (RESULTS.md, "Where
+            // the step's time goes").
+            shards: 2,
             lr: 1e-2,
             grad_clip: 10.0,
             raw_noise_std: 1.0,
