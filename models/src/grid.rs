@@ -136,8 +136,10 @@ impl CustomOp2 for Lookup {
             let grad = grad.contiguous()?;
             let coords = coords.contiguous()?;
             let g_grid = coords.apply_op2_no_bwd(&grad, &GridGrad { op: *self })?;
-            let g_coords = grid.contiguous()?.apply_op3_no_bwd(&coords, &grad, &CoordGrad { op: *self })?;
-            Ok((Some(g_grid), Some(g_coords)))
+            // Coordinates made from constants only (rays through pixel centres at fixed depths)
+            // take no gradient: their pass is skipped.
+            let g_coords = if coords.track_op() { Some(grid.contiguous()?.apply_op3_no_bwd(&coords, &grad, &CoordGrad { op: *self })?) } else { None };
+            Ok((Some(g_grid), g_coords))
         })
     }
 }
@@ -294,6 +296,18 @@ pub fn lookup_generic(grid: &Tensor, coords: &Tensor, axes: &[(usize, usize)]) -
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
+
+    /// Coordinates from constants get no gradient pass (and none in the store); the grid still does.
+    #[test]
+    fn constant_coordinates_take_no_gradient() {
+        let dev = Device::Cpu;
+        let grid = Var::from_tensor(&Tensor::randn(0f32, 1.0, (12, 2), &dev).unwrap()).unwrap();
+        let coords = Tensor::from_vec(vec![0.1f32, -0.3, 0.5, 0.2], (2, 2), &dev).unwrap();
+        let out = lookup(grid.as_tensor(), &coords, &[(0, 4), (1, 3)]).unwrap();
+        let g = out.sum_all().unwrap().backward().unwrap();
+        assert!(g.get(grid.as_tensor()).is_some());
+        assert!(g.get(&coords).is_none());
+    }
 
     /// The fused op and the composed reference agree on values and on both gradients, for a plane
     /// and a volume, including points outside the grid (clamped, no coordinate gradient) and a

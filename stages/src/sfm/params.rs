@@ -103,12 +103,11 @@ pub struct SfmParams {
     /// input besides the frames and params that can change the result: a rerun on a slower machine
     /// may stop the ladder at another rung (the summary's attempts say where it stopped).
     pub time_budget_s: Option<f64>,
-    /// Threads of pycolmap's matching, and with `reproducible` false of its extraction and mapping
-    /// too (-1: all).
+    /// Threads of pycolmap with `reproducible` false (-1: all).
     pub num_threads: i32,
-    /// Feature extraction and mapping on one thread, and two-view RANSAC seeded, so that a rerun on
-    /// the same frames gives the same cameras bit for bit (with several threads COLMAP's results
-    /// vary from run to run). False: faster on many cores, not reproducible.
+    /// pycolmap on one thread, so that a rerun on the same frames gives the same cameras bit for
+    /// bit (with several, its extraction order, matching draws and mapping vary from run to run).
+    /// False: `num_threads` threads, faster on many cores, not reproducible.
     pub reproducible: bool,
     /// Time limit of one mapping run (None: none). Like `time_budget_s`, a wall-clock limit.
     pub max_runtime_s: Option<f64>,

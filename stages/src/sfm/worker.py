@@ -175,11 +175,10 @@ def _set_focal_prior(pycolmap, db_path, f):
 
 
 def _threads(params):
-    """Threads per phase. Matching with seeded RANSAC is reproducible on any number of threads;
-    extraction (the database's order) and mapping are only on one."""
-    n = int(params["num_threads"])
-    one = 1 if params["reproducible"] else n
-    return {"extract": one, "match": n, "map": one}
+    """Threads per phase: one everywhere when reproducible (with more, extraction's database order,
+    the matching threads' random draws and mapping vary from run to run)."""
+    n = 1 if params["reproducible"] else int(params["num_threads"])
+    return {"extract": n, "match": n, "map": n}
 
 
 def _extract(pycolmap, db_path, img_dir, names, reader, s, threads):
@@ -192,13 +191,12 @@ def _extract(pycolmap, db_path, img_dir, names, reader, s, threads):
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
 
 
-def _match(pycolmap, db_path, s, threads, seed, n):
+def _match(pycolmap, db_path, s, threads, n):
     mo = pycolmap.FeatureMatchingOptions()
     mo.use_gpu = False
     mo.num_threads = threads["match"]
     vo = pycolmap.TwoViewGeometryOptions()
     vo.min_num_inliers = int(s["min_num_matches"])
-    vo.ransac.random_seed = seed  # unseeded, each pair's RANSAC draws from whichever thread ran it
     if s["matching"] == "exhaustive":
         pycolmap.match_exhaustive(db_path, matching_options=mo, verification_options=vo,
                                   device=pycolmap.Device.cpu)
@@ -358,7 +356,7 @@ def _run_sfm(request, pycolmap):
                 if not fixed:
                     _set_focal_prior(pycolmap, db, float(s["focal_factor"]) * max(w0, h0) * scale)
                 progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): matching")
-                _match(pycolmap, db, s, threads, seed, n)
+                _match(pycolmap, db, s, threads, n)
                 matched[mkey] = db
             db = matched[mkey]
             if parallax is None:
@@ -468,7 +466,7 @@ def _run_triangulate(request, pycolmap):
         db_path = os.path.join(work, "db.db")
         threads = _threads(params)
         _extract(pycolmap, db_path, img_dir, names, reader, s, threads)
-        _match(pycolmap, db_path, s, threads, int(params["seed"]), len(names))
+        _match(pycolmap, db_path, s, threads, len(names))
         # A reconstruction with the given poses, built from the database's camera and images.
         db = pycolmap.Database.open(db_path)
         rec = pycolmap.Reconstruction()
