@@ -128,24 +128,7 @@ impl CustomOp2 for Lookup {
 
     fn cpu_fwd(&self, gs: &CpuStorage, gl: &Layout, cs: &CpuStorage, cl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         crate::profile::lookup(cl.shape().dims()[0], self.res[..self.n].to_vec(), gl.shape().dims()[1]);
-        crate::profile::time("plane lookup", || self.cpu_lookup(gs, gl, cs, cl))
-    }
-
-    fn bwd(&self, grid: &Tensor, coords: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
-        crate::profile::time("plane lookup backward", || {
-            let grad = grad.contiguous()?;
-            let coords = coords.contiguous()?;
-            let g_grid = coords.apply_op2_no_bwd(&grad, &GridGrad { op: *self })?;
-            // Coordinates made from constants only (rays through pixel centres at fixed depths)
-            // take no gradient: their pass is skipped.
-            let g_coords = if coords.track_op() { Some(grid.contiguous()?.apply_op3_no_bwd(&coords, &grad, &CoordGrad { op: *self })?) } else { None };
-            Ok((Some(g_grid), g_coords))
-        })
-    }
-}
-
-impl Lookup {
-    fn cpu_lookup(&self, gs: &CpuStorage, gl: &Layout, cs: &CpuStorage, cl: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let start = std::time::Instant::now();
         let grid = contiguous(gs, gl, "grid lookup: the grid")?;
         let coords = contiguous(cs, cl, "grid lookup: the coordinates")?;
         let (_, c) = dims2(gl, "the grid")?;
@@ -159,7 +142,20 @@ impl Lookup {
                 }
             }
         }
+        crate::profile::since("plane lookup", start);
         Ok((CpuStorage::F32(out), Shape::from((n, c))))
+    }
+
+    fn bwd(&self, grid: &Tensor, coords: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        crate::profile::time("plane lookup backward", || {
+            let grad = grad.contiguous()?;
+            let coords = coords.contiguous()?;
+            let g_grid = coords.apply_op2_no_bwd(&grad, &GridGrad { op: *self })?;
+            // Coordinates made from constants only (rays through pixel centres at fixed depths)
+            // take no gradient: their pass is skipped.
+            let g_coords = if coords.track_op() { Some(grid.contiguous()?.apply_op3_no_bwd(&coords, &grad, &CoordGrad { op: *self })?) } else { None };
+            Ok((Some(g_grid), g_coords))
+        })
     }
 }
 

@@ -2,18 +2,10 @@
 
 mod common;
 
-use std::path::Path;
 
 use candle_core::Device;
 use d2rf_models::train::gradient_norms;
 use d2rf_models::{train, TrainConfig, TrainProgress};
-
-fn weights(dir: &Path) -> Vec<(String, Vec<f32>)> {
-    let m = candle_core::safetensors::load(dir.join("model/model.safetensors"), &Device::Cpu).unwrap();
-    let mut v: Vec<_> = m.into_iter().map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    v
-}
 
 /// Trains `cfg` on a pool of `threads` threads; the final weights.
 fn trained(cfg: &TrainConfig, threads: usize) -> Vec<(String, Vec<f32>)> {
@@ -22,7 +14,7 @@ fn trained(cfg: &TrainConfig, threads: usize) -> Vec<(String, Vec<f32>)> {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     let s = pool.install(|| train(&data, cfg, dir.path(), &Device::Cpu, &mut |_: &TrainProgress| {})).unwrap();
     assert!(s.completed && s.final_loss.is_finite(), "{s:?}");
-    weights(dir.path())
+    common::weights(dir.path())
 }
 
 #[test]

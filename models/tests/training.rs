@@ -153,7 +153,7 @@ fn a_lens_fitted_first_is_held_by_the_fields_run_and_resumes_exactly() {
     }
     let sb = train(&data, &cfg, b.path(), &Device::Cpu, &mut quiet()).unwrap();
     assert!(sb.completed && sb.resumed_from == Some(10) && sb.steps_run == 4, "{sb:?}");
-    assert_eq!(weights(a.path()), weights(b.path()), "resumed across the fit and the fields' run");
+    assert_eq!(common::weights(a.path()), common::weights(b.path()), "resumed across the fit and the fields' run");
     let nd = TrainConfig { ablation: Ablation::NoDefocus, ..cfg.clone() };
     let c = tempfile::tempdir().unwrap();
     let sc = train(&data, &nd, c.path(), &Device::Cpu, &mut quiet()).unwrap();
@@ -205,13 +205,6 @@ fn the_mask_priors_give_static_pixels_to_the_static_field_and_movers_to_the_dyna
     assert!(moving.1 < 0.5 * free.1, "static share inside the masks: {} with the prior, {} without", moving.1, free.1);
 }
 
-fn weights(dir: &Path) -> Vec<(String, Vec<f32>)> {
-    let m = candle_core::safetensors::load(dir.join("model/model.safetensors"), &Device::Cpu).unwrap();
-    let mut v: Vec<_> = m.into_iter().map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0));
-    v
-}
-
 #[test]
 fn resume_after_interrupt_matches_uninterrupted_run() {
     let data = common::scene(4, 16, 12);
@@ -227,7 +220,7 @@ fn resume_after_interrupt_matches_uninterrupted_run() {
     let s2 = train(&data, &cfg, b.path(), &Device::Cpu, &mut quiet()).unwrap();
     assert_eq!(s2.resumed_from, Some(10));
     assert_eq!(s2.steps_run, 4);
-    let (wa, wb) = (weights(a.path()), weights(b.path()));
+    let (wa, wb) = (common::weights(a.path()), common::weights(b.path()));
     assert_eq!(wa.len(), wb.len());
     for ((na, va), (nb, vb)) in wa.iter().zip(&wb) {
         assert_eq!(na, nb);

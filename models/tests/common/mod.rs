@@ -67,3 +67,11 @@ pub fn similarity(m: &Mat4, r: [[f32; 3]; 3], t: [f32; 3], s: f32) -> Mat4 {
     o[3][3] = 1.0;
     o
 }
+
+/// The final model's weights in `dir` (a training run directory), by name.
+pub fn weights(dir: &std::path::Path) -> Vec<(String, Vec<f32>)> {
+    let m = candle_core::safetensors::load(dir.join("model/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let mut v: Vec<_> = m.into_iter().map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}

@@ -174,27 +174,26 @@ def _set_focal_prior(pycolmap, db_path, f):
         db.close()
 
 
-def _threads(params):
-    """Threads per phase: one everywhere when reproducible (with more, extraction's database order,
-    the matching threads' random draws and mapping vary from run to run)."""
-    n = 1 if params["reproducible"] else int(params["num_threads"])
-    return {"extract": n, "match": n, "map": n}
+def _num_threads(params):
+    """One thread when reproducible (with more, extraction's database order, the matching threads'
+    random draws and mapping vary from run to run), else `num_threads`."""
+    return 1 if params["reproducible"] else int(params["num_threads"])
 
 
-def _extract(pycolmap, db_path, img_dir, names, reader, s, threads):
+def _extract(pycolmap, db_path, img_dir, names, reader, s, num_threads):
     ext = pycolmap.FeatureExtractionOptions()
     ext.use_gpu = False
-    ext.num_threads = threads["extract"]
+    ext.num_threads = num_threads
     ext.sift.max_num_features = int(s["max_num_features"])
     ext.sift.peak_threshold = float(s["peak_threshold"])
     pycolmap.extract_features(db_path, img_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
 
 
-def _match(pycolmap, db_path, s, threads, n):
+def _match(pycolmap, db_path, s, num_threads, n):
     mo = pycolmap.FeatureMatchingOptions()
     mo.use_gpu = False
-    mo.num_threads = threads["match"]
+    mo.num_threads = num_threads
     vo = pycolmap.TwoViewGeometryOptions()
     vo.min_num_inliers = int(s["min_num_matches"])
     if s["matching"] == "exhaustive":
@@ -210,10 +209,10 @@ def _match(pycolmap, db_path, s, threads, n):
         raise WorkerError(f"poses: matching must be sequential or exhaustive, got {s['matching']!r}")
 
 
-def _incremental_options(pycolmap, s, seed, n, fixed, threads, max_runtime):
+def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
     o = pycolmap.IncrementalPipelineOptions()
     o.random_seed = seed
-    o.num_threads = threads["map"]
+    o.num_threads = num_threads
     o.min_num_matches = int(s["min_num_matches"])
     o.min_model_size = int(s["min_model_size"]) or max(2, min(10, n // 3))
     o.multiple_models = True
@@ -250,13 +249,13 @@ def _largest(recs):
     return max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
 
 
-def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, threads, max_runtime):
+def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, num_threads, max_runtime):
     out = tempfile.mkdtemp(prefix="map-", dir=work)
     n = len(names)
     if s["mapper"] == "global":
         o = pycolmap.GlobalPipelineOptions()
         o.random_seed = seed
-        o.num_threads = threads["map"]
+        o.num_threads = num_threads
         o.min_num_matches = int(s["min_num_matches"])
         o.min_model_size = max(2, min(10, n // 3))
         m = o.mapper
@@ -265,7 +264,7 @@ def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, threads, max_r
         return _largest(pycolmap.global_mapping(db_path, img_dir, out, o))
     if s["mapper"] != "incremental":
         raise WorkerError(f"poses: mapper must be incremental or global, got {s['mapper']!r}")
-    o = _incremental_options(pycolmap, s, seed, n, fixed, threads, max_runtime)
+    o = _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime)
     k = int(s["subsample_init"])
     if k > 1 and n >= 3 * k:
         # Map every k-th frame first (more baseline between neighbours), then register the rest.
@@ -277,7 +276,7 @@ def _map(pycolmap, db_path, img_dir, work, s, seed, names, fixed, threads, max_r
         seed_dir = os.path.join(work, f"init-{os.path.basename(out)}")
         os.makedirs(seed_dir, exist_ok=True)
         first.write(seed_dir)
-        o2 = _incremental_options(pycolmap, s, seed, n, fixed, threads, max_runtime)
+        o2 = _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime)
         out2 = tempfile.mkdtemp(prefix="map-", dir=work)
         recs = pycolmap.incremental_mapping(db_path, img_dir, out2, o2, input_path=seed_dir)
         best = _largest(recs)
@@ -299,7 +298,7 @@ def _run_sfm(request, pycolmap):
     n = len(frames)
     masks_dir = inputs.get("masks") if params["use_masks"] else None
     seed = int(params["seed"])
-    threads = _threads(params)
+    num_threads = _num_threads(params)
     min_reg = float(params["min_registered"])
     min_ratio = float(params["min_baseline_ratio"])
     max_runtime = params["max_runtime_s"]
@@ -344,7 +343,7 @@ def _run_sfm(request, pycolmap):
             progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): features")
             if ekey not in extracted:
                 db = os.path.join(work, f"features-{len(extracted)}.db")
-                _extract(pycolmap, db, img_dir, names, reader, s, threads)
+                _extract(pycolmap, db, img_dir, names, reader, s, num_threads)
                 extracted[ekey] = db
             # The focal prior enters matching: with a prior, two-view geometry is verified with an
             # essential matrix (calibrated), which is what makes blurred low-res clips register.
@@ -356,7 +355,7 @@ def _run_sfm(request, pycolmap):
                 if not fixed:
                     _set_focal_prior(pycolmap, db, float(s["focal_factor"]) * max(w0, h0) * scale)
                 progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): matching")
-                _match(pycolmap, db, s, threads, n)
+                _match(pycolmap, db, s, num_threads, n)
                 matched[mkey] = db
             db = matched[mkey]
             if parallax is None:
@@ -372,7 +371,7 @@ def _run_sfm(request, pycolmap):
             run_seed = seed + int(s["seed_offset"])
             pycolmap.set_random_seed(run_seed)
             try:
-                rec = _map(pycolmap, db, img_dir, work, s, run_seed, names, fixed, threads,
+                rec = _map(pycolmap, db, img_dir, work, s, run_seed, names, fixed, num_threads,
                            max_runtime)
                 failure = None
             except WorkerError:
@@ -464,9 +463,9 @@ def _run_triangulate(request, pycolmap):
             reader.camera_model = "SIMPLE_RADIAL"
             reader.camera_params = f"{(fx + fy) / 2},{cx},{cy},{float(cams['k1'])}"
         db_path = os.path.join(work, "db.db")
-        threads = _threads(params)
-        _extract(pycolmap, db_path, img_dir, names, reader, s, threads)
-        _match(pycolmap, db_path, s, threads, len(names))
+        num_threads = _num_threads(params)
+        _extract(pycolmap, db_path, img_dir, names, reader, s, num_threads)
+        _match(pycolmap, db_path, s, num_threads, len(names))
         # A reconstruction with the given poses, built from the database's camera and images.
         db = pycolmap.Database.open(db_path)
         rec = pycolmap.Reconstruction()
