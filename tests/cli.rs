@@ -74,7 +74,8 @@ fn run_status_and_rerun_are_cached_and_explained() {
         vec!["stage", "state", "artifact"]
     );
     assert!(redact(&out, tmp.path()).contains("frames   fresh"), "{out}");
-    assert!(redact(&out, tmp.path()).contains("cache/frames-v1/[KEY]"), "{out}");
+    assert!(out.contains(&format!("frames-v1/{}", &key[..8])), "{out}");
+    assert!(out.lines().all(|l| l.starts_with("decision") || l.chars().count() <= 100), "the table fits 100 columns:\n{out}");
 
     let o = d2rf(&["pipeline", "status", "-w", ws_s, "--json"]);
     let v: Value = serde_json::from_slice(&o.stdout).unwrap();

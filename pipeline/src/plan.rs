@@ -118,10 +118,51 @@ impl Plan {
             .unwrap_or(crate::python::DEFAULT_WORKER_TIMEOUT)
     }
 
+    /// What differs from `before` (a workspace's previous plan), one line each, in stage order:
+    /// `preset fast → preview`, `train.iterations 4000 → 500`, `file poses (none) → /a/b.json`.
+    pub fn changes(&self, before: &Plan) -> Vec<String> {
+        let mut out = Vec::new();
+        if self.preset != before.preset {
+            out.push(format!("preset {} → {}", before.preset, self.preset));
+        }
+        let (old, new) = (flat_params(&before.params), flat_params(&self.params));
+        let keys: std::collections::BTreeSet<&String> = old.keys().chain(new.keys()).collect();
+        let shown = |v: Option<&String>| v.cloned().unwrap_or_else(|| "(none)".into());
+        for k in keys {
+            if old.get(k) != new.get(k) {
+                out.push(format!("{k} {} → {}", shown(old.get(k)), shown(new.get(k))));
+            }
+        }
+        let names: std::collections::BTreeSet<&String> = before.files.keys().chain(self.files.keys()).collect();
+        for n in names {
+            let (a, b) = (before.files.get(n), self.files.get(n));
+            if a != b {
+                let p = |f: Option<&PathBuf>| f.map(|p| p.display().to_string()).unwrap_or_else(|| "(none)".into());
+                out.push(format!("file {n} {} → {}", p(a), p(b)));
+            }
+        }
+        out
+    }
+
     /// The params of one stage (`{}` for a stage the plan does not know).
     pub fn stage_params(&self, stage: &str) -> Value {
         self.params.get(stage).cloned().unwrap_or_else(|| Value::Object(Default::default()))
     }
+}
+
+/// Every leaf of the params as `stage.key.sub` → its canonical JSON (lists are leaves).
+fn flat_params(params: &BTreeMap<String, Value>) -> BTreeMap<String, String> {
+    fn walk(prefix: &str, v: &Value, out: &mut BTreeMap<String, String>) {
+        match v {
+            Value::Object(m) => m.iter().for_each(|(k, v)| walk(&format!("{prefix}.{k}"), v, out)),
+            v => {
+                out.insert(prefix.to_string(), crate::cache::canonical_json(v));
+            }
+        }
+    }
+    let mut out = BTreeMap::new();
+    params.iter().for_each(|(stage, v)| walk(stage, v, &mut out));
+    out
 }
 
 /// The stage of `key` when it is `<stage>.timeout_s` and the stage has no param of that name.

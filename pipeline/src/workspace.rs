@@ -117,8 +117,14 @@ impl Workspace {
         self.root.join("scratch").join(stage).join(&key.0[..16])
     }
 
+    /// A stage's log: its builds' progress, its worker's output and how each build ended.
     pub fn log_file(&self, stage: &str) -> PathBuf {
         self.root.join("logs").join(format!("{stage}.log"))
+    }
+
+    /// The runs' log: what each run of the workspace decided and built.
+    pub fn run_log_file(&self) -> PathBuf {
+        self.root.join("logs").join("run.log")
     }
 
     pub fn read_plan(&self) -> Option<Plan> {

@@ -320,8 +320,12 @@ pub struct RunArgs {
 
 #[derive(Debug, Args)]
 pub struct StatusArgs {
+    /// The video or image folder the workspace was run on: its workspace is runs/<stem of INPUT>,
+    /// as `pipeline run` names it (the bundled demo's, runs/demo, when neither this nor -w is given).
+    pub input: Option<PathBuf>,
+    /// The workspace (default: as `pipeline run` would name it).
     #[arg(long, short = 'w')]
-    pub workspace: PathBuf,
+    pub workspace: Option<PathBuf>,
     #[arg(long)]
     pub json: bool,
 }

@@ -3,6 +3,7 @@
 use std::process::ExitCode;
 
 use anyhow::Result;
+use d2rf_pipeline::python::Interpreter;
 use d2rf_pipeline::{Progress, ProgressSet, PythonEnv, PythonLayout};
 use serde_json::{json, Value};
 
@@ -13,7 +14,7 @@ pub fn run(a: DoctorArgs) -> Result<ExitCode> {
     let mut report = json!({
         "d2rf": env!("CARGO_PKG_VERSION"),
         "home": PythonLayout::default_home(),
-        "interpreter": format!("{:?}", layout.interpreter),
+        "interpreter": match layout.interpreter { Interpreter::Managed(_) => "managed", Interpreter::External(_) => "D2RF_PYTHON" },
         "python_path": layout.python(),
         "venv": layout.venv_dir,
         "installed": layout.is_installed(),
@@ -46,28 +47,45 @@ pub fn run(a: DoctorArgs) -> Result<ExitCode> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!("d2rf {}", env!("CARGO_PKG_VERSION"));
-        println!("home         {}", layout.venv_dir.parent().map(|p| p.display().to_string()).unwrap_or_default());
-        println!("interpreter  {:?}", layout.interpreter);
-        println!("environment  {}", if layout.is_installed() { "installed" } else { "not installed (d2rf doctor --install)" });
-        println!("cuda build   {}", cfg!(feature = "cuda"));
-        if let Some(py) = report.get("python") {
-            println!("python       {}", py["python"].as_str().unwrap_or("?"));
-            if let Some(v) = py["versions"].as_object() {
-                for (k, v) in v {
-                    println!("  {k:<32} {}", v.as_str().unwrap_or("?"));
-                }
-            }
-            if let Some(m) = py["missing"].as_object() {
-                for (k, v) in m {
-                    println!("  {k:<32} MISSING: {}", v.as_str().unwrap_or("?"));
-                }
-            }
-            println!("ffmpeg       {}", py["ffmpeg"].as_str().unwrap_or("not found"));
-        }
-        if let Some(e) = report.get("python_error") {
-            println!("problem      {}", e.as_str().unwrap_or_default());
-        }
+        print!("{}", people(&layout, &report, ok));
     }
     Ok(if ok { ExitCode::SUCCESS } else { ExitCode::from(crate::EXIT_FAILED) })
+}
+
+/// What `doctor` found, for a person: what is there, what is missing, what to do.
+fn people(layout: &PythonLayout, report: &Value, ok: bool) -> String {
+    let mut out = String::new();
+    let mut line = |k: &str, v: String| out.push_str(&format!("{k:<12} {v}\n"));
+    let build = if cfg!(feature = "cuda") { "with CUDA (--set train.device=cuda)" } else { "CPU only (build with --features cuda for a GPU)" };
+    line("d2rf", format!("{} — {build}", env!("CARGO_PKG_VERSION")));
+    line("home", format!("{} (set D2RF_HOME to move it)", PythonLayout::default_home().display()));
+    let python = report.get("python");
+    let version = python.and_then(|p| p["python"].as_str()).map(|v| format!("Python {v}, ")).unwrap_or_default();
+    let interpreter = match &layout.interpreter {
+        Interpreter::Managed(p) => format!("{version}the environment d2rf manages: {}", p.display()),
+        Interpreter::External(p) => format!("{version}your own (D2RF_PYTHON): {}", p.display()),
+    };
+    line("python", interpreter);
+    if !layout.is_installed() {
+        line("", "not set up yet: the first run creates it (about a minute), or run `d2rf doctor --install`".into());
+    }
+    if let Some(v) = python.and_then(|p| p["versions"].as_object()) {
+        let pkgs: Vec<String> = v.iter().map(|(k, v)| format!("{k} {}", v.as_str().unwrap_or("?"))).collect();
+        for (i, chunk) in pkgs.chunks(3).enumerate() {
+            line(if i == 0 { "packages" } else { "" }, chunk.join(", "));
+        }
+    }
+    if let Some(m) = python.and_then(|p| p["missing"].as_object()) {
+        for (k, v) in m {
+            line("missing", format!("{k}: {}", v.as_str().unwrap_or("?")));
+        }
+    }
+    if let Some(p) = python {
+        line("ffmpeg", p["ffmpeg"].as_str().map(str::to_string).unwrap_or_else(|| "not found: the spiral and time-sweep videos need it (set D2RF_FFMPEG)".into()));
+    }
+    if let Some(e) = report.get("python_error").and_then(Value::as_str) {
+        line("problem", e.to_string());
+    }
+    line("status", if ok { "ready".into() } else { "not ready: see above".into() });
+    out
 }

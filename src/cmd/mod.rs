@@ -153,12 +153,15 @@ fn resolve_plan(input: &Path, plan: &PlanArgs) -> Result<Plan> {
     Ok(Plan::resolve(&stages, &d2rf_stages::presets(), &plan.preset, &overrides(plan)?, files)?)
 }
 
-/// The human-readable table of a run (`status = false`) or of `status` (no outcome column).
+/// The human-readable table of a run (`status = false`) or of `status` (no outcome column), in
+/// 100 columns: a long state is cut (`--json` has it whole), the artifact is named by stage,
+/// version and the start of its key.
 fn print_report(report: &RunReport, workspace: &Workspace, status: bool) {
+    let width = if status { 68 } else { 55 };
     if status {
-        println!("{:<8} {:<60} artifact", "stage", "state");
+        println!("{:<8} {:<width$} artifact", "stage", "state");
     } else {
-        println!("{:<8} {:<48} {:<12} artifact", "stage", "state", "outcome");
+        println!("{:<8} {:<width$} {:<12} artifact", "stage", "state", "outcome");
     }
     for s in &report.stages {
         let outcome = match &s.outcome {
@@ -170,21 +173,15 @@ fn print_report(report: &RunReport, workspace: &Workspace, status: bool) {
             d2rf_pipeline::Outcome::NotRequested => "-".to_string(),
         };
         // The artifact in use now (for a stale stage, the one it would replace).
-        let artifact = s
-            .artifact
-            .clone()
-            .or_else(|| workspace.pointer(&s.stage).map(|p| workspace.artifact_dir(&p)))
-            .map(|a| a.strip_prefix(&workspace.root).map(Path::to_path_buf).unwrap_or(a).display().to_string())
-            .unwrap_or_else(|| "-".into());
-        let width = if status { 60 } else { 48 };
+        let artifact = workspace.pointer(&s.stage).map(|p| format!("{}-v{}/{}", p.stage, p.version, &p.key.0[..8])).unwrap_or_else(|| "-".into());
         let mut state = s.freshness.to_string();
         if state.chars().count() > width {
             state = state.chars().take(width - 1).collect::<String>() + "…";
         }
         if status {
-            println!("{:<8} {:<60} {artifact}", s.stage, state);
+            println!("{:<8} {state:<width$} {artifact}", s.stage);
         } else {
-            println!("{:<8} {:<48} {:<12} {artifact}", s.stage, state, outcome);
+            println!("{:<8} {state:<width$} {outcome:<12} {artifact}", s.stage);
         }
     }
     for s in &report.stages {

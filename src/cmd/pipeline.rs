@@ -16,7 +16,7 @@ use crate::cli::{BatchArgs, RunArgs, StatusArgs};
 
 /// The demo clip shipped in `examples/demo/` (found next to the sources of this build).
 fn demo_video() -> Result<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/demo/video.mp4");
+    let p = demo_path();
     if p.exists() {
         Ok(p)
     } else {
@@ -35,12 +35,22 @@ fn stem(input: &Path) -> String {
     s
 }
 
+/// The workspace `pipeline run INPUT` uses when none is given: runs/<stem of INPUT>, runs/demo
+/// for the bundled demo.
+fn default_workspace(input: &Path) -> PathBuf {
+    PathBuf::from("runs").join(stem(input))
+}
+
+fn demo_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/demo/video.mp4")
+}
+
 pub fn run(a: RunArgs) -> Result<ExitCode> {
     let input = match &a.input {
         Some(p) => p.clone(),
         None => demo_video()?,
     };
-    let workspace = a.workspace.clone().unwrap_or_else(|| PathBuf::from("runs").join(stem(&input)));
+    let workspace = a.workspace.clone().unwrap_or_else(|| default_workspace(&input));
     let graph = d2rf_stages::graph();
     for s in a.force.iter().chain(a.until.iter()) {
         graph.get(s)?;
@@ -51,8 +61,16 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
     let python = python_provider(true);
     let progress = ProgressSet::new(!a.json);
     let req = RunRequest { until: a.until.clone(), force: a.force.iter().cloned().collect::<BTreeSet<_>>(), only: None, dry_run: a.dry_run, jobs: a.jobs, verify: a.verify };
+    let before = ws.read_plan();
     if !a.dry_run {
         ws.write_plan(&plan)?;
+    }
+    let dropped = dropped_overrides(&plan, before.as_ref());
+    if !dropped.is_empty() {
+        progress.println(&format!(
+            "note: the workspace's last plan also had --set {}; this run's plan comes from its own arguments (give them again to keep them)",
+            dropped.join(" ")
+        ));
     }
     let report = runner(&graph, &ws, &python, &progress).run(&plan, &req);
     let results = if a.dry_run { None } else { crate::results::publish(&ws, Some(&report)).context("publishing results/")? };
@@ -60,8 +78,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&json!({"workspace": ws.root, "plan": plan, "report": report, "results": results}))?);
     } else {
         if a.dry_run {
-            println!("plan (preset {}):", plan.preset);
-            println!("{}", serde_json::to_string_pretty(&plan)?);
+            print_changes(&plan, before.as_ref());
         }
         print_report(&report, &ws, false);
         print_decisions(&ws);
@@ -72,6 +89,34 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         }
     }
     Ok(if report.failed() { ExitCode::from(crate::EXIT_FAILED) } else { ExitCode::SUCCESS })
+}
+
+/// `--dry-run`: what this plan changes against the workspace's (the whole plan is behind `--json`).
+fn print_changes(plan: &d2rf_pipeline::Plan, before: Option<&d2rf_pipeline::Plan>) {
+    let Some(before) = before else {
+        println!("plan: preset {} for a new workspace (the whole plan: --json)", plan.preset);
+        for o in &plan.overrides {
+            println!("  --set {o}");
+        }
+        return;
+    };
+    let changes = plan.changes(before);
+    if changes.is_empty() {
+        println!("plan: preset {}, the same as the workspace's last plan", plan.preset);
+    } else {
+        println!("plan: preset {}; changes from the workspace's last plan:", plan.preset);
+    }
+    for c in changes {
+        println!("  {c}");
+    }
+}
+
+/// Overrides of the workspace's last plan (e.g. from `stage run --set`) that this run's
+/// arguments do not give again: the run's plan comes from its own arguments, so they are dropped.
+fn dropped_overrides(plan: &d2rf_pipeline::Plan, before: Option<&d2rf_pipeline::Plan>) -> Vec<String> {
+    let key = |o: &String| o.split_once('=').map(|(k, _)| k.to_string()).unwrap_or_default();
+    let given: BTreeSet<String> = plan.overrides.iter().map(key).collect();
+    before.map(|b| b.overrides.iter().filter(|o| !given.contains(&key(o))).cloned().collect()).unwrap_or_default()
 }
 
 /// The analyze stage's decisions of the workspace's current artifact, one line each.
@@ -85,8 +130,9 @@ fn print_decisions(ws: &Workspace) {
 }
 
 pub fn status(a: StatusArgs) -> Result<ExitCode> {
-    let ws = open_workspace(&a.workspace)?;
-    let plan = ws.read_plan().ok_or_else(|| UsageError(format!("{}: the workspace has no plan.json", a.workspace.display())))?;
+    let path = a.workspace.clone().unwrap_or_else(|| default_workspace(&a.input.clone().unwrap_or_else(demo_path)));
+    let ws = open_workspace(&path)?;
+    let plan = ws.read_plan().ok_or_else(|| UsageError(format!("{}: the workspace has no plan.json", path.display())))?;
     let graph = d2rf_stages::graph();
     let python = python_provider(false);
     let progress = ProgressSet::new(false);

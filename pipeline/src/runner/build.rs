@@ -10,6 +10,7 @@ use serde_json::Value;
 
 use super::Runner;
 use crate::cache::{now_s, KeyInputs, Manifest};
+use crate::progress::LogFile;
 use crate::stage::{Stage, StageContext, StageError};
 use crate::workspace::Pointer;
 
@@ -22,10 +23,9 @@ impl Runner<'_> {
         let scratch = self.workspace.scratch_dir(s.name(), &key);
         fs::create_dir_all(&scratch).map_err(|e| format!("creating {}: {e}", scratch.display()))?;
         let log_file = self.workspace.log_file(s.name());
-        if let Some(d) = log_file.parent() {
-            let _ = fs::create_dir_all(d);
-        }
-        let progress = self.progress.stage(s.name());
+        let log = LogFile::append(&log_file);
+        log.line(&format!("── building {} v{} (key {})", s.name(), s.version(), &key.0[..16]));
+        let progress = self.progress.stage(s.name()).logging_to(log.clone());
         let params = key_inputs.params.clone();
         let ctx = StageContext {
             stage: s.name(),
@@ -42,9 +42,11 @@ impl Runner<'_> {
             .unwrap_or_else(|panic| Err(StageError::Internal(format!("the stage panicked: {}", panic_message(&panic)))));
         progress.finish();
         if let Err(e) = result {
+            log.line(&format!("── FAILED after {:.1} s: {e}", now_s() - started));
             let _ = fs::remove_dir_all(&out_dir); // a failed build leaves nothing that looks like a result
             return Err(format!("{}: {e}", s.name()));
         }
+        log.line(&format!("── built in {:.1} s", now_s() - started));
         let summary = fs::read(out_dir.join("summary.json"))
             .ok()
             .and_then(|b| serde_json::from_slice::<Value>(&b).ok())

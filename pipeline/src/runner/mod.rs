@@ -11,7 +11,7 @@ use std::sync::{mpsc, OnceLock};
 use crate::cache::{now_s, verify, CacheKey, KeyInputs, Manifest};
 use crate::freshness::{Freshness, StaleReason};
 use crate::plan::Plan;
-use crate::progress::{Progress, ProgressSet};
+use crate::progress::{LogFile, Progress, ProgressSet};
 use crate::python::{PythonEnv, PythonLayout, WorkerBundle};
 use crate::workspace::{Pointer, Workspace};
 
@@ -119,10 +119,22 @@ impl Runner<'_> {
         let mut built: BTreeSet<String> = BTreeSet::new();
         let mut damaged: BTreeMap<String, String> = BTreeMap::new();
 
+        // What the run says goes to the terminal and to `logs/run.log` (a dry run writes nothing).
+        let run_log = (!req.dry_run).then(|| LogFile::append(&self.workspace.run_log_file()));
+        let say = |line: &str| {
+            self.progress.println(line);
+            if let Some(log) = &run_log {
+                log.line(line);
+            }
+        };
+        if let Some(log) = &run_log {
+            let what = req.only.as_ref().map(|s| format!("stage run {s}")).or_else(|| req.until.as_ref().map(|u| format!("run until {u}"))).unwrap_or_else(|| "run".into());
+            log.line(&format!("── {what}: {} stage(s) selected", selected.len()));
+        }
         if !req.dry_run {
             let removed = crate::gc::clean_tmp(self.workspace);
             if !removed.is_empty() {
-                self.progress.println(&format!("removed {} leftover(s) of interrupted runs from tmp/", removed.len()));
+                say(&format!("removed {} leftover(s) of interrupted runs from tmp/", removed.len()));
             }
         }
 
@@ -195,7 +207,7 @@ impl Runner<'_> {
                             let artifact = Some(self.workspace.artifact_dir(&p));
                             let after_rebuild_of: Vec<String> = s.inputs().iter().filter(|i| built.contains(**i)).map(|i| i.to_string()).collect();
                             if !after_rebuild_of.is_empty() {
-                                self.progress.println(&format!("{name}: reused: inputs unchanged after rebuild of {}", after_rebuild_of.join(", ")));
+                                say(&format!("{name}: reused: inputs unchanged after rebuild of {}", after_rebuild_of.join(", ")));
                             }
                             reports.insert(name.clone(), StageReport { stage: name, freshness, outcome: Outcome::Reused { after_rebuild_of }, key: Some(key), artifact });
                         }
@@ -207,7 +219,7 @@ impl Runner<'_> {
                             if running.len() >= jobs {
                                 continue;
                             }
-                            self.progress.println(&format!("{name}: {freshness} → building"));
+                            say(&format!("{name}: {freshness} → building"));
                             // A forced or damaged artifact is replaced; otherwise an artifact of
                             // the key that another run publishes meanwhile is adopted.
                             let replace = matches!(freshness, Freshness::Stale(StaleReason::Forced | StaleReason::Damaged { .. }));
@@ -237,14 +249,14 @@ impl Runner<'_> {
                 let freshness = before.remove(&done.stage).unwrap_or(Freshness::Missing);
                 let report = match done.result {
                     Ok(m) => {
-                        self.progress.println(&format!("{}: built in {:.1} s", done.stage, done.seconds));
+                        say(&format!("{}: built in {:.1} s", done.stage, done.seconds));
                         digests.insert(done.stage.clone(), m.content_digest.clone());
                         built.insert(done.stage.clone());
                         let p = Pointer { stage: done.stage.clone(), version: m.key_inputs.version, key: m.key.clone() };
                         StageReport { stage: done.stage.clone(), freshness, outcome: Outcome::Built { seconds: done.seconds }, key: Some(m.key), artifact: Some(self.workspace.artifact_dir(&p)) }
                     }
                     Err(error) => {
-                        self.progress.println(&format!("{}: FAILED: {error}", done.stage));
+                        say(&format!("{}: FAILED: {error}", done.stage));
                         StageReport { stage: done.stage.clone(), freshness, outcome: Outcome::Failed { error }, key: None, artifact: None }
                     }
                 };

@@ -36,3 +36,29 @@ fn an_override_given_again_is_recorded_once() {
 fn graph_rejects_cycles_and_unknown_inputs() {
     assert!(Graph::new(vec![Box::new(Join)]).is_err());
 }
+
+/// `--dry-run`'s "what this run changes": the params and files that differ from the workspace's
+/// plan, one line each; none for the same plan.
+#[test]
+fn a_plans_changes_name_each_differing_param() {
+    let f = fixture(1);
+    let before = f.plan(&[]);
+    assert!(before.changes(&before).is_empty());
+    let mut after = f.plan(&[("left.factor", json!(5))]);
+    after.files.insert("video".into(), "/clips/a.mp4".into());
+    assert_eq!(after.changes(&before), ["left.factor 1 → 5", "file video (none) → /clips/a.mp4"]);
+}
+
+/// A run's log: what it built (`logs/run.log`), and each stage's own log with how its build ended.
+#[test]
+fn a_run_logs_what_it_built() {
+    let f = fixture(1);
+    let plan = f.plan(&[]);
+    f.all(&plan);
+    let ws = f.ws();
+    let run = std::fs::read_to_string(ws.run_log_file()).unwrap();
+    assert!(run.contains("── run: 4 stage(s) selected"), "{run}");
+    assert!(run.contains("left: missing → building") && run.contains("left: built in"), "{run}");
+    let left = std::fs::read_to_string(ws.log_file("left")).unwrap();
+    assert!(left.contains("── building left v1") && left.contains("── built in"), "{left}");
+}
