@@ -54,8 +54,13 @@ pub enum StaleReason {
     Forced,
     VersionChanged { from: u32, to: u32 },
     ParamsChanged { changes: Vec<ParamChange> },
-    /// An upstream artifact's content differs from what this stage was built from.
-    InputChanged { inputs: Vec<String> },
+    /// An upstream artifact's content differs from what this stage was built from; `details`
+    /// are the upstream stages' own words for what changed ([`crate::Stage::describe_change`]).
+    InputChanged {
+        inputs: Vec<String>,
+        #[serde(default, skip_serializing_if = "Vec::is_empty")]
+        details: Vec<String>,
+    },
     /// An upstream stage is not fresh; its new content is not known until it runs.
     InputPending { inputs: Vec<String> },
     FileChanged { files: Vec<String> },
@@ -79,10 +84,11 @@ impl fmt::Display for StaleReason {
                     .collect();
                 f.write_str(&parts.join(", "))
             }
-            StaleReason::InputChanged { inputs } => write!(f, "input changed: {}", inputs.join(", ")),
+            StaleReason::InputChanged { inputs, details } if details.is_empty() => write!(f, "input changed: {}", inputs.join(", ")),
+            StaleReason::InputChanged { inputs, details } => write!(f, "input changed: {} ({})", inputs.join(", "), details.join("; ")),
             StaleReason::InputPending { inputs } => write!(f, "input will be rebuilt: {}", inputs.join(", ")),
             StaleReason::FileChanged { files } => write!(f, "file changed: {}", files.join(", ")),
-            StaleReason::PythonEnvChanged => f.write_str("Python environment changed"),
+            StaleReason::PythonEnvChanged => f.write_str("its Python worker code or environment changed"),
             StaleReason::ArtifactGone => f.write_str("its artifact was removed from the cache"),
             StaleReason::Damaged { problem } => write!(f, "artifact damaged: {problem}"),
         }
@@ -114,7 +120,7 @@ pub fn explain(old: &KeyInputs, new: &KeyInputs) -> Option<StaleReason> {
     }
     let inputs = changed_keys(&old.inputs, &new.inputs);
     if !inputs.is_empty() {
-        return Some(StaleReason::InputChanged { inputs });
+        return Some(StaleReason::InputChanged { inputs, details: vec![] });
     }
     if old.python != new.python {
         return Some(StaleReason::PythonEnvChanged);

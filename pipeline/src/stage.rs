@@ -47,6 +47,12 @@ pub trait Stage: Send + Sync {
     }
     /// One line for `d2rf stage list`.
     fn about(&self) -> &'static str;
+    /// What differs between two of this stage's artifacts (`old`, `new`), in a few words for the
+    /// stale reason of the stages built from it (`decision changed: blur on → off`); `None`
+    /// leaves it at "input changed".
+    fn describe_change(&self, _old: &Path, _new: &Path) -> Option<String> {
+        None
+    }
     /// Builds the artifact into `ctx.out_dir`.
     fn run(&self, ctx: &StageContext) -> Result<(), StageError>;
 }

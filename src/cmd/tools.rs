@@ -133,11 +133,34 @@ pub fn synth(a: SynthArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// The scene's test cameras in the run's world: carried by the similarity that maps the scene's
+/// training cameras onto the run's (the identity for a run given the scene's own cameras, a
+/// real change for COLMAP's). Written to the workspace's eval folder, whose path is returned.
+fn test_cameras_in_run(ws: &d2rf_pipeline::Workspace, cams: &Path, scene: &Path, notes: &mut Vec<String>) -> Result<PathBuf> {
+    use d2rf_measure::eval::align;
+    use d2rf_stages::common::cameras::Cameras;
+    let artifact = |stage: &str| ws.pointer(stage).map(|p| ws.artifact_dir(&p));
+    let test = Cameras::read_transforms(cams).map_err(|e| UsageError(e.to_string()))?;
+    let gt = Cameras::read_transforms(&scene.join("transforms.json")).map_err(|e| UsageError(e.to_string()))?;
+    let run = artifact("poses").and_then(|d| d2rf_stages::common::pose_files::PosesArtifact(&d).cameras().ok());
+    let names = align::scene_names(artifact("frames").as_deref());
+    let Some(sim) = run.as_ref().and_then(|r| align::scene_to_run(&gt, r, &names)) else {
+        notes.push("the run's cameras could not be aligned to the scene's (fewer than 3 in common, or no camera path): test cameras rendered as given".into());
+        return Ok(cams.to_path_buf());
+    };
+    notes.push(format!("test cameras carried into the run's world by the similarity of the training cameras (scale {:.4})", sim.scale));
+    let path = ws.root.join("eval").join("test_cameras_aligned.json");
+    std::fs::create_dir_all(path.parent().expect("a parent")).with_context(|| format!("creating {}", path.display()))?;
+    align::carried(&test, &sim).write_transforms(&path).map_err(|e| anyhow::anyhow!(e.to_string()))?;
+    Ok(path)
+}
+
 /// What `eval` says about a run trained with `--preset smoke`.
 const SMOKE_WARNING: &str = "this run used --preset smoke, which is for tests: its model is tiny and its render a meaningless image, so these scores say nothing about d2rf (use --preset fast)";
 
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     let mut run_scores = None;
+    let mut run_notes: Vec<String> = Vec::new();
     let mut preset = None;
     let (renders, gt, masks) = match (&a.workspace, &a.renders) {
         (Some(ws), None) => {
@@ -154,17 +177,20 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
                 }
                 return Ok(ExitCode::SUCCESS);
             }
-            run_scores = Some(scores);
             let train = current_artifact(ws, "train")?;
             let cams = a.gt.join("test_cameras.json");
             if !cams.exists() {
                 return Err(UsageError(format!("{}: not a synth scene (no test_cameras.json)", a.gt.display())).into());
             }
             let out = a.out.clone().unwrap_or_else(|| ws.join("eval").join("renders"));
+            let cams = test_cameras_in_run(&w, &cams, &a.gt, &mut run_notes)?;
             let progress = ProgressSet::new(!a.json);
             let bar = progress.stage("render");
             d2rf_stages::render::render_cameras(&train, &cams, &out, 4096, "cpu", &bar).context("rendering the test cameras")?;
             bar.finish();
+            let mut scores = scores;
+            scores.notes.extend(run_notes);
+            run_scores = Some(scores);
             (out, a.gt.join("gt/right_sharp"), Some(a.gt.join("gt/masks_right")))
         }
         (None, Some(r)) => (r.clone(), a.gt.clone(), a.masks.clone()),

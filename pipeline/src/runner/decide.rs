@@ -80,9 +80,29 @@ impl Runner<'_> {
     fn explain_against_current(&self, stage: &str, new: &KeyInputs) -> Freshness {
         let Some(p) = self.workspace.pointer(stage) else { return Freshness::Missing };
         match read_manifest(&self.workspace.artifact_dir(&p)) {
-            Ok(Some(old)) => Freshness::Stale(explain(&old.key_inputs, new).unwrap_or(StaleReason::ArtifactGone)),
+            Ok(Some(old)) => Freshness::Stale(match explain(&old.key_inputs, new) {
+                Some(StaleReason::InputChanged { inputs, .. }) => {
+                    let details = inputs.iter().filter_map(|i| self.describe_input_change(i, old.key_inputs.inputs.get(i)?)).collect();
+                    StaleReason::InputChanged { inputs, details }
+                }
+                reason => reason.unwrap_or(StaleReason::ArtifactGone),
+            }),
             _ => Freshness::Stale(StaleReason::ArtifactGone),
         }
+    }
+}
+
+impl Runner<'_> {
+    /// Upstream stage `input`'s words for how its current artifact differs from the one of
+    /// content `old_digest` (found among its cached artifacts) that a stale stage was built from.
+    fn describe_input_change(&self, input: &str, old_digest: &str) -> Option<String> {
+        let stage = self.graph.get(input).ok()?;
+        let new = self.workspace.artifact_dir(&self.workspace.pointer(input)?);
+        let versions = self.workspace.store.cache_root.join(format!("{input}-v{}", stage.version()));
+        let old = std::fs::read_dir(versions).ok()?.filter_map(Result::ok).map(|e| e.path()).find(|d| {
+            read_manifest(d).ok().flatten().is_some_and(|m| m.content_digest == old_digest)
+        })?;
+        stage.describe_change(&old, &new)
     }
 }
 

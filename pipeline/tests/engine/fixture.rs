@@ -40,6 +40,10 @@ impl Stage for Source {
     fn about(&self) -> &'static str {
         "test source"
     }
+    fn describe_change(&self, old: &std::path::Path, new: &std::path::Path) -> Option<String> {
+        let read = |d: &std::path::Path| fs::read_to_string(d.join("out.txt")).ok();
+        Some(format!("text {} → {}", read(old)?, read(new)?))
+    }
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
         self.runs.fetch_add(1, Ordering::SeqCst);
         let src = ctx.file("src").unwrap();

@@ -60,7 +60,10 @@ fn upstream_content_change_makes_dependants_stale_with_input_changed() {
     f.run(&plan, RunRequest { only: Some("source".into()), ..Default::default() });
     let status = f.run(&plan, RunRequest { dry_run: true, ..Default::default() });
     assert_eq!(status.get("source").unwrap().freshness, Freshness::Fresh);
-    assert_eq!(status.get("left").unwrap().freshness, Freshness::Stale(StaleReason::InputChanged { inputs: vec!["source".into()] }));
+    // In the input stage's own words (the analyze stage names the decision that changed).
+    let left = &status.get("left").unwrap().freshness;
+    assert_eq!(*left, Freshness::Stale(StaleReason::InputChanged { inputs: vec!["source".into()], details: vec!["text hello → HELLO".into()] }));
+    assert_eq!(left.to_string(), "stale: input changed: source (text hello → HELLO)");
     // `stage run` touched nothing else.
     assert_eq!(f.counts(), (2, 1, 1));
 }

@@ -148,6 +148,20 @@ impl Decisions {
         Ok(Self::from_file(file))
     }
 
+    /// The decisions whose value differs, as `decision changed: blur on → off`; `None` when
+    /// every decision is the same (only a measurement moved).
+    pub fn changes(old: &Decisions, new: &Decisions) -> Option<String> {
+        let changed: Vec<String> = new
+            .all
+            .iter()
+            .filter_map(|d| {
+                let before = old.all.iter().find(|o| o.name == d.name).map_or("(none)", |o| o.value.as_str());
+                (before != d.value).then(|| format!("{} {before} → {}", d.name, d.value))
+            })
+            .collect();
+        (!changed.is_empty()).then(|| format!("decision changed: {}", changed.join(", ")))
+    }
+
     pub fn from_file(file: DecisionsFile) -> Self {
         let value = |name: &str| file.decisions.iter().find(|d| d.name == name).map(|d| d.value.as_str());
         Decisions {
@@ -269,6 +283,9 @@ impl Stage for Analyze {
     fn about(&self) -> &'static str {
         "measures blur, motion, parallax and redundancy; decides what training skips (decisions.json)"
     }
+    fn describe_change(&self, old: &Path, new: &Path) -> Option<String> {
+        Decisions::changes(&Decisions::read(old).ok()?, &Decisions::read(new).ok()?)
+    }
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
         let p: AnalyzeParams = ctx.params()?;
         ctx.progress.set_message("measuring");
@@ -278,5 +295,22 @@ impl Stage for Analyze {
         text.push('\n');
         let path = ctx.out_dir.join(Decisions::FILE);
         std::fs::write(&path, text).map_err(|e| StageError::io(format!("writing {}", path.display()), e))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Decision, Decisions};
+
+    fn decisions(blur: &str, dynamic: &str) -> Decisions {
+        let d = |name: &str, value: &str| Decision { name: name.into(), value: value.into(), setting: "auto".into(), reason: String::new() };
+        Decisions { blur: blur == "on", dynamic: dynamic == "on", low_parallax: false, all: vec![d("blur", blur), d("dynamic", dynamic)] }
+    }
+
+    /// What train's stale reason says when the analysis changed its mind.
+    #[test]
+    fn a_changed_decision_is_named_with_both_values() {
+        assert_eq!(Decisions::changes(&decisions("on", "on"), &decisions("off", "on")).as_deref(), Some("decision changed: blur on → off"));
+        assert_eq!(Decisions::changes(&decisions("on", "on"), &decisions("on", "on")), None);
     }
 }

@@ -4,6 +4,7 @@
 //! LPIPS is not computed: it needs AlexNet weights, which are not available offline here. Reports
 //! carry `lpips: null` and say so in their notes.
 
+pub mod align;
 pub mod metrics;
 pub mod run;
 

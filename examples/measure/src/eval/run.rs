@@ -3,6 +3,7 @@
 //! after per-frame scale and shift), flow (EPE, with and without the consistency mask) and motion
 //! masks (IoU). Each part is scored when both the artifact and its ground truth exist.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use glam::DVec3;
@@ -51,6 +52,8 @@ fn mean(v: &[f64]) -> Option<f64> {
 /// `artifact(stage)` gives a stage's current artifact directory, if any; `scene` is a synth folder.
 pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene: &Path) -> Result<RunScores> {
     let mut s = RunScores::default();
+    // The run's frames are a renumbered subsample of the scene's: matched by source index.
+    let names = super::align::scene_names(artifact("frames").as_deref());
     let gt_cams = Cameras::read_transforms(&scene.join("transforms.json")).ok();
     if let (Some(dir), Some(gt)) = (artifact("poses"), &gt_cams) {
         if let Ok(est) = PosesArtifact(&dir).cameras() {
@@ -58,7 +61,7 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
                 gt.frames.iter().map(|f| (stem(&f.file_path), [f.c2w[0][3], f.c2w[1][3], f.c2w[2][3]])).collect();
             let (mut e, mut g) = (Vec::new(), Vec::new());
             for f in &est.frames {
-                if let Some(p) = gt_by_name.get(&stem(&f.file_path)) {
+                if let Some(p) = gt_by_name.get(super::align::scene_name(&names, &stem(&f.file_path))) {
                     e.push(DVec3::new(f.c2w[0][3], f.c2w[1][3], f.c2w[2][3]));
                     g.push(DVec3::from_array(*p));
                 }
@@ -72,15 +75,25 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
             }
         }
     }
-    let names: Vec<String> = gt_cams.as_ref().map(|c| c.frames.iter().map(|f| stem(&f.file_path)).collect()).unwrap_or_default();
+    // (the run's name, the scene's) of every frame both have.
+    let pairs: Vec<(String, String)> = if names.is_empty() {
+        gt_cams.as_ref().map(|c| c.frames.iter().map(|f| (stem(&f.file_path), stem(&f.file_path))).collect()).unwrap_or_default()
+    } else {
+        names.iter().map(|(a, b)| (a.clone(), b.clone())).collect()
+    };
+    let mut unscored: BTreeMap<&str, (usize, String)> = BTreeMap::new();
+    let mut size_differs = |what: &'static str, n: &str, pred: (usize, usize), gt: (usize, usize)| {
+        let e = unscored.entry(what).or_insert((0, format!("{n} is {pred:?}, its ground truth {gt:?}")));
+        e.0 += 1;
+    };
     if let Some(dir) = artifact("depth") {
         let mut v = Vec::new();
-        for n in &names {
-            let (p, g) = (DepthArtifact(&dir).disparity(n), scene.join(format!("gt/depth/{n}.npy")));
+        for (n, g) in &pairs {
+            let (p, g) = (DepthArtifact(&dir).disparity(n), scene.join(format!("gt/depth/{g}.npy")));
             if p.exists() && g.exists() {
                 let (pred, z) = (read_npy2(&p)?, read_npy2(&g)?);
                 if pred.dim() != z.dim() {
-                    s.notes.push(format!("depth: {n} is {:?}, its ground truth {:?}; not scored", pred.dim(), z.dim()));
+                    size_differs("depth", n, pred.dim(), z.dim());
                     continue;
                 }
                 let disp: Array2<f32> = z.mapv(|z| if z > 0.0 && z.is_finite() { 1.0 / z } else { f32::NAN });
@@ -91,12 +104,12 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
     }
     if let Some(dir) = artifact("flow") {
         let (mut all, mut masked) = (Vec::new(), Vec::new());
-        for n in &names {
-            let (p, g) = (FlowArtifact(&dir).fwd(n), scene.join(format!("gt/flow_fwd/{n}.npy")));
+        for (n, g) in &pairs {
+            let (p, g) = (FlowArtifact(&dir).fwd(n), scene.join(format!("gt/flow_fwd/{g}.npy")));
             if p.exists() && g.exists() {
                 let (pred, gt) = (read_npy3(&p)?, read_npy3(&g)?);
                 if pred.dim() != gt.dim() {
-                    s.notes.push(format!("flow: {n} is {:?}, its ground truth {:?}; not scored", pred.dim(), gt.dim()));
+                    size_differs("flow", n, (pred.dim().0, pred.dim().1), (gt.dim().0, gt.dim().1));
                     continue;
                 }
                 all.push(flow_epe(pred.view(), gt.view(), None)?);
@@ -114,18 +127,21 @@ pub fn evaluate_run(artifact: &dyn Fn(&str) -> Option<std::path::PathBuf>, scene
     }
     if let Some(dir) = artifact("masks") {
         let mut v = Vec::new();
-        for n in &names {
-            let (p, g) = (MasksArtifact(&dir).mask(n), scene.join(format!("gt/masks_left/{n}.png")));
+        for (n, g) in &pairs {
+            let (p, g) = (MasksArtifact(&dir).mask(n), scene.join(format!("gt/masks_left/{g}.png")));
             if p.exists() && g.exists() {
                 let (pred, gt) = (read_mask(&p)?, read_mask(&g)?);
                 if pred.dim() != gt.dim() {
-                    s.notes.push(format!("masks: {n} is {:?}, its ground truth {:?}; not scored", pred.dim(), gt.dim()));
+                    size_differs("masks", n, pred.dim(), gt.dim());
                 } else if gt.iter().any(|&b| b) {
                     v.push(mask_iou(pred.view(), gt.view())?);
                 }
             }
         }
         s.mask_iou = mean(&v);
+    }
+    for (what, (count, example)) in unscored {
+        s.notes.push(format!("{what}: {count} frame(s) at another size than the ground truth (e.g. {example}); not scored"));
     }
     if !scene.join("gt/depth").exists() {
         s.notes.push("the scene has no gt/depth or gt/flow_* (the committed demo omits them: regenerate it with `d2rf synth`)".into());
