@@ -422,7 +422,7 @@ fn demo_end_to_end_smoke() {
     assert_eq!(v["run"]["poses"]["registered"], 24);
     assert!(v["run"]["poses"]["ate_fraction"].as_f64().unwrap() < 1e-4, "imported cameras are the ground truth");
     let notes = v["run"]["notes"].to_string();
-    assert!(notes.contains("carried into the run's world by the similarity of the training cameras (scale 1.0000)"), "the identity for the scene's own cameras: {notes}");
+    assert!(notes.contains("by the similarity of the training cameras (scale 1.0000), with the run's focal (+0.00 %"), "the identity for the scene's own cameras: {notes}");
     // render and export speak JSON too.
     let views = tmp.path().join("views");
     let o = d2rf(&["render", "-w", ws_s, "--cameras", demo.join("test_cameras.json").to_str().unwrap(), "--out", views.to_str().unwrap(), "--json"]);

@@ -151,6 +151,9 @@ pub struct TrainConfig {
     pub max_rollbacks: usize,
     /// Stop (as if interrupted) after this step, leaving a checkpoint; not part of the schedule.
     pub stop_after: Option<usize>,
+    /// Keep the model every this many steps of the fields' run (0: never), under `curve/`, with
+    /// the seconds it had trained: `d2rf bench tradeoff`'s novel-view PSNR against time.
+    pub curve_every: usize,
     /// Steps whose loss is taken as NaN: drives the non-finite guard in tests. Never serialised,
     /// so no plan or cache key sees it.
     #[serde(skip)]
@@ -212,6 +215,7 @@ impl TrainConfig {
             rollback_lr_factor: 0.5,
             max_rollbacks: 10,
             stop_after: None,
+            curve_every: 0,
             poison_steps: Vec::new(),
         }
     }
@@ -387,6 +391,7 @@ impl TrainConfig {
         c.kernel.points = fit.points;
         c.kernel.radius_px = fit.radius_px;
         c.kernel.lens_fit.steps = 0;
+        c.curve_every = 0;
         c.weights.tv = fit.tv;
         c.weights.still = fit.still;
         c.planes.frame_volume = false;

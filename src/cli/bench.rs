@@ -25,6 +25,36 @@ pub enum BenchCmd {
     /// One training step: its phases, its FLOP rate beside the machine's, and its time with 1 and
     /// 2 threads, 1 and 2 shards, and two runs side by side. Writes RESULTS.md's step section.
     Step(BenchStepArgs),
+    /// Novel-view PSNR against training seconds along each run (presets and knobs) on suite
+    /// scenes, with each scene's Pareto front: a plot (SVG, PNG) and RESULTS.md's tradeoff section.
+    Tradeoff(BenchTradeoffArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchTradeoffArgs {
+    /// The suite file.
+    #[arg(long, default_value = "examples/bench/suite.json")]
+    pub suite: PathBuf,
+    /// Suite scenes to train on.
+    #[arg(long, value_delimiter = ',', default_value = "main,photo-handheld,bricks-pan-fast")]
+    pub scenes: Vec<String>,
+    /// What to train: PRESET[+stage.key=value…], e.g. `fast+train.iterations=2000`.
+    #[arg(long, value_delimiter = ',', default_value = "fast,preview")]
+    pub runs: Vec<String>,
+    /// Models kept and scored along each run's field training.
+    #[arg(long, default_value_t = 8)]
+    pub points: usize,
+    /// Where the scenes and workspaces go.
+    #[arg(long, default_value = "runs/bench-tradeoff")]
+    pub dir: PathBuf,
+    /// Where tradeoff.svg and tradeoff.png go.
+    #[arg(long, value_name = "DIR", default_value = "examples/bench")]
+    pub plot_dir: Option<PathBuf>,
+    /// The results file whose tradeoff section is rewritten (`-`: none).
+    #[arg(long, default_value = "examples/bench/RESULTS.md")]
+    pub results: PathBuf,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

@@ -11,6 +11,7 @@ use crate::cli::{BenchCmd, CacheCmd, Cli, Command, PipelineCmd, PlanArgs, StageC
 
 mod bench;
 mod bench_step;
+mod bench_tradeoff;
 mod cache;
 mod completions;
 mod doctor;
@@ -59,6 +60,7 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Bench(BenchCmd::Model(a)) => bench::model(a),
         Command::Bench(BenchCmd::Suite(a)) => bench::suite(a),
         Command::Bench(BenchCmd::Step(a)) => bench_step::step(a),
+        Command::Bench(BenchCmd::Tradeoff(a)) => bench_tradeoff::tradeoff(a),
         Command::Doctor(a) => doctor::run(a),
         Command::Report(a) => report::run(a),
         Command::BatchSummary(a) => pipeline::merge_summaries(a),

@@ -148,10 +148,16 @@ fn test_cameras_in_run(ws: &d2rf_pipeline::Workspace, cams: &Path, scene: &Path,
         notes.push("the run's cameras could not be aligned to the scene's (fewer than 3 in common, or no camera path): test cameras rendered as given".into());
         return Ok(cams.to_path_buf());
     };
-    notes.push(format!("test cameras carried into the run's world by the similarity of the training cameras (scale {:.4})", sim.scale));
+    let run = run.expect("aligned to it");
+    notes.push(format!(
+        "test cameras carried into the run's world by the similarity of the training cameras (scale {:.4}), with the run's focal ({:+.2} % against the scene's)",
+        sim.scale,
+        100.0 * (run.fx * gt.width as f64 / run.width as f64 / gt.fx - 1.0)
+    ));
     let path = ws.root.join("eval").join("test_cameras_aligned.json");
     std::fs::create_dir_all(path.parent().expect("a parent")).with_context(|| format!("creating {}", path.display()))?;
-    align::carried(&test, &sim).write_transforms(&path).map_err(|e| anyhow::anyhow!(e.to_string()))?;
+    let cams = align::with_run_intrinsics(&align::carried(&test, &sim), &gt, &run);
+    cams.write_transforms(&path).map_err(|e| anyhow::anyhow!(e.to_string()))?;
     Ok(path)
 }
 

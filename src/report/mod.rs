@@ -27,6 +27,7 @@ use serde_json::Value;
 
 pub mod html;
 mod sections;
+pub mod png;
 pub mod svg;
 
 pub use sections::eval_metrics_path;

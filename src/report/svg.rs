@@ -11,6 +11,16 @@ pub struct Series {
     pub name: String,
     pub color: &'static str,
     pub points: Vec<(f64, f64)>,
+    /// A dot at every point (sparse measurements), not only the line through them.
+    pub dots: bool,
+    pub dashed: bool,
+}
+
+impl Series {
+    /// A plain line.
+    pub fn line(name: impl Into<String>, color: &'static str, points: Vec<(f64, f64)>) -> Self {
+        Series { name: name.into(), color, points, dots: false, dashed: false }
+    }
 }
 
 /// A vertical marker on a line chart (a phase change, a rollback), labelled at the top.
@@ -131,15 +141,20 @@ impl LineChart<'_> {
         }
         for s in &self.series {
             let pts: Vec<String> = s.points.iter().filter(|(x, y)| x.is_finite() && y.is_finite() && (!self.log_y || *y > 0.0)).map(|(x, y)| format!("{:.1},{:.1}", px(*x), py(ty(*y)))).collect();
-            if pts.len() == 1 {
-                let _ = write!(svg, r#"<circle cx="{}" r="3" fill="{}"/>"#, pts[0].replace(',', "\" cy=\""), s.color);
-            } else if !pts.is_empty() {
-                let _ = write!(svg, r#"<polyline fill="none" stroke="{}" stroke-width="1.5" points="{}"/>"#, s.color, pts.join(" "));
+            if pts.len() > 1 {
+                let dash = if s.dashed { r#" stroke-dasharray="5 3""# } else { "" };
+                let _ = write!(svg, r#"<polyline fill="none" stroke="{}" stroke-width="1.5"{dash} points="{}"/>"#, s.color, pts.join(" "));
+            }
+            if pts.len() == 1 || s.dots {
+                for p in &pts {
+                    let _ = write!(svg, r#"<circle cx="{}" r="3" fill="{}"/>"#, p.replace(',', "\" cy=\""), s.color);
+                }
             }
         }
         if self.series.len() > 1 {
+            let longest = self.series.iter().map(|s| s.name.chars().count()).max().unwrap_or(0) as f64;
             for (i, s) in self.series.iter().enumerate() {
-                let (lx, ly) = (LEFT + pw - 150.0, TOP + 14.0 + 14.0 * i as f64);
+                let (lx, ly) = (LEFT + pw - 30.0 - 6.5 * longest.max(18.0), TOP + 14.0 + 14.0 * i as f64);
                 let _ = write!(svg, r#"<line x1="{lx}" y1="{y}" x2="{x2}" y2="{y}" stroke="{c}" stroke-width="2"/><text x="{tx}" y="{ty}">{n}</text>"#, y = ly - 4.0, x2 = lx + 16.0, c = s.color, tx = lx + 20.0, ty = ly, n = escape(&s.name));
             }
         }
@@ -149,6 +164,16 @@ impl LineChart<'_> {
 }
 
 /// A camera seen from above: its centre and viewing direction in the plot's plane, and its time.
+/// SVG charts one above the other in one SVG (each keeps its own size).
+pub fn stack(charts: &[String]) -> String {
+    let mut out = format!(r#"<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {W} {h}" width="{W}" height="{h}">"#, h = H * charts.len() as f64);
+    for (i, c) in charts.iter().enumerate() {
+        let _ = write!(out, r#"<g transform="translate(0 {})">{c}</g>"#, H * i as f64);
+    }
+    out.push_str("</svg>");
+    out
+}
+
 pub struct CameraMark {
     pub at: (f64, f64),
     pub dir: (f64, f64),
@@ -277,7 +302,7 @@ mod tests {
             x_label: "step",
             y_label: "loss",
             log_y: true,
-            series: vec![Series { name: "a".into(), color: "red", points: vec![(1.0, 10.0), (2.0, 1.0), (3.0, 0.0)] }, Series { name: "b".into(), color: "blue", points: vec![(1.0, 2.0), (3.0, 0.5)] }],
+            series: vec![Series::line("a", "red", vec![(1.0, 10.0), (2.0, 1.0), (3.0, 0.0)]), Series::line("b", "blue", vec![(1.0, 2.0), (3.0, 0.5)])],
             markers: vec![Marker { x: 2.0, label: "kernel".into() }],
         };
         let svg = chart.to_svg();

@@ -73,21 +73,22 @@ fn frames_overrides(max_frames: u32, long_side: u32) -> Vec<(String, serde_json:
     vec![("frames.max_frames".into(), json!(max_frames)), ("frames.long_side".into(), json!(long_side))]
 }
 
-/// `preview`: `fast`'s model on fewer, smaller frames, with a short lens fit, fewer rays and
-/// samples per step, and fewer steps; and shorter videos.
+/// `preview`: `fast`'s model on fewer, smaller frames, with a coarser plane grid (half a cell
+/// per pixel: each ray updates more of it, so it fills in fewer steps), a short lens fit, fewer
+/// rays per step and fewer steps; and shorter videos.
 fn preview_overrides() -> Vec<(String, serde_json::Value)> {
     let mut v = [frames_overrides(12, 160), train::preset_overrides("fast")].concat();
     let set = [
         ("train.preset", json!("preview")),
         ("train.kernel.lens_fit.steps", json!(200)),
-        ("train.iterations", json!(500)),
+        ("train.iterations", json!(1500)),
         ("train.kernel_start", json!(100)),
-        ("train.decay_iter", json!(150)),
+        ("train.decay_iter", json!(400)),
+        ("train.planes.cells_per_pixel", json!(0.5)),
         ("train.rays", json!(96)),
         ("train.hard_rays", json!(32)),
         ("train.kernel_rays", json!(96)),
         ("train.late_rays", json!(32)),
-        ("train.samples", json!(16)),
         ("train.checkpoint_every", json!(100)),
         ("train.log_every", json!(10)),
         ("train.snapshot_every", json!(25)),
@@ -103,7 +104,7 @@ fn preview_overrides() -> Vec<(String, serde_json::Value)> {
 pub fn presets() -> Vec<Preset> {
     vec![
         Preset { name: "fast", about: "the CPU default: a sharp render in tens of minutes, most of it training", overrides: train::preset_overrides("fast") },
-        Preset { name: "preview", about: "a first look in minutes: 12 frames at long side 160, a short lens fit and 500 field steps; softer than fast", overrides: preview_overrides() },
+        Preset { name: "preview", about: "a first look in about 2 minutes: 12 frames at long side 160, a coarser grid, a short lens fit and 1500 field steps; softer than fast", overrides: preview_overrides() },
         Preset {
             name: "smoke",
             about: "for tests only: runs every stage in seconds; the render is a meaningless image",

@@ -56,6 +56,9 @@ use trainer::Trainer;
 pub const LOG_FILE: &str = "train_log.jsonl";
 pub const CHECKPOINT_DIR: &str = "checkpoints";
 pub const MODEL_DIR: &str = "model";
+/// `curve_every`'s models, one folder per step (`step-000500/model/`, `point.json`).
+pub const CURVE_DIR: &str = "curve";
+pub const CURVE_POINT: &str = "point.json";
 /// Where `kernel.lens_fit`'s own run lives inside a run directory.
 pub const LENS_FIT_DIR: &str = "lens-fit";
 pub const MODEL_WEIGHTS: &str = "model.safetensors";
@@ -134,6 +137,7 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         log.write(serde_json::json!({"event": "start", "config": cfg}));
     }
     let start = Instant::now();
+    let mut curve_time = std::time::Duration::ZERO;
     let first_step = st.step;
     let mut snapshot = adam.snapshot()?;
     let mut events = 0usize;
@@ -183,6 +187,12 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
             };
             log.step(&progress, &sg.terms, trainer.learned_lens()?.map(|l| l.coc_px));
             on_progress(&progress);
+        }
+        if every(st.step, cfg.curve_every) && st.step < cfg.iterations && last_loss.is_finite() {
+            // Its own time is not the training's.
+            let t = Instant::now();
+            export::write_curve_point(run_dir, &trainer, st.step, (start.elapsed() - curve_time).as_secs_f64())?;
+            curve_time += t.elapsed();
         }
         if every(st.step, cfg.checkpoint_every) || st.step == stop {
             // Never persist non-finite weights: roll back first.

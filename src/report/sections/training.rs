@@ -50,9 +50,9 @@ pub(super) fn training(src: &Sources) -> Option<String> {
         let pick = |r: &(f64, f64, f64, String)| if col == 1 { r.1 } else { r.2 };
         let mut v = Vec::new();
         if !fit.is_empty() {
-            v.push(Series { name: "lens fit".into(), color: color_fit, points: fit.iter().map(|r| (r.0, pick(r))).collect() });
+            v.push(Series::line("lens fit", color_fit, fit.iter().map(|r| (r.0, pick(r))).collect()));
         }
-        v.push(Series { name: "fields".into(), color, points: steps.iter().map(|r| (r.0 + offset, pick(r))).collect() });
+        v.push(Series::line("fields", color, steps.iter().map(|r| (r.0 + offset, pick(r))).collect()));
         v
     };
     let mut body = String::new();
@@ -90,7 +90,7 @@ pub(super) fn lens(src: &Sources) -> Option<String> {
             x_label: "frame",
             y_label: "focus disparity",
             log_y: false,
-            series: vec![Series { name: "focus".into(), color: "#8e44ad", points: focus.iter().enumerate().map(|(i, f)| (i as f64, *f)).collect() }],
+            series: vec![Series::line("focus", "#8e44ad", focus.iter().enumerate().map(|(i, f)| (i as f64, *f)).collect())],
             markers: vec![],
         };
         let _ = write!(body, r#"<div class="plots">{}</div>"#, chart.to_svg());

@@ -84,6 +84,12 @@ impl Stage for Train {
             return Err(StageError::Internal(format!("training stopped at step {} of {} (it resumes from its checkpoint on the next run)", summary.step, summary.iterations)));
         }
         d2rf_models::export(ctx.scratch_dir, &ctx.out_dir.join("model")).map_err(|e| StageError::Internal(format!("exporting the model: {e}")))?;
+        // `curve_every`'s models along the way (`d2rf bench tradeoff`).
+        let curve = ctx.scratch_dir.join(d2rf_models::CURVE_DIR);
+        if curve.is_dir() {
+            let to = ctx.out_dir.join(d2rf_models::CURVE_DIR);
+            std::fs::rename(&curve, &to).map_err(|e| StageError::io(format!("moving {} to {}", curve.display(), to.display()), e))?;
+        }
         let log = ctx.scratch_dir.join(d2rf_models::LOG_FILE);
         if log.exists() {
             // As an uninterrupted run logs it (no timings, no resumes): the artifact's content.

@@ -101,6 +101,20 @@ pub fn carried(cams: &Cameras, sim: &Sim3) -> Cameras {
     out
 }
 
+/// `test` (cameras of the scene, like its training cameras `scene`) with the run's lens: the
+/// run's focal and principal point (`run`'s, at the scene's resolution) in place of the scene's,
+/// by the same ratio and offset. A run whose focal is a few per cent off has built its world for
+/// that focal; rendered with the true one, its novel views would be zoomed against the truth.
+pub fn with_run_intrinsics(test: &Cameras, scene: &Cameras, run: &Cameras) -> Cameras {
+    let (sx, sy) = (scene.width as f64 / run.width as f64, scene.height as f64 / run.height as f64);
+    let mut out = test.clone();
+    out.fx *= run.fx * sx / scene.fx;
+    out.fy *= run.fy * sy / scene.fy;
+    out.cx += (run.cx * sx - scene.cx) * test.width as f64 / scene.width as f64;
+    out.cy += (run.cy * sy - scene.cy) * test.height as f64 / scene.height as f64;
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
