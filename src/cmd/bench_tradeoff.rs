@@ -97,6 +97,17 @@ pub fn tradeoff(a: BenchTradeoffArgs) -> Result<ExitCode> {
         std::fs::write(dir.join("tradeoff.svg"), &svg)?;
         std::fs::write(dir.join("tradeoff.png"), crate::report::png::from_svg(&svg)?)?;
     }
+    // Each run's report shows the plot too.
+    for row in &rows {
+        let ws = run_workspace(&a.dir, row["scene"].as_str().unwrap_or("?"), row["run"].as_str().unwrap_or("?"));
+        if ws.join("plan.json").exists() {
+            std::fs::create_dir_all(ws.join("plots"))?;
+            std::fs::write(ws.join("plots").join("tradeoff.svg"), &svg)?;
+            if let Err(e) = super::report::write(&ws, None) {
+                eprintln!("warning: the report of {} was not updated: {e:#}", ws.display());
+            }
+        }
+    }
     if a.results.as_os_str() != "-" {
         bench_suite::write_results(&a.results, "## Run time against error", &[("tradeoff", format!("{header}\n\n{}", table(&rows)))])?;
     }
@@ -111,7 +122,7 @@ pub fn tradeoff(a: BenchTradeoffArgs) -> Result<ExitCode> {
 /// Trains `run` on `scene` (its own cameras imported) keeping the model along the way, then scores
 /// every kept model and the final one on the scene's test cameras.
 fn train_and_score(a: &BenchTradeoffArgs, name: &str, scene: &Path, run: &Run, progress: &d2rf_pipeline::ProgressSet) -> Result<Vec<Point>> {
-    let ws = a.dir.join("ws").join(name).join(run.label.replace(['/', '='], "_"));
+    let ws = run_workspace(&a.dir, name, &run.label);
     let path = |p: &Path| p.to_str().map(str::to_string).context("a UTF-8 path");
     // Points along the fields' run: its iterations from the resolved plan.
     let graph = d2rf_stages::graph();
@@ -157,6 +168,11 @@ fn train_and_score(a: &BenchTradeoffArgs, name: &str, scene: &Path, run: &Run, p
     }
     bar.finish();
     Ok(points)
+}
+
+/// The workspace of run `label` on scene `name`.
+fn run_workspace(dir: &Path, name: &str, label: &str) -> PathBuf {
+    dir.join("ws").join(name).join(label.replace(['/', '='], "_"))
 }
 
 fn points_of(row: &Value) -> Vec<Point> {

@@ -19,7 +19,7 @@ pub(super) fn stages(src: &Sources) -> Option<String> {
             continue;
         }
         let duration = manifest.as_ref().and_then(|m| m.get("duration_s")).and_then(Value::as_f64);
-        let started = manifest.as_ref().and_then(|m| m.get("started")).and_then(Value::as_f64).map(unix_time).unwrap_or_default();
+        let started = manifest.as_ref().and_then(|m| m.get("started")).and_then(Value::as_f64).map(|t| d2rf_pipeline::progress::utc(t as u64)).unwrap_or_default();
         let key = src.ws.pointer(stage).map(|p| p.key.to_string().chars().take(12).collect::<String>()).unwrap_or_else(|| "—".into());
         let (state, outcome) = match report {
             Some(r) => {
@@ -60,33 +60,4 @@ pub(super) fn stages(src: &Sources) -> Option<String> {
     body.push_str(&table(header, &rows));
     let _ = write!(body, "<p>Logs: <code>{}</code>.</p>", escape(&src.ws.root.join("logs").display().to_string()));
     Some(body)
-}
-
-/// Seconds since the Unix epoch as `YYYY-MM-DD HH:MM:SS` (UTC).
-fn unix_time(t: f64) -> String {
-    let secs = t as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    // Civil from days (Howard Hinnant's algorithm).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}-{m:02}-{d:02} {:02}:{:02}:{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn unix_times_read_as_utc_dates() {
-        assert_eq!(unix_time(0.0), "1970-01-01 00:00:00");
-        // `date -u -d @1700000000`: Tue Nov 14 22:13:20 UTC 2023.
-        assert_eq!(unix_time(1_700_000_000.0), "2023-11-14 22:13:20");
-    }
 }
