@@ -28,6 +28,32 @@ pub enum BenchCmd {
     /// Novel-view PSNR against training seconds along each run (presets and knobs) on suite
     /// scenes, with each scene's Pareto front: a plot (SVG, PNG) and RESULTS.md's tradeoff section.
     Tradeoff(BenchTradeoffArgs),
+    /// Time and peak memory of preprocessing, training and rendering at several sizes of the main
+    /// scene, and a line through them to the paper's size. Writes RESULTS.md's scaling section.
+    Scaling(BenchScalingArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BenchScalingArgs {
+    /// The suite file (its `main` scene is made at each size).
+    #[arg(long, default_value = "examples/bench/suite.json")]
+    pub suite: PathBuf,
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
+    /// Sizes as WIDTHxHEIGHTxFRAMES.
+    #[arg(long, value_delimiter = ',', default_value = "192x108x24,480x270x24,480x270x64")]
+    pub sizes: Vec<String>,
+    /// Steps of each training phase timed (the preset's counts are estimated from them).
+    #[arg(long, default_value_t = 30)]
+    pub steps: usize,
+    /// Where the scenes and workspaces go.
+    #[arg(long, default_value = "runs/bench-scaling")]
+    pub dir: PathBuf,
+    /// The results file whose scaling section is rewritten (`-`: none).
+    #[arg(long, default_value = "examples/bench/RESULTS.md")]
+    pub results: PathBuf,
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Debug, Args)]

@@ -10,6 +10,7 @@ use d2rf_pipeline::{Plan, PythonProvider, Runner, RunReport, Workspace};
 use crate::cli::{BenchCmd, CacheCmd, Cli, Command, PipelineCmd, PlanArgs, StageCmd};
 
 mod bench;
+mod bench_scaling;
 mod bench_step;
 mod bench_tradeoff;
 mod cache;
@@ -61,6 +62,7 @@ pub fn dispatch(cli: Cli) -> Result<ExitCode> {
         Command::Bench(BenchCmd::Suite(a)) => bench::suite(a),
         Command::Bench(BenchCmd::Step(a)) => bench_step::step(a),
         Command::Bench(BenchCmd::Tradeoff(a)) => bench_tradeoff::tradeoff(a),
+        Command::Bench(BenchCmd::Scaling(a)) => bench_scaling::scaling(a),
         Command::Doctor(a) => doctor::run(a),
         Command::Report(a) => report::run(a),
         Command::BatchSummary(a) => pipeline::merge_summaries(a),
