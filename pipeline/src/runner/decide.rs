@@ -90,9 +90,7 @@ impl Runner<'_> {
             _ => Freshness::Stale(StaleReason::ArtifactGone),
         }
     }
-}
 
-impl Runner<'_> {
     /// Upstream stage `input`'s words for how its current artifact differs from the one of
     /// content `old_digest` (found among its cached artifacts) that a stale stage was built from.
     fn describe_input_change(&self, input: &str, old_digest: &str) -> Option<String> {
