@@ -229,9 +229,12 @@ fn resume_after_interrupt_matches_uninterrupted_run() {
     let log = std::fs::read_to_string(b.path().join(d2rf_models::LOG_FILE)).unwrap();
     assert!(log.lines().any(|l| l.contains("\"resume\"")));
     assert!(log.lines().all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok()));
-    // A finished run called again does nothing but report.
+    // A finished run called again does nothing but report, the last step's loss and PSNR included
+    // (a build killed after training ended resumes to the same summary).
     let s3 = train(&data, &cfg, b.path(), &Device::Cpu, &mut quiet()).unwrap();
     assert!(s3.completed && s3.steps_run == 0);
+    assert_eq!((s3.final_loss, s3.final_psnr), (sa.final_loss, sa.final_psnr));
+    assert!(sa.final_loss.is_finite());
     // A checkpoint from another config is refused, not silently mixed.
     let other = TrainConfig { lr: 3e-3, ..cfg.clone() };
     assert!(matches!(train(&data, &other, b.path(), &Device::Cpu, &mut quiet()), Err(d2rf_models::Error::IncompatibleCheckpoint { .. })));
@@ -428,4 +431,34 @@ fn renders_are_in_the_users_world_frame() {
     for (x, y) in o1.depth.iter().zip(&o2.depth) {
         assert!((y / x - s).abs() < 1e-2 * s, "depth {x} vs {y}");
     }
+}
+
+/// `curve_every` keeps the model every so many steps of the run (not at its end, which is the
+/// final model), each with the seconds trained; 0 keeps none.
+#[test]
+fn curve_every_keeps_the_model_along_the_run() {
+    let data = common::scene(4, 16, 12);
+    let points = |every: usize| {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = TrainConfig { iterations: 10, curve_every: every, ..smoke() };
+        train(&data, &cfg, dir.path(), &Device::Cpu, &mut quiet()).unwrap();
+        let curve = dir.path().join(d2rf_models::CURVE_DIR);
+        let mut steps: Vec<(String, f64)> = std::fs::read_dir(&curve)
+            .map(|d| {
+                d.flatten()
+                    .map(|e| {
+                        assert!(e.path().join(d2rf_models::MODEL_DIR).join("model.safetensors").is_file());
+                        let p: serde_json::Value = serde_json::from_slice(&std::fs::read(e.path().join(d2rf_models::CURVE_POINT)).unwrap()).unwrap();
+                        (e.file_name().to_string_lossy().into_owned(), p["seconds"].as_f64().unwrap())
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        steps.sort_by(|a, b| a.0.cmp(&b.0));
+        steps
+    };
+    let kept = points(4);
+    assert_eq!(kept.iter().map(|s| s.0.as_str()).collect::<Vec<_>>(), ["step-000004", "step-000008"]);
+    assert!(kept[0].1 > 0.0 && kept[1].1 > kept[0].1, "{kept:?}");
+    assert!(points(0).is_empty());
 }

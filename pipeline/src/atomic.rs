@@ -1,5 +1,6 @@
 //! Writes a reader never sees half done, for every crate of the workspace: a file through a synced
-//! temporary beside it and a rename, a directory emptied to build into and renamed over the old one.
+//! temporary beside it and a rename, a directory emptied to build into and renamed over the old one,
+//! a directory tree copied with its files synced.
 
 use std::fs;
 use std::io::Write;
@@ -46,6 +47,22 @@ pub fn replace_dir(tmp: &Path, dst: &Path) -> Result<(), AtomicError> {
         fs::remove_dir_all(dst).map_err(fail("removing", dst))?;
     }
     fs::rename(tmp, dst).map_err(fail("replacing", dst))
+}
+
+/// Copies the directory tree `from` to `to`, every file synced (links followed).
+pub fn copy_tree(from: &Path, to: &Path) -> Result<(), AtomicError> {
+    fs::create_dir_all(to).map_err(fail("creating", to))?;
+    for e in fs::read_dir(from).map_err(fail("listing", from))? {
+        let e = e.map_err(fail("listing", from))?;
+        let (src, dst) = (e.path(), to.join(e.file_name()));
+        if src.is_dir() {
+            copy_tree(&src, &dst)?;
+        } else {
+            fs::copy(&src, &dst).map_err(fail("copying", &src))?;
+            fs::File::open(&dst).and_then(|f| f.sync_all()).map_err(fail("syncing", &dst))?;
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -368,7 +368,7 @@ impl Store {
         } else {
             staged = parent.join(format!(".incoming-{}-{}", &key.0[..16], std::process::id()));
             let _ = fs::remove_dir_all(&staged);
-            copy_tree(build_dir, &staged)?;
+            crate::atomic::copy_tree(build_dir, &staged)?;
             let _ = fs::remove_dir_all(build_dir);
             staged.as_path()
         };
@@ -428,24 +428,6 @@ fn same_device(a: &Path, b: &Path) -> bool {
 #[cfg(not(unix))]
 fn same_device(_: &Path, _: &Path) -> bool {
     true
-}
-
-/// Copies a directory tree (files synced), for a move across file systems.
-fn copy_tree(from: &Path, to: &Path) -> Result<(), CacheError> {
-    fs::create_dir_all(to).map_err(io(format!("creating {}", to.display())))?;
-    for e in fs::read_dir(from).map_err(io(format!("listing {}", from.display())))? {
-        let e = e.map_err(io(format!("listing {}", from.display())))?;
-        let (src, dst) = (e.path(), to.join(e.file_name()));
-        if e.file_type().map_err(io(format!("reading {}", src.display())))?.is_dir() {
-            copy_tree(&src, &dst)?;
-        } else {
-            fs::copy(&src, &dst).map_err(io(format!("copying {} to {}", src.display(), dst.display())))?;
-            if let Ok(f) = fs::File::open(&dst) {
-                let _ = f.sync_all();
-            }
-        }
-    }
-    Ok(())
 }
 
 /// How [`Store::publish`] placed a build.

@@ -146,12 +146,10 @@ fn train_and_score(a: &BenchTradeoffArgs, name: &str, scene: &Path, run: &Run, p
     let fit_steps = total_steps.saturating_sub(iterations);
     // (model folder, step over both runs, training seconds)
     let mut kept: Vec<(PathBuf, usize, f64)> = Vec::new();
-    if let Ok(entries) = std::fs::read_dir(train.join(d2rf_models::CURVE_DIR)) {
-        for e in entries.filter_map(Result::ok) {
-            let p = read_json(&e.path().join(d2rf_models::CURVE_POINT))?;
-            let step = p["step"].as_u64().unwrap_or(0) as usize;
-            kept.push((e.path(), step + fit_steps, p["seconds"].as_f64().unwrap_or(f64::NAN) + lens_s));
-        }
+    for p in facts["curve"].as_array().into_iter().flatten() {
+        let step = p["step"].as_u64().unwrap_or(0) as usize;
+        let dir = train.join(d2rf_models::CURVE_DIR).join(format!("step-{step:06}"));
+        kept.push((dir, step + fit_steps, p["seconds"].as_f64().unwrap_or(f64::NAN) + lens_s));
     }
     kept.sort_by_key(|k| k.1);
     kept.push((train.clone(), total_steps, facts["seconds"].as_f64().unwrap_or(f64::NAN)));

@@ -22,6 +22,11 @@ struct CheckpointState {
     adam_t: usize,
     lr_scale: f64,
     rollbacks: usize,
+    /// The last good step's loss and PSNR (a run resumed at its end reports them).
+    #[serde(default)]
+    loss: Option<f32>,
+    #[serde(default)]
+    psnr: Option<f32>,
     seed: u64,
     config: serde_json::Value,
     frames: usize,
@@ -29,11 +34,14 @@ struct CheckpointState {
     height: usize,
 }
 
-/// Where a run stands: its step and the guard's learning-rate scale and rollback count.
+/// Where a run stands: its step, the guard's learning-rate scale and rollback count, and the last
+/// good step's loss and PSNR (NaN before the first).
 pub(super) struct RunState {
     pub(super) step: usize,
     pub(super) lr_scale: f64,
     pub(super) rollbacks: usize,
+    pub(super) loss: f32,
+    pub(super) psnr: f32,
 }
 
 impl RunState {
@@ -79,6 +87,8 @@ pub(super) fn save_checkpoint(run_dir: &Path, t: &Trainer, adam: &Adam, st: &Run
         adam_t: adam.t,
         lr_scale: st.lr_scale,
         rollbacks: st.rollbacks,
+        loss: st.loss.is_finite().then_some(st.loss),
+        psnr: st.psnr.is_finite().then_some(st.psnr),
         seed: t.cfg.seed,
         config: t.cfg.schedule_identity(),
         frames: t.data.frames.len(),
@@ -125,5 +135,11 @@ pub(super) fn load_checkpoint(dir: &Path, t: &Trainer, adam: &mut Adam) -> Resul
     vm.load(dir.join("weights.safetensors"))?;
     let opt = candle_core::safetensors::load(dir.join("optimizer.safetensors"), &t.device)?;
     adam.load_state(opt, state.adam_t)?;
-    Ok(RunState { step: state.step, lr_scale: state.lr_scale, rollbacks: state.rollbacks })
+    Ok(RunState {
+        step: state.step,
+        lr_scale: state.lr_scale,
+        rollbacks: state.rollbacks,
+        loss: state.loss.unwrap_or(f32::NAN),
+        psnr: state.psnr.unwrap_or(f32::NAN),
+    })
 }

@@ -66,11 +66,13 @@ pub fn canonical_log(text: &str) -> String {
                 let Some(at) = step_of(&v) else { continue };
                 // Logged after the checkpoint of step `at` was saved: the steps past it, the
                 // guard's events of loop steps from `at` on (a loop step i logs as step i + 1),
-                // and the pre-checkpoint check of later checkpoints.
+                // the pre-checkpoint check of later checkpoints, and the end of a run that
+                // finished (or stopped) before the build was killed.
                 let after = |r: &serde_json::Value| {
                     let s = step_of(r).unwrap_or(0);
                     match event_of(r).as_deref() {
                         None => s > at,
+                        Some("done" | "stopped") => true,
                         Some("nonfinite") if r.get("what").and_then(|w| w.as_str()) == Some("parameters before checkpoint") => s > at,
                         Some("nonfinite") => s >= at,
                         Some(_) => false,
@@ -122,6 +124,10 @@ mod tests {
         assert_eq!(canonical_log(&resumed), canonical_log(&whole));
         assert!(!canonical_log(&whole).contains("elapsed_s"));
         assert_eq!(canonical_log(&whole).lines().count(), 6);
+        // Killed after the last step's checkpoint and the end of the run, before the model was
+        // taken: the resume runs no step and ends the run again.
+        let ended = format!("{whole}{}\n{}\n", r#"{"event":"resume","step":3}"#, r#"{"event":"done","step":3,"seconds":0.0}"#);
+        assert_eq!(canonical_log(&ended), canonical_log(&whole));
         // No checkpoint was left: the run started again, and so does its log.
         assert_eq!(canonical_log(&format!("{whole}{start}\n{{\"step\":1,\"loss\":0.5}}\n")).lines().count(), 2);
     }

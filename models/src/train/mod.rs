@@ -124,7 +124,7 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
     std::fs::create_dir_all(run_dir).map_err(io_err(run_dir))?;
     let trainer = Trainer::new(dataset, cfg, device)?;
     let mut adam = Adam::new(trainer.model.named_vars())?;
-    let mut st = RunState { step: 0, lr_scale: 1.0, rollbacks: 0 };
+    let mut st = RunState { step: 0, lr_scale: 1.0, rollbacks: 0, loss: f32::NAN, psnr: f32::NAN };
     let mut resumed_from = None;
     if let Some(dir) = latest_checkpoint(run_dir)? {
         st = load_checkpoint(&dir, &trainer, &mut adam)?;
@@ -141,7 +141,6 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
     let first_step = st.step;
     let mut snapshot = adam.snapshot()?;
     let mut events = 0usize;
-    let (mut last_loss, mut last_psnr) = (f32::NAN, f32::NAN);
     let stop = cfg.stop_after.unwrap_or(usize::MAX).min(cfg.iterations);
     while st.step < stop {
         let step = st.step;
@@ -155,8 +154,8 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
                 let scale = if cfg.grad_clip > 0.0 && norm > cfg.grad_clip { cfg.grad_clip / norm } else { 1.0 };
                 trainer.hold_lens_scale(&mut g, step);
                 profile::time("adam", || adam.step(&g, lr, scale / cfg.shards as f64))?;
-                last_loss = loss_v;
-                last_psnr = psnr(sg.mse);
+                st.loss = loss_v;
+                st.psnr = psnr(sg.mse);
             }
             Err(what) => {
                 events += 1;
@@ -172,15 +171,15 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         st.step += 1;
         // Only finite parameters become the rollback target (an update can overflow them even
         // when the loss and gradient it came from were finite).
-        if every(st.step, cfg.snapshot_every) && last_loss.is_finite() && adam.params_finite()? {
+        if every(st.step, cfg.snapshot_every) && st.loss.is_finite() && adam.params_finite()? {
             snapshot = adam.snapshot()?;
         }
         if every(st.step, cfg.log_every) || st.step == stop {
             let progress = TrainProgress {
                 step: st.step,
                 iterations: cfg.iterations,
-                loss: last_loss,
-                psnr: last_psnr,
+                loss: st.loss,
+                psnr: st.psnr,
                 lr,
                 stage: stage_name(cfg, step),
                 elapsed_s: start.elapsed().as_secs_f64(),
@@ -188,7 +187,7 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
             log.step(&progress, &sg.terms, trainer.learned_lens()?.map(|l| l.coc_px));
             on_progress(&progress);
         }
-        if every(st.step, cfg.curve_every) && st.step < cfg.iterations && last_loss.is_finite() {
+        if cfg.curve_every > 0 && every(st.step, cfg.curve_every) && st.step < cfg.iterations && st.loss.is_finite() {
             // Its own time is not the training's.
             let t = Instant::now();
             export::write_curve_point(run_dir, &trainer, st.step, (start.elapsed() - curve_time).as_secs_f64())?;
@@ -218,8 +217,8 @@ fn train_run(dataset: &Dataset, cfg: &TrainConfig, run_dir: &Path, device: &Devi
         steps_run,
         seconds,
         seconds_per_step: if steps_run > 0 { seconds / steps_run as f64 } else { 0.0 },
-        final_loss: last_loss,
-        final_psnr: last_psnr,
+        final_loss: st.loss,
+        final_psnr: st.psnr,
         nonfinite_events: events,
         model_dir,
         lens,

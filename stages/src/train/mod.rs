@@ -44,7 +44,7 @@ impl Stage for Train {
         "train"
     }
     fn version(&self) -> u32 {
-        4
+        5
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "poses", "depth", "flow", "masks", "analyze"]
@@ -84,12 +84,7 @@ impl Stage for Train {
             return Err(StageError::Internal(format!("training stopped at step {} of {} (it resumes from its checkpoint on the next run)", summary.step, summary.iterations)));
         }
         d2rf_models::export(ctx.scratch_dir, &ctx.out_dir.join("model")).map_err(|e| StageError::Internal(format!("exporting the model: {e}")))?;
-        // `curve_every`'s models along the way (`d2rf bench tradeoff`).
-        let curve = ctx.scratch_dir.join(d2rf_models::CURVE_DIR);
-        if curve.is_dir() {
-            let to = ctx.out_dir.join(d2rf_models::CURVE_DIR);
-            std::fs::rename(&curve, &to).map_err(|e| StageError::io(format!("moving {} to {}", curve.display(), to.display()), e))?;
-        }
+        let curve = copy_curve(ctx.scratch_dir, ctx.out_dir)?;
         let log = ctx.scratch_dir.join(d2rf_models::LOG_FILE);
         if log.exists() {
             // As an uninterrupted run logs it (no timings, no resumes): the artifact's content.
@@ -112,6 +107,7 @@ impl Stage for Train {
                 }
             }
         }
+        run.insert("curve".into(), Value::Array(curve));
         run.insert("peak_rss_mib".into(), peak_rss_mib().map_or(Value::Null, Value::from));
         run.insert("threads".into(), Value::from(rayon::current_num_threads()));
         if profiling {
@@ -122,6 +118,25 @@ impl Stage for Train {
         std::fs::write(ctx.out_dir.join("summary.json"), serde_json::to_vec_pretty(&s).expect("JSON")).map_err(|e| StageError::io("writing summary.json", e))?;
         Ok(())
     }
+}
+
+/// `curve_every`'s models along the way (`d2rf bench tradeoff`) copied from the run's scratch
+/// into the artifact as `curve/step-NNNNNN/model/` (copied: the scratch keeps them until the
+/// artifact is published, for a build killed before that). Returns each point's step and training
+/// seconds, a timing for the run facts: the artifact's content is the models alone.
+fn copy_curve(scratch: &std::path::Path, out: &std::path::Path) -> Result<Vec<Value>, StageError> {
+    let from = scratch.join(d2rf_models::CURVE_DIR);
+    let Ok(entries) = std::fs::read_dir(&from) else { return Ok(vec![]) };
+    let mut points = Vec::new();
+    for e in entries.filter_map(Result::ok) {
+        let point = e.path().join(d2rf_models::CURVE_POINT);
+        let Some(p) = std::fs::read(&point).ok().and_then(|b| serde_json::from_slice::<Value>(&b).ok()) else { continue };
+        let to = out.join(d2rf_models::CURVE_DIR).join(e.file_name()).join(d2rf_models::MODEL_DIR);
+        d2rf_pipeline::atomic::copy_tree(&e.path().join(d2rf_models::MODEL_DIR), &to).map_err(|e| StageError::io(format!("{} {}", e.action, e.path.display()), e.reason))?;
+        points.push(p);
+    }
+    points.sort_by_key(|p| p["step"].as_u64());
+    Ok(points)
 }
 
 /// The train params: the model's config (checked) and the device's name.
