@@ -30,7 +30,12 @@ fn run_stage(e: &Env, stage: &dyn Stage, params: Value, inputs: &[(&str, &Path)]
 
 /// A synthetic scene (frames + poses + GT) written by the bench worker's scene maker.
 fn scene(e: &Env, dir: &Path, w: u32, h: u32, n: u32) {
-    let req = json!({"params": {"what": "make_scene", "w": w, "h": h, "frames": n, "seed": 1},
+    scene_with_step(e, dir, w, h, n, 0.05);
+}
+
+/// The same, the camera moving `cam_step` sideways per frame.
+fn scene_with_step(e: &Env, dir: &Path, w: u32, h: u32, n: u32, cam_step: f64) {
+    let req = json!({"params": {"what": "make_scene", "w": w, "h": h, "frames": n, "seed": 1, "cam_step": cam_step},
                      "inputs": {}, "files": {}, "out_dir": dir});
     e.env.run_worker("bench_priors", &req, &Progress::hidden(), None).expect("make scene");
 }
@@ -219,6 +224,28 @@ print(float(np.mean(np.abs(1/np.clip(s*d+t, 1e-6, None) - z) / z)))"#,
     let inv = py(&e, "import sys,cv2; a=cv2.imread(sys.argv[1],0); b=cv2.imread(sys.argv[2],0); print(bool(((a.astype(int)+b)==255).all()))",
         &[masks.join("masks/000001.png").to_str().unwrap(), masks.join("colmap_masks/000001.png.png").to_str().unwrap()]);
     assert_eq!(inv, "True", "COLMAP masks are the inverse");
+}
+
+/// Classical depth leaves out the neighbours past `max_parallax_px` of median parallax, never the
+/// nearest on either side, and says which in its summary; 0 keeps every neighbour.
+#[test]
+fn classical_depth_leaves_out_the_neighbours_past_its_parallax_limit() {
+    let Some(e) = env() else { return };
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    // 0.3 per frame: about 10 px of parallax per frame at this width, so ±2 and farther are past 8.
+    scene_with_step(&e, &sc, 128, 72, 6, 0.3);
+    let left_out = |params: Value| -> Value {
+        let out = t.path().join(format!("depth-{}", params["max_parallax_px"]));
+        run_stage(&e, &Depth, params, &[("frames", &sc), ("sfm", &sc)], &[], &out).expect("classical depth");
+        let s: Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        s["beyond_parallax"].clone()
+    };
+    let capped = left_out(json!({"max_parallax_px": 8.0}));
+    // Offsets 1, 2, 4: frame 2's neighbours are 0, 1, 3, 4; frame 1's 0, 2, 3, 5.
+    assert_eq!(capped["000002"], json!([0, 4]), "{capped}");
+    assert_eq!(capped["000001"], json!([3, 5]), "{capped}");
+    assert_eq!(left_out(json!({"max_parallax_px": 0.0})), json!({}));
 }
 
 #[test]

@@ -46,7 +46,8 @@ def run(request):
     if what == "make_scene":
         from .common.synth import make_scene
         return make_scene(out, n=int(p.get("frames", 8)), w=int(p.get("w", 192)), h=int(p.get("h", 108)),
-                          seed=int(p.get("seed", 0)), blur=float(p.get("blur", 1.5)))
+                          seed=int(p.get("seed", 0)), blur=float(p.get("blur", 1.5)),
+                          cam_step=float(p.get("cam_step", 0.05)))
     DIS.update(p["dis_defaults"])
     fn = {"flow": bench_flow, "depth": bench_depth, "masks": bench_masks, "suite": bench_suite,
           "poses_baseline": pycolmap_defaults}.get(what)

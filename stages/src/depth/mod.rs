@@ -6,7 +6,8 @@
 //!   model's metadata, else MiDaS defaults (long side 384, multiple of 32, ImageNet mean/std, RGB, NCHW;
 //!   output = relative inverse depth). Depth-Anything: `onnx.input_size=518, onnx.multiple_of=14`.
 //! * `method = classical` (no model): multi-view triangulation of dense DIS flow against the SfM poses
-//!   at the frame offsets ±`offsets` (default 1, 2, 4, 8: the far ones give the baseline),
+//!   at the frame offsets ±`offsets` (default 1, 2, 4, 8: the far ones give the baseline; those past
+//!   `max_parallax_px` of median parallax left out, as an orbiting camera's far views),
 //!   forward-backward checked, weighted by parallax² and epipolar residual, fused (gated around the
 //!   weighted median), with pixels the multi-view check finds moving left out and filled from their
 //!   surroundings, and hole-filled edge-aware from the image; for sideways baselines with enough
@@ -70,6 +71,11 @@ pub struct DepthParams {
     pub keep_confident: f64,
     /// Neighbour offsets (both sides) triangulated against; empty = 1..=neighbors.
     pub offsets: Vec<u32>,
+    /// classical: a neighbour whose median parallax (px of flow the depth induces, at 192 px width,
+    /// scaled with the width) exceeds this is left out of the frame, the nearest one on each side
+    /// kept: far views of a camera that orbits see the scene from another side and their flow
+    /// fails. 0 = no limit.
+    pub max_parallax_px: f64,
     /// Leave pixels the multi-view check finds moving out of the triangulation (they are filled).
     pub exclude_moving: bool,
     pub motion_noise_k: f64,
@@ -135,6 +141,7 @@ impl Default for DepthParams {
             temporal_tolerance: 0.3,
             keep_confident: 1.0,
             offsets: vec![1, 2, 4, 8],
+            max_parallax_px: 8.0,
             exclude_moving: true,
             motion_noise_k: 4.0,
             motion_min_px: 0.3,
@@ -194,6 +201,9 @@ impl StageParams for DepthParams {
         }
         if !(self.fuse_quantile.is_finite() && self.fuse_quantile <= 1.0) {
             return bad(format!("fuse_quantile must be in [0, 1] (< 0 = weighted mean), got {}", self.fuse_quantile));
+        }
+        if !(self.max_parallax_px.is_finite() && self.max_parallax_px >= 0.0) {
+            return bad(format!("max_parallax_px must be ≥ 0 (0 = no limit), got {}", self.max_parallax_px));
         }
         if !(self.median_px.is_finite() && (0.0..=50.0).contains(&self.median_px)) {
             return bad(format!("median_px must be in [0, 50] (0 = off), got {}", self.median_px));

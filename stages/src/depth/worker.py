@@ -110,6 +110,25 @@ def temporal_fuse(disps, movings, keeps, cams, offsets, tol):
     return out
 
 
+def within_parallax(i, obs, max_px):
+    """The neighbours whose median parallax is at most ``max_px``, and the frames of those left out.
+    A neighbour's parallax is predicted from geometry, not from its own flow (which may have failed):
+    its leverage (px of flow per unit inverse depth) times the inverse depth the nearest neighbour
+    on each side triangulates, its median over the frame. The nearest ones are always kept. Past a
+    few px the views see the scene from another side (occlusions, foreshortening, a rotation that
+    carries the texture off) and their flow fails more than their baseline gains: an orbiting
+    camera reaches tens of px within eight frames."""
+    nearest = {min((abs(o["j"] - i), k) for k, o in enumerate(obs) if o["future"] == side)[1]
+               for side in (True, False) if any(o["future"] == side for o in obs)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # pixels no nearest neighbour triangulates
+        rho = np.nanmedian(np.stack([np.where(obs[k]["ok"] & (obs[k]["rho"] > 0), obs[k]["rho"], np.nan)
+                                     for k in nearest]), 0)
+        par = [float(np.nanmedian(o["lever"] * rho)) for o in obs]
+    keep = [k in nearest or not p > max_px for k, p in enumerate(par)]
+    return [o for o, k in zip(obs, keep) if k], sorted(o["j"] for o, k in zip(obs, keep) if not k)
+
+
 def classical_depth(imgs, cams, params, threads=0, on_done=None):
     """Disparity and confidence for every frame from flow triangulation; returns (disps, confs, stats)."""
     n = len(imgs)
@@ -138,9 +157,16 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     s_fill_conf = float(params["stereo_fill_confidence"])
     fuse_q = float(params["fuse_quantile"])
 
+    max_par = float(params["max_parallax_px"]) * w / 192.0
+    capped = {}
+
     def one(i):
         obs = [observe(i, j, flows, cams) for j in neighbours(i, n, offsets)]
         obs = [o for o in obs if o is not None]
+        if max_par > 0 and obs:
+            obs, far = within_parallax(i, obs, max_par)
+            if far:
+                capped[i] = far
         if not obs:
             flows.done(i)
             return None, None, 0.0, None, None
@@ -271,7 +297,12 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
         keeps = [np.logical_or(m, s) if m is not None and s is not None else (m if s is None else s)
                  for m, s in ((r[3], r[4]) for r in raw)]
         out_d = [np.clip(d, lo, hi) for d in temporal_fuse(out_d, movings, keeps, cams, t_offsets, t_tol)]
-    return out_d, out_c, {"coverage": float(np.mean(cover)), "disparity_range": [float(lo), float(hi)]}
+    stats = {"coverage": float(np.mean(cover)), "disparity_range": [float(lo), float(hi)],
+             "beyond_parallax": {f"{i:06d}": js for i, js in sorted(capped.items())}}
+    if capped:
+        log(f"{STAGE}: {len(capped)} of {n} frames left out neighbours past {max_par:.1f} px of median parallax "
+            f"(depth.max_parallax_px)")
+    return out_d, out_c, stats
 
 
 def run(request):
