@@ -49,7 +49,7 @@ pub use data::{Dataset, Frame};
 pub use error::{Error, Result};
 pub use field::{DensityActivation, Field, MlpConfig, PlaneConfig, Representation};
 pub use kernel::{FixedLens, KernelConfig, KernelKind, LensFit};
-pub use train::{canonical_log, export, latest_checkpoint, scene_normalization, train, ModelMeta, TrainProgress, TrainSummary, CURVE_DIR, CURVE_POINT, LOG_FILE, MODEL_DIR};
+pub use train::{canonical_log, curve_point_dir, export, latest_checkpoint, scene_normalization, train, ModelMeta, TrainProgress, TrainSummary, CURVE_DIR, CURVE_POINT, LOG_FILE, MODEL_DIR};
 pub use trained::{RenderOutput, TrainedModel};
 
 /// Re-exported so callers need not depend on candle to pick a device.

@@ -148,8 +148,7 @@ fn train_and_score(a: &BenchTradeoffArgs, name: &str, scene: &Path, run: &Run, p
     let mut kept: Vec<(PathBuf, usize, f64)> = Vec::new();
     for p in facts["curve"].as_array().into_iter().flatten() {
         let step = p["step"].as_u64().unwrap_or(0) as usize;
-        let dir = train.join(d2rf_models::CURVE_DIR).join(format!("step-{step:06}"));
-        kept.push((dir, step + fit_steps, p["seconds"].as_f64().unwrap_or(f64::NAN) + lens_s));
+        kept.push((d2rf_models::curve_point_dir(&train, step), step + fit_steps, p["seconds"].as_f64().unwrap_or(f64::NAN) + lens_s));
     }
     kept.sort_by_key(|k| k.1);
     kept.push((train.clone(), total_steps, facts["seconds"].as_f64().unwrap_or(f64::NAN)));
@@ -208,15 +207,20 @@ fn within(points: &[Point], db: f64) -> Option<Point> {
     points.iter().copied().find(|p| p.psnr >= last.psnr - db)
 }
 
+/// The rows' scenes, each once, in the order they first appear.
+fn scenes_of(rows: &[Value]) -> Vec<&str> {
+    let mut scenes: Vec<&str> = Vec::new();
+    for s in rows.iter().filter_map(|r| r["scene"].as_str()) {
+        if !scenes.contains(&s) {
+            scenes.push(s);
+        }
+    }
+    scenes
+}
+
 fn table(rows: &[Value]) -> String {
     let mut out = String::from("| scene | half | run | final PSNR | SSIM | seconds | within 0.5 dB at | on the front |\n|---|---|---|---|---|---|---|---|\n");
-    let scenes: Vec<&str> = rows.iter().filter_map(|r| r["scene"].as_str()).fold(Vec::new(), |mut v, s| {
-        if !v.contains(&s) {
-            v.push(s);
-        }
-        v
-    });
-    for scene in scenes {
+    for scene in scenes_of(rows) {
         let of_scene: Vec<&Value> = rows.iter().filter(|r| r["scene"] == scene).collect();
         let all: Vec<Point> = of_scene.iter().flat_map(|r| points_of(r)).collect();
         let front = pareto(&all);
@@ -240,18 +244,10 @@ const COLORS: [&str; 6] = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e"
 /// Every scene's runs as lines of PSNR against seconds, the front dashed in black, one chart per
 /// scene stacked in one SVG.
 fn plot(rows: &[Value]) -> String {
-    let mut scenes: Vec<&str> = Vec::new();
-    for r in rows {
-        if let Some(s) = r["scene"].as_str() {
-            if !scenes.contains(&s) {
-                scenes.push(s);
-            }
-        }
-    }
-    let charts: Vec<String> = scenes
-        .iter()
+    let charts: Vec<String> = scenes_of(rows)
+        .into_iter()
         .map(|scene| {
-            let of_scene: Vec<&Value> = rows.iter().filter(|r| r["scene"] == *scene).collect();
+            let of_scene: Vec<&Value> = rows.iter().filter(|r| r["scene"] == scene).collect();
             let mut series: Vec<Series> = of_scene
                 .iter()
                 .enumerate()
@@ -279,6 +275,8 @@ mod tests {
         let pts = [p(10.0, 20.0), p(20.0, 19.0), p(30.0, 24.0), p(5.0, 18.0), p(40.0, 23.9), p(30.0, 22.0)];
         let front: Vec<(f64, f64)> = pareto(&pts).iter().map(|q| (q.seconds, q.psnr)).collect();
         assert_eq!(front, [(5.0, 18.0), (10.0, 20.0), (30.0, 24.0)]);
+        let rows = [json!({"scene": "b"}), json!({"scene": "a"}), json!({"scene": "b"})];
+        assert_eq!(scenes_of(&rows), ["b", "a"]);
     }
 
     #[test]

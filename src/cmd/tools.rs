@@ -166,14 +166,13 @@ const SMOKE_WARNING: &str = "this run used --preset smoke, which is for tests: i
 
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     let mut run_scores = None;
-    let mut run_notes: Vec<String> = Vec::new();
     let mut preset = None;
     let (renders, gt, masks) = match (&a.workspace, &a.renders) {
         (Some(ws), None) => {
             let w = super::open_workspace(ws)?;
             preset = w.read_plan().map(|p| p.preset);
             let artifact = |stage: &str| w.pointer(stage).map(|p| w.artifact_dir(&p));
-            let scores = d2rf_measure::eval::run::evaluate_run(&artifact, &a.gt)?;
+            let mut scores = d2rf_measure::eval::run::evaluate_run(&artifact, &a.gt)?;
             if w.pointer("train").is_none() {
                 // Nothing to render yet: the priors' scores are all there is.
                 if a.json {
@@ -189,13 +188,11 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
                 return Err(UsageError(format!("{}: not a synth scene (no test_cameras.json)", a.gt.display())).into());
             }
             let out = a.out.clone().unwrap_or_else(|| ws.join("eval").join("renders"));
-            let cams = test_cameras_in_run(&w, &cams, &a.gt, &mut run_notes)?;
+            let cams = test_cameras_in_run(&w, &cams, &a.gt, &mut scores.notes)?;
             let progress = ProgressSet::new(!a.json);
             let bar = progress.stage("render");
             d2rf_stages::render::render_cameras(&train, &cams, &out, 4096, "cpu", &bar).context("rendering the test cameras")?;
             bar.finish();
-            let mut scores = scores;
-            scores.notes.extend(run_notes);
             run_scores = Some(scores);
             (out, a.gt.join("gt/right_sharp"), Some(a.gt.join("gt/masks_right")))
         }

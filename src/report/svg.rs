@@ -163,7 +163,6 @@ impl LineChart<'_> {
     }
 }
 
-/// A camera seen from above: its centre and viewing direction in the plot's plane, and its time.
 /// SVG charts one above the other in one SVG (each keeps its own size).
 pub fn stack(charts: &[String]) -> String {
     let mut out = format!(r#"<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {W} {h}" width="{W}" height="{h}">"#, h = H * charts.len() as f64);
@@ -174,6 +173,7 @@ pub fn stack(charts: &[String]) -> String {
     out
 }
 
+/// A camera seen from above: its centre and viewing direction in the plot's plane, and its time.
 pub struct CameraMark {
     pub at: (f64, f64),
     pub dir: (f64, f64),

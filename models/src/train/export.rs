@@ -12,7 +12,7 @@ use crate::config::TrainConfig;
 use crate::error::{io_err, Result};
 
 use super::trainer::Trainer;
-use super::{CURVE_DIR, CURVE_POINT, FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
+use super::{CURVE_POINT, FORMAT_VERSION, MODEL_DIR, MODEL_META, MODEL_WEIGHTS};
 
 /// What the model directory's `model.json` holds.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -39,7 +39,7 @@ pub(super) fn write_model(run_dir: &Path, t: &Trainer, step: usize) -> Result<Pa
 /// One point of the training curve (`curve_every`): the model at `step` of the fields' run in
 /// `run_dir/curve/step-NNNNNN/model/`, and the seconds that run had trained in `point.json`.
 pub(super) fn write_curve_point(run_dir: &Path, t: &Trainer, step: usize, seconds: f64) -> Result<()> {
-    let dir = run_dir.join(CURVE_DIR).join(format!("step-{step:06}"));
+    let dir = super::curve_point_dir(run_dir, step);
     write_model_to(&dir.join(MODEL_DIR), t, step)?;
     write_atomic(&dir.join(CURVE_POINT), &serde_json::to_vec_pretty(&serde_json::json!({"step": step, "seconds": seconds}))?)?;
     Ok(())

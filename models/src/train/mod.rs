@@ -59,6 +59,11 @@ pub const MODEL_DIR: &str = "model";
 /// `curve_every`'s models, one folder per step (`step-000500/model/`, `point.json`).
 pub const CURVE_DIR: &str = "curve";
 pub const CURVE_POINT: &str = "point.json";
+
+/// The folder of the curve point at `step` under `dir` (a run directory or a train artifact).
+pub fn curve_point_dir(dir: &Path, step: usize) -> PathBuf {
+    dir.join(CURVE_DIR).join(format!("step-{step:06}"))
+}
 /// Where `kernel.lens_fit`'s own run lives inside a run directory.
 pub const LENS_FIT_DIR: &str = "lens-fit";
 pub const MODEL_WEIGHTS: &str = "model.safetensors";
