@@ -145,9 +145,12 @@ pub struct BenchSuiteArgs {
     /// Only these scenes (repeatable).
     #[arg(long = "scene", value_name = "NAME")]
     pub scenes: Vec<String>,
-    /// The stages to measure: flow, depth, masks, poses (the sfm stage's whole ladder: minutes a scene), analyze (its measurements and decisions from ground-truth inputs).
+    /// The stages to measure: flow, depth, masks, poses (the sfm stage's whole ladder: minutes a scene), analyze (its measurements and decisions from ground-truth inputs), model (whole runs trained and scored on a few scenes: the named ones, else four of the check half; minutes to hours).
     #[arg(long, value_delimiter = ',', default_value = "flow,depth,masks")]
     pub stages: Vec<String>,
+    /// The preset the model stage trains with.
+    #[arg(long, default_value = "fast")]
+    pub preset: String,
     /// Plan overrides for the measured stages (STAGE.KEY=VALUE), over the `fast` preset.
     #[arg(long = "set", value_name = "STAGE.KEY=VALUE")]
     pub set: Vec<String>,

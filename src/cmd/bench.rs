@@ -127,14 +127,29 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     let params = json!({"flow": plan.stage_params("flow"), "depth": plan.stage_params("depth"), "masks": plan.stage_params("masks"), "sfm": plan.stage_params("sfm"), "analyze": plan.stage_params("analyze")});
     let env = d2rf_stages::open_python(true)?;
     let progress = d2rf_pipeline::ProgressSet::new(!a.json);
+    // The model trains on a few scenes (named ones, else the default ones of the half); the
+    // other stages measure every selected scene.
+    let model = a.stages.iter().any(|s| s == "model");
+    let model_scenes: Vec<_> = scenes.iter().filter(|s| !a.scenes.is_empty() || super::bench_suite_model::DEFAULT_SCENES.contains(&s.name.as_str())).cloned().collect();
+    let priors = a.stages.iter().any(|s| s != "model");
+    let measured = if priors { scenes.clone() } else { model_scenes.clone() };
     let bar = progress.stage("synth");
-    let dirs = bench_suite::prepare_scenes(&scenes, &a.dir, &bar)?;
+    let dirs = bench_suite::prepare_scenes(&measured, &a.dir, &bar)?;
+    let twins = if model { super::bench_suite_model::prepare_twins(&model_scenes, &a.dir, &bar)? } else { Vec::new() };
     bar.finish();
     let bar = progress.stage("bench");
     let t0 = Instant::now();
-    let rows = bench_suite::run(&env, &scenes, &dirs, &a.stages, &params, &a.dir, &bar)?;
+    let rows = bench_suite::run(&env, &measured, &dirs, &a.stages, &params, &a.dir, &bar)?;
     bar.finish();
+    let mut model_rows = Vec::new();
+    for (scene, twin) in model_scenes.iter().zip(&twins) {
+        let dir = &dirs[measured.iter().position(|s| s.name == scene.name).expect("a model scene is measured")];
+        model_rows.push(super::bench_suite_model::scene_row(scene, dir, twin.as_deref(), &a.preset, &a.set, &a.dir.join("model")));
+    }
     let mut cmd = format!("d2rf bench suite --half {} --stages {}", a.half, a.stages.join(","));
+    if model && a.preset != "fast" {
+        cmd.push_str(&format!(" --preset {}", a.preset));
+    }
     for s in &a.scenes {
         cmd.push_str(&format!(" --scene {s}"));
     }
@@ -148,12 +163,16 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
         std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         if a.set.is_empty() { String::new() } else { "; the stages' default params with the overrides in the command".into() },
     );
-    let sections = bench_suite::report(&rows, &header);
+    let mut sections = bench_suite::report(&rows, &header);
+    if model {
+        let how = format!("{header} Each run is `d2rf pipeline run` with the `{}` preset and the scene's own cameras imported (depth, flow, masks and the analyze decisions estimated), scored by `d2rf eval` on the scene's sharp right views; the trivial answer scores each input frame as the novel view at its time; the oracle is the same run on the scene's sharp twin; \"of the oracle's gain\" is (full − no-defocus) / (oracle − no-defocus).", a.preset);
+        sections.push(("model", super::bench_suite_model::section(&model_rows, &how)));
+    }
     if a.results.as_os_str() != "-" {
         bench_suite::write_results(&a.results, "## Held-out suite", &sections.iter().map(|(k, v)| (format!("suite:{k}"), v.clone())).collect::<Vec<_>>()).with_context(|| format!("writing {}", a.results.display()))?;
     }
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json!({"rows": rows, "params": params}))?);
+        println!("{}", serde_json::to_string_pretty(&json!({"rows": rows, "model": model_rows, "params": params}))?);
     } else {
         for (_, md) in &sections {
             println!("{md}");

@@ -12,6 +12,7 @@ use crate::cli::{BenchCmd, CacheCmd, Cli, Command, PipelineCmd, PlanArgs, StageC
 mod bench;
 mod bench_scaling;
 mod bench_step;
+mod bench_suite_model;
 mod bench_tradeoff;
 mod cache;
 mod completions;

@@ -15,7 +15,7 @@ use serde_json::{json, Value};
 use crate::synth::{self, BenchScene, BenchSuite, SuiteHalf};
 
 /// The stages `bench suite` measures.
-pub const STAGES: [&str; 5] = ["flow", "depth", "masks", "poses", "analyze"];
+pub const STAGES: [&str; 6] = ["flow", "depth", "masks", "poses", "analyze", "model"];
 
 /// Where each suite scene is generated: `dir/scenes/<name>`, regenerated only when its options
 /// changed (the PNG frames and ground truth are all the benches read; no video is encoded).
