@@ -226,6 +226,41 @@ print(float(np.mean(np.abs(1/np.clip(s*d+t, 1e-6, None) - z) / z)))"#,
     assert_eq!(inv, "True", "COLMAP masks are the inverse");
 }
 
+/// The multi-view threshold grows with the parallax towards each neighbour (`multiview_rel`): on a
+/// scene whose flow errors grow with the displacement, static surfaces stop showing up as moving
+/// while the movers stay caught.
+#[test]
+fn masks_multiview_threshold_grows_with_the_parallax() {
+    let Some(e) = env() else { return };
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    scene(&e, &sc, 128, 72, 6);
+    let (flow, depth) = (t.path().join("flow"), t.path().join("depth"));
+    run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[], &flow).expect("flow");
+    run_stage(&e, &Depth, json!({}), &[("frames", &sc), ("sfm", &sc)], &[], &depth).expect("depth");
+    // (false positives: the fraction of the image marked moving outside the truth; recall)
+    let score = |rel: f64| -> (f64, f64) {
+        let out = t.path().join(format!("masks-{rel}"));
+        run_stage(&e, &Masks, json!({"multiview_rel": rel}), &[("frames", &sc), ("flow", &flow), ("sfm", &sc), ("depth", &depth)], &[], &out).expect("masks");
+        let r = py(&e, r#"
+import sys, cv2, numpy as np
+fp, rec = [], []
+for i in range(6):
+    gt = cv2.imread(f"{sys.argv[1]}/gt/masks_left/{i:06d}.png", 0) > 127
+    pm = cv2.imread(f"{sys.argv[2]}/masks/{i:06d}.png", 0) > 127
+    fp.append((pm & ~gt).mean()); rec.append((pm & gt).sum() / max(gt.sum(), 1))
+print(np.mean(fp), np.mean(rec))"#, &[sc.to_str().unwrap(), out.to_str().unwrap()]);
+        let v: Vec<f64> = r.split_whitespace().map(|x| x.parse().unwrap()).collect();
+        (v[0], v[1])
+    };
+    let (fp0, rec0) = score(0.0);
+    let (fp, rec) = score(0.1);
+    assert!(fp < 0.85 * fp0, "false positives {fp} with the parallax term, {fp0} without");
+    assert!(rec > rec0 - 0.03 && rec > 0.9, "recall {rec} with the parallax term, {rec0} without");
+    let msg = err_text(run_stage(&e, &Masks, json!({"multiview_rel": -0.1}), &[("frames", &sc)], &[], &t.path().join("bad")));
+    assert!(msg.contains("multiview_rel"), "{msg}");
+}
+
 /// Classical depth leaves out the neighbours past `max_parallax_px` of median parallax, never the
 /// nearest on either side, and says which in its summary; 0 keeps every neighbour.
 #[test]

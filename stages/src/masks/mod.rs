@@ -9,7 +9,8 @@
 //! flows itself with DIS): the flow to each neighbour is triangulated against the poses and a static
 //! point must give one inverse depth from all of them; motion along the epipolar lines (a sideways
 //! object and a sideways camera), which the two-frame checks cannot see, shows up at the far
-//! neighbours (see `common/multiview.py`). The score map is smoothed edge-aware with the frame as the
+//! neighbours (see `common/multiview.py`); its threshold grows with the parallax towards each
+//! neighbour (`multiview_rel`), as flow errors do. The score map is smoothed edge-aware with the frame as the
 //! guide (`refine_lambda`, fast global smoother) before the threshold, which snaps the masks to edges.
 //! Writes `masks/000000.png` (255 = moving), `colmap_masks/<frame file>.png` (COLMAP's convention:
 //! 0 = ignore features, so moving = 0), `preview/000000.png`, `summary.json` (`moving_fraction` = mean
@@ -91,9 +92,11 @@ pub struct MasksParams {
     pub previews: bool,
     /// Frame offsets (both sides) of the multi-view evidence; empty = off.
     pub multiview_offsets: Vec<u32>,
-    /// Multi-view disagreement threshold: max(multiview_min_px, multiview_noise_k · robust spread).
+    /// Multi-view disagreement threshold: max(multiview_min_px, multiview_noise_k · robust spread)
+    /// + multiview_rel · the parallax (px) towards the neighbour.
     pub multiview_noise_k: f64,
     pub multiview_min_px: f64,
+    pub multiview_rel: f64,
     /// DIS settings of the multi-view flows.
     pub dis: DisParams,
     /// Also use the two-frame evidence on the flow artifact (Sampson, range, rigid residual).
@@ -124,6 +127,7 @@ impl Default for MasksParams {
             multiview_offsets: vec![1, 2, 4, 8],
             multiview_noise_k: 4.0,
             multiview_min_px: 0.3,
+            multiview_rel: 0.1,
             dis: DisParams::default(),
             pair_evidence: true,
             refine_lambda: 200.0,
@@ -163,8 +167,10 @@ impl StageParams for MasksParams {
                 return bad(format!("{k} must be > 0, got {v}"));
             }
         }
-        if !(self.refine_lambda.is_finite() && self.refine_lambda >= 0.0) {
-            return bad(format!("refine_lambda must be ≥ 0, got {}", self.refine_lambda));
+        for (k, v) in [("refine_lambda", self.refine_lambda), ("multiview_rel", self.multiview_rel)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("{k} must be ≥ 0, got {v}"));
+            }
         }
         self.dis.validate("masks")?;
         Ok(())
@@ -197,7 +203,7 @@ impl Stage for Masks {
         "masks"
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "flow", "sfm", "depth"]

@@ -16,7 +16,8 @@ For frame i and each neighbour j = i±1 with a flow (flow artifact) and a pose (
    Multi-view evidence (frames ±``multiview_offsets``; flows computed here with DIS):
    the flow to every such neighbour is triangulated against the poses; a static point gives one
    inverse depth from all of them (common.multiview.motion_score: disagreement with the weighted
-   median, min over past/future sides, fused depth behind the camera). It sees motion along the
+   median, min over past/future sides, fused depth behind the camera; the threshold grows by
+   ``multiview_rel`` × the parallax towards each neighbour). It sees motion along the
    epipolar lines that the two-frame checks cannot; max-combined with them (``pair_evidence``).
    The score map is smoothed edge-aware with the frame as guide (``refine_lambda``, FGS).
 3. score > 1, then morphological cleaning: opening (disk ``open_radius``), components smaller than
@@ -260,7 +261,7 @@ def run(request):
         if mv is not None and cams.registered[i]:
             obs = [observe(i, j, mv, cams) for j in neighbours(i, n, offsets) if cams.registered[j]]
             s_mv, _ = motion_score(obs, (h, w), float(p["multiview_noise_k"]),
-                                   float(p["multiview_min_px"]))
+                                   float(p["multiview_min_px"]), rel=float(p["multiview_rel"]))
             score = np.maximum(score, s_mv)
             infos.append({"multiview": [o["j"] for o in obs if o is not None]})
         for j, kind in ((i + 1, "fwd"), (i - 1, "bwd")):

@@ -8,7 +8,8 @@ camera) — its disagreement grows with the baseline, so the far neighbours carr
 
 - fused ρ* = leverage²-weighted median over the neighbours (robust to a minority of bad views);
 - per neighbour, the disagreement in pixels of flow: e_j = sqrt((|ρ_j − ρ*|·lever_j)² + resid_j²),
-  normalised by max(min_px, noise_k · robust spread of e_j over the frame);
+  normalised by max(min_px, noise_k · robust spread of e_j over the frame) + rel · ρ*·lever_j (the
+  parallax in px: flow errors grow with the displacement);
 - a pixel occluded in some neighbours (swept over by a moving object) disagrees only on one side
   (past or future), a moving pixel on both: the score is the minimum over the two sides of the
   maximum over that side's neighbours (one side only at the clip's ends);
@@ -98,8 +99,11 @@ def weighted_median(vals, wts):
     return weighted_quantile(vals, wts, 0.5)
 
 
-def motion_score(obs, shape, noise_k=4.0, min_px=0.3, sigma_flow=0.3, range_k=3.0):
-    """Motion score (> 1 = moving) and the fused ρ* (NaN where no view) from a frame's observations."""
+def motion_score(obs, shape, noise_k=4.0, min_px=0.3, sigma_flow=0.3, range_k=3.0, rel=0.0):
+    """Motion score (> 1 = moving) and the fused ρ* (NaN where no view) from a frame's observations.
+    ``rel`` adds rel · (the fused depth's parallax towards each neighbour, px) to that neighbour's
+    threshold: flow errors grow with the displacement, so near surfaces seen from far neighbours
+    need a larger disagreement to count as motion."""
     h, w = shape
     obs = [o for o in obs if o is not None]
     if not obs:
@@ -114,7 +118,7 @@ def motion_score(obs, shape, noise_k=4.0, min_px=0.3, sigma_flow=0.3, range_k=3.
         e = np.where(o["ok"] & np.isfinite(e), e, 0.0)
         sel = o["ok"]
         noise = 1.4826 * float(np.median(e[sel])) if sel.any() else min_px
-        s = e / max(min_px, noise_k * noise)
+        s = e / (max(min_px, noise_k * noise) + rel * np.abs(rs) * o["lever"])
         k = o["future"]
         side[k] = s if side[k] is None else np.maximum(side[k], s)
     if side[False] is not None and side[True] is not None:
