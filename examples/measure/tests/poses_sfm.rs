@@ -281,3 +281,42 @@ for i in range(6):
     let a = Cameras::read_poses_bounds(&ex.join("poses_bounds.npy")).unwrap();
     assert_eq!(a.bounds, big.bounds);
 }
+
+/// A frame's depth bounds come from its points seen in three or more images when it has enough of
+/// them: two-view points (single matches, which wrong matches on repetitive textures make) do not
+/// drag the near bound towards the camera; with too few long tracks, every point counts.
+#[test]
+fn depth_bounds_leave_out_two_view_points() {
+    let Some(e) = env() else { return };
+    let code = r#"
+import sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from d2rf_workers.sfm_result import _bounds
+class Track:
+    def __init__(self, n): self.n = n
+    def length(self): return self.n
+class Point:
+    def __init__(self, z, n): self.xyz, self.track = np.array([0.0, 0.0, z]), Track(n)
+class Obs:
+    def __init__(self, i): self.point3D_id = i
+    def has_point3D(self): return True
+class Pose:
+    def matrix(self): return np.hstack([np.eye(3), np.zeros((3, 1))])
+class Image:
+    def __init__(self, ids): self.points2D = [Obs(i) for i in ids]
+    def cam_from_world(self): return Pose()
+class Rec:
+    def __init__(self, pts): self.points3D = dict(enumerate(pts))
+def near(long_tracks):
+    pts = [Point(z, 4) for z in np.linspace(3.0, 13.0, long_tracks)] + [Point(0.1, 2) for _ in range(20)]
+    return _bounds(Rec(pts), Image(range(len(pts))), [])[0]
+print(round(near(60), 3), round(near(10), 3))
+"#;
+    let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
+    let out = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Vec<f64> = String::from_utf8_lossy(&out.stdout).split_whitespace().map(|x| x.parse().unwrap()).collect();
+    assert!(v[0] > 3.0, "near bound {} from 60 long tracks beside 20 two-view points at 0.1", v[0]);
+    assert!(v[1] < 0.2, "near bound {} with only 10 long tracks: every point counts", v[1]);
+}

@@ -35,18 +35,31 @@ def _c2w_gl(image):
     return c2w
 
 
+# Per-frame bounds come from the points seen in at least this many images when the frame has
+# MIN_BOUND_POINTS of them: a point seen in two images only is one match, and wrong matches on
+# repetitive or noisy textures triangulate anywhere in front of the cameras (on a held-out scene
+# every near point was such a pair, and the near bound fell to 3 % of the true nearest depth).
+MIN_BOUND_TRACK = 3
+MIN_BOUND_POINTS = 20
+
+
 def _bounds(rec, image, all_depths):
+    """The 5th and 95th percentiles of the depths of the points the frame sees (as NSFF's
+    save_poses_nerf.py), from its points with long tracks where it has enough of them."""
     P = image.cam_from_world().matrix()
     ids = [p.point3D_id for p in image.points2D if p.has_point3D()]
     if len(ids) >= 1:
         X = np.array([rec.points3D[i].xyz for i in ids])
+        tracks = np.array([rec.points3D[i].track.length() for i in ids])
         z = X @ P[2, :3] + P[2, 3]
+        if (tracks >= MIN_BOUND_TRACK).sum() >= MIN_BOUND_POINTS:
+            z = z[tracks >= MIN_BOUND_TRACK]
     else:
         z = np.array(all_depths)
     z = z[z > 0]
     if len(z) == 0:
         return None
-    return [float(np.percentile(z, 5)), float(np.percentile(z, 95))]  # as NSFF's save_poses_nerf.py
+    return [float(np.percentile(z, 5)), float(np.percentile(z, 95))]
 
 
 def _result_from_reconstruction(rec, frames, scale, out_dir, params, drop=()):
