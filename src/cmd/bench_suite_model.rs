@@ -127,7 +127,8 @@ pub fn section(rows: &[Value], header: &str) -> String {
     let oracle_gain = |r: &Value| Some(num(r, "oracle", "psnr")? - num(r, "no-defocus", "psnr")?);
     let recovered = |r: &Value| {
         let o = oracle_gain(r)?;
-        (o > 0.05).then(|| gain(r).map(|g| g / o)).flatten()
+        // A share of a gain under a quarter dB is noise.
+        (o > 0.25).then(|| gain(r).map(|g| g / o)).flatten()
     };
     let over_trivial = |r: &Value| Some(num(r, "oracle", "psnr").or_else(|| num(r, "full", "psnr"))? - trivial(r)?);
     for r in rows {
@@ -152,8 +153,8 @@ pub fn section(rows: &[Value], header: &str) -> String {
     }
     let forced: Vec<&Value> = rows.iter().filter(|r| result(r, "forced-on").is_some()).collect();
     if !forced.is_empty() {
-        md.push_str("\nWhere the analyze decisions switched something off, the same run with every switch forced on (seconds: all stages' build time; the decisions' time saved and PSNR cost):\n\n");
-        md.push_str("| scene | decisions | s | s forced on | time saved | PSNR | PSNR forced on | PSNR cost |\n|---|---|---|---|---|---|---|---|\n");
+        md.push_str("\nWhere the analyze decisions switched something off, the same run with every switch forced on (seconds: all stages' build time; the time the decisions save, and what forcing everything on changes in PSNR — negative: the skip is better):\n\n");
+        md.push_str("| scene | decisions | s | s forced on | time saved | PSNR | PSNR forced on | forced on − decided |\n|---|---|---|---|---|---|---|---|\n");
         for r in &forced {
             let off: Vec<&str> = SWITCHES.iter().copied().filter(|s| result(r, "full").is_some_and(|f| f["decisions"][s] == "off")).collect();
             let (s, sf) = (num(r, "full", "stage_s"), num(r, "forced-on", "stage_s"));
@@ -226,6 +227,7 @@ mod tests {
             row("blurry", "check", 8.0, 18.0, &[("full", 22.0), ("no-defocus", 20.0), ("oracle", 24.0)]),
             row("strong", "check", 12.0, 16.0, &[("full", 19.0), ("no-defocus", 18.5), ("oracle", 21.0)]),
             row("sharp", "check", 0.0, 19.0, &[("full", 25.0), ("no-defocus", 25.1), ("forced-on", 25.05)]),
+            row("even", "tuning", 6.0, 19.0, &[("full", 20.1), ("no-defocus", 20.0), ("oracle", 20.05)]),
         ];
         let md = section(&rows, "header");
         // blurry: +2.00 of the oracle's +4.00 is 50 %; strong: +0.50 of +2.50 is 20 %.
@@ -236,6 +238,8 @@ mod tests {
         assert!(md.contains("on the sharp scenes: mean -0.10 dB, worst -0.10 dB (sharp)"), "{md}");
         // The sharp scene's skip: 100 s against 200 s forced on, 0.05 dB given up.
         assert!(md.contains("| sharp | blur off | 100 | 200 | 50 % | 25.00 | 25.05 | +0.05 |"), "{md}");
+        // An oracle 0.05 dB above no-defocus leaves no gain to take a share of.
+        assert!(md.contains("| +0.10 | — | +1.05 |"), "{md}");
         assert!(!md.contains("| blurry | blur"), "only runs with a skip are in the decisions table: {md}");
     }
 
