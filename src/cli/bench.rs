@@ -17,7 +17,8 @@ pub enum BenchCmd {
     /// Motion masks: IoU against synth ground truth, seconds per frame, a real clip's masks.
     Masks(BenchPriorsArgs),
     /// The prior stages over the benchmark suite, each beside the plain library baseline on the
-    /// same frames; per scene, and per half the mean and the worst scene. Writes RESULTS.md's suite section.
+    /// same frames, and whole trained runs on a few of its scenes (`--stages model`); per scene,
+    /// and per half the mean and the worst scene. Writes RESULTS.md's suite section.
     Suite(BenchSuiteArgs),
     /// The model: full D²RF, each ablation and the sharp-video oracle on the main synth scene
     /// (the pipeline's own priors, ground-truth camera import), scored on the sharp right views.

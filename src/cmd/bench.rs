@@ -107,7 +107,8 @@ pub fn priors(what: &str, a: BenchPriorsArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// `d2rf bench suite`: the prior stages over the suite, beside their library baselines.
+/// `d2rf bench suite`: the prior stages over the suite, beside their library baselines, and the
+/// model's whole runs on a few of its scenes (`bench_suite_model`).
 pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     use d2rf_measure::bench_suite;
     let half = match a.half.as_str() {
@@ -131,6 +132,9 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     // other stages measure every selected scene.
     let model = a.stages.iter().any(|s| s == "model");
     let model_scenes: Vec<_> = scenes.iter().filter(|s| !a.scenes.is_empty() || super::bench_suite_model::DEFAULT_SCENES.contains(&s.name.as_str())).cloned().collect();
+    if model && model_scenes.is_empty() {
+        return Err(UsageError(format!("--stages model: none of its default scenes ({}) is in this half; name the scenes to train with --scene", super::bench_suite_model::DEFAULT_SCENES.join(", "))).into());
+    }
     let priors = a.stages.iter().any(|s| s != "model");
     let measured = if priors { scenes.clone() } else { model_scenes.clone() };
     let bar = progress.stage("synth");
