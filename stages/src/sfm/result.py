@@ -37,8 +37,8 @@ def _c2w_gl(image):
 
 # Per-frame bounds come from the points seen in at least this many images when the frame has
 # MIN_BOUND_POINTS of them: a point seen in two images only is one match, and wrong matches on
-# repetitive or noisy textures triangulate anywhere in front of the cameras (on a held-out scene
-# every near point was such a pair, and the near bound fell to 3 % of the true nearest depth).
+# repetitive or noisy textures triangulate anywhere in front of the cameras, dragging the near
+# bound towards them.
 MIN_BOUND_TRACK = 3
 MIN_BOUND_POINTS = 20
 
