@@ -29,6 +29,25 @@ pub(super) fn run_d2rf<S: AsRef<std::ffi::OsStr>>(args: &[S], envs: &[(&str, &st
     Ok((String::from_utf8_lossy(&o.stdout).into_owned(), s))
 }
 
+/// `d2rf pipeline run INPUT -w WS --poses POSES --preset PRESET` with the videos off (benches score
+/// renders, not videos), then `extra` arguments; `envs` as for [`run_d2rf`].
+pub(super) fn run_with_cameras(input: &Path, poses: &Path, ws: &Path, preset: &str, extra: &[String], envs: &[(&str, &str)]) -> Result<()> {
+    let path = |p: &Path| p.to_str().map(str::to_string).context("a UTF-8 path");
+    let mut args: Vec<String> = vec!["pipeline".into(), "run".into(), path(input)?, "-w".into(), path(ws)?];
+    args.extend(["--poses".into(), path(poses)?, "--preset".into(), preset.into(), "--set".into(), "render.video_frames=0".into()]);
+    args.extend(extra.iter().cloned());
+    run_d2rf(&args, envs)?;
+    Ok(())
+}
+
+/// `d2rf eval -w WS --gt SCENE --json`: the mean scores of the renders of the scene's test cameras.
+pub(super) fn eval_mean(ws: &Path, scene: &Path, envs: &[(&str, &str)]) -> Result<serde_json::Value> {
+    let path = |p: &Path| p.to_str().map(str::to_string).context("a UTF-8 path");
+    let (out, _) = run_d2rf(&["eval".into(), "-w".into(), path(ws)?, "--gt".into(), path(scene)?, "--json".into()], envs)?;
+    let mut eval: serde_json::Value = serde_json::from_str(&out).context("parsing d2rf eval --json")?;
+    Ok(eval["renders"]["mean"].take())
+}
+
 /// Seconds one run of this binary with `args` takes.
 fn d2rf(args: &[&str]) -> Result<f64> {
     Ok(run_d2rf(args, &[])?.1)
@@ -202,9 +221,12 @@ pub fn poses(a: BenchPosesArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Runs this binary with `args`, single-threaded candle (so variants can run side by side): its stdout.
+/// Single-threaded candle, so `bench model`'s variants can run side by side.
+const SINGLE_THREAD: &[(&str, &str)] = &[("D2RF_THREADS", "1")];
+
+/// Runs this binary with `args`, single-threaded: its stdout.
 fn d2rf_output(args: &[String]) -> Result<String> {
-    Ok(run_d2rf(args, &[("D2RF_THREADS", "1")])?.0)
+    Ok(run_d2rf(args, SINGLE_THREAD)?.0)
 }
 
 pub(super) fn read_json(path: &Path) -> Result<serde_json::Value> {
@@ -216,25 +238,20 @@ pub(super) fn read_json(path: &Path) -> Result<serde_json::Value> {
 fn model_variant(a: &crate::cli::BenchModelArgs, variant: &str, seed: u64, scene: &Path, sharp: &Path) -> Result<serde_json::Value> {
     let ws = a.dir.join(format!("ws-{variant}-seed{seed}"));
     let src = if variant == "oracle" { sharp } else { scene };
-    let path = |p: &Path| p.to_str().map(str::to_string).context("a UTF-8 path");
-    let mut args: Vec<String> = vec!["pipeline".into(), "run".into(), path(&src.join("video.mp4"))?, "-w".into(), path(&ws)?];
-    args.extend(["--poses".into(), path(&src.join("transforms.json"))?, "--preset".into(), a.preset.clone()]);
-    args.extend(["--set".into(), "render.video_frames=0".into(), "--set".into(), format!("train.seed={seed}")]);
+    let mut extra: Vec<String> = vec!["--set".into(), format!("train.seed={seed}")];
     if !matches!(variant, "full" | "oracle") {
-        args.extend(["--ablation".into(), variant.to_string()]);
+        extra.extend(["--ablation".into(), variant.to_string()]);
     }
     for s in &a.set {
-        args.extend(["--set".into(), s.clone()]);
+        extra.extend(["--set".into(), s.clone()]);
     }
-    d2rf_output(&args)?;
+    run_with_cameras(&src.join("video.mp4"), &src.join("transforms.json"), &ws, &a.preset, &extra, SINGLE_THREAD)?;
     // The oracle is scored against the same sharp right views as every other variant.
-    let eval = d2rf_output(&["eval".into(), "-w".into(), path(&ws)?, "--gt".into(), path(scene)?, "--json".into()])?;
-    let eval: serde_json::Value = serde_json::from_str(&eval).context("parsing d2rf eval --json")?;
+    let m = eval_mean(&ws, scene, SINGLE_THREAD)?;
     let train = read_json(&super::tools::current_artifact(&ws, "train")?.join("summary.json"))?;
     // Timings are the builds' run facts, in the manifests.
     let train_run = read_json(&super::tools::current_artifact(&ws, "train")?.join("manifest.json"))?["run"].take();
     let render_run = read_json(&super::tools::current_artifact(&ws, "render")?.join("manifest.json"))?["run"].take();
-    let m = &eval["renders"]["mean"];
     Ok(json!({
         "variant": variant, "seed": seed,
         "psnr": m["psnr"], "ssim": m["ssim"], "psnr_dynamic": m["psnr_dynamic"], "ssim_dynamic": m["ssim_dynamic"],

@@ -13,10 +13,10 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use serde_json::{json, Value};
 
-use super::bench::{read_json, run_d2rf};
+use super::bench::{eval_mean, read_json, run_with_cameras};
 use d2rf_measure::synth::BenchScene;
 
 /// The scenes trained when none are named: one sharp and static, two defocused (one handheld with
@@ -70,14 +70,8 @@ pub fn scene_row(scene: &BenchScene, dir: &Path, twin: Option<&Path>, preset: &s
 /// One pipeline run of `src`'s frames with its cameras imported, scored against `scene`'s sharp
 /// right views: PSNR/SSIM, the analyze decisions, training seconds and all stages' seconds.
 fn train_and_score(src: &Path, scene: &Path, ws: &Path, preset: &str, extra: &[String]) -> Result<Value> {
-    let path = |p: &Path| p.to_str().map(str::to_string).context("a UTF-8 path");
-    let mut args: Vec<String> = vec!["pipeline".into(), "run".into(), path(&src.join("frames"))?, "-w".into(), path(ws)?];
-    args.extend(["--poses".into(), path(&src.join("transforms.json"))?, "--preset".into(), preset.into(), "--set".into(), "render.video_frames=0".into()]);
-    args.extend(extra.iter().cloned());
-    run_d2rf(&args, &[])?;
-    let (eval, _) = run_d2rf(&["eval".into(), "-w".into(), path(ws)?, "--gt".into(), path(scene)?, "--json".into()], &[])?;
-    let eval: Value = serde_json::from_str(&eval).context("parsing d2rf eval --json")?;
-    let m = &eval["renders"]["mean"];
+    run_with_cameras(&src.join("frames"), &src.join("transforms.json"), ws, preset, extra, &[])?;
+    let m = eval_mean(ws, scene, &[])?;
     let decisions = d2rf_stages::analyze::Decisions::read(&super::tools::current_artifact(ws, "analyze")?)?;
     let decided: serde_json::Map<String, Value> = decisions.all.iter().map(|d| (d.name.clone(), json!(d.value))).collect();
     let train = read_json(&super::tools::current_artifact(ws, "train")?.join("manifest.json"))?;
@@ -119,9 +113,11 @@ pub fn section(rows: &[Value], header: &str) -> String {
     let mut md = format!("### model: novel-view PSNR dB / SSIM (higher is better)\n\n{header}\n\n");
     md.push_str("| scene | half | size | CoC px | decisions | trivial | no-defocus | full | oracle | full − no-defocus | of the oracle's gain | oracle − trivial |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     let trivial = |r: &Value| r["trivial"]["psnr"].as_f64();
+    // PSNR / SSIM; "failed" for a variant that ran and failed, "—" for one not run.
     let both = |r: &Value, v: &str| match (num(r, v, "psnr"), num(r, v, "ssim")) {
         (Some(p), Some(s)) => format!("{p:.2} / {s:.3}"),
-        _ => result(r, v).map_or_else(|| if r["runs"].as_array().is_some_and(|a| a.iter().any(|x| x["variant"] == v)) { "failed".into() } else { "—".into() }, |_| "—".into()),
+        _ if result(r, v).is_none() && r["runs"].as_array().is_some_and(|a| a.iter().any(|x| x["variant"] == v)) => "failed".into(),
+        _ => "—".into(),
     };
     let gain = |r: &Value| Some(num(r, "full", "psnr")? - num(r, "no-defocus", "psnr")?);
     let oracle_gain = |r: &Value| Some(num(r, "oracle", "psnr")? - num(r, "no-defocus", "psnr")?);

@@ -11,7 +11,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use serde_json::{json, Value};
 
-use super::bench::{read_json, run_d2rf};
+use super::bench::{read_json, run_with_cameras};
 use super::UsageError;
 use crate::cli::BenchTradeoffArgs;
 use crate::report::svg::{LineChart, Marker, Series};
@@ -123,7 +123,6 @@ pub fn tradeoff(a: BenchTradeoffArgs) -> Result<ExitCode> {
 /// every kept model and the final one on the scene's test cameras.
 fn train_and_score(a: &BenchTradeoffArgs, name: &str, scene: &Path, run: &Run, progress: &d2rf_pipeline::ProgressSet) -> Result<Vec<Point>> {
     let ws = run_workspace(&a.dir, name, &run.label);
-    let path = |p: &Path| p.to_str().map(str::to_string).context("a UTF-8 path");
     // Points along the fields' run: its iterations from the resolved plan.
     let graph = d2rf_stages::graph();
     let stages: Vec<_> = graph.stages().collect();
@@ -131,13 +130,11 @@ fn train_and_score(a: &BenchTradeoffArgs, name: &str, scene: &Path, run: &Run, p
     let plan = d2rf_pipeline::Plan::resolve(&stages, &d2rf_stages::presets(), &run.preset, &overrides, Default::default())?;
     let iterations = plan.stage_params("train")["iterations"].as_u64().context("train.iterations")? as usize;
     let every = (iterations / a.points.max(1)).max(1);
-    let mut args: Vec<String> = vec!["pipeline".into(), "run".into(), path(&scene.join("frames"))?, "-w".into(), path(&ws)?];
-    args.extend(["--poses".into(), path(&scene.join("transforms.json"))?, "--preset".into(), run.preset.clone()]);
-    args.extend(["--set".into(), "render.video_frames=0".into(), "--set".into(), format!("train.curve_every={every}")]);
+    let mut extra: Vec<String> = vec!["--set".into(), format!("train.curve_every={every}")];
     for s in &run.sets {
-        args.extend(["--set".into(), s.clone()]);
+        extra.extend(["--set".into(), s.clone()]);
     }
-    run_d2rf(&args, &[])?;
+    run_with_cameras(&scene.join("frames"), &scene.join("transforms.json"), &ws, &run.preset, &extra, &[])?;
     let train = super::tools::current_artifact(&ws, "train")?;
     let facts = read_json(&train.join("manifest.json"))?["run"].take();
     let lens_s = facts["lens_fit_seconds"].as_f64().unwrap_or(0.0);
