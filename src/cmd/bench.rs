@@ -188,7 +188,7 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     );
     let mut sections = bench_suite::report(&rows, &header);
     if model {
-        let how = format!("{header} Each run is `d2rf pipeline run` with the `{}` preset and the scene's own cameras imported (depth, flow, masks and the analyze decisions estimated), scored by `d2rf eval` on the scene's sharp right views; the trivial answer scores each input frame as the novel view at its time; the oracle is the same run on the scene's sharp twin; \"of the oracle's gain\" is (full − no-defocus) / (oracle − no-defocus). Seconds are the runs' own build times (their manifests), so a rerun over cached runs re-scores them and keeps their times.", a.preset);
+        let how = format!("{header} Each run is `d2rf pipeline run` with the `{}` preset and the scene's own cameras imported (depth, flow, masks and the analyze decisions estimated), scored by `d2rf eval` on the scene's sharp right views; the trivial answer scores each input frame as the novel view at its time; \"true priors\" is the same run with the scene's true depth, flow and masks (at the run's frames) in place of the estimated ones; the oracle is the same run on the scene's sharp twin; \"of the oracle's gain\" is (full − no-defocus) / (oracle − no-defocus). Seconds are the runs' own build times (their manifests), so a rerun over cached runs re-scores them and keeps their times.", a.preset);
         sections.push(("model", super::bench_suite_model::section(&model_rows, &how)));
     }
     if a.results.as_os_str() != "-" {

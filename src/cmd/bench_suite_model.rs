@@ -7,16 +7,19 @@
 //! - the **oracle**: the same run on the scene's sharp twin (the same scene made without defocus),
 //!   for every defocused scene;
 //! - **forced on**: the same run with every analyze switch on, where the decisions switched
-//!   something off, so the time the skip saves and the PSNR it costs sit side by side.
+//!   something off, so the time the skip saves and the PSNR it costs sit side by side;
+//! - **gt-priors**: the same run with the scene's true depth, flow and masks in place of the
+//!   estimated ones ([`d2rf_measure::gt_priors`]), so the gap splits into what the priors cost and
+//!   what the model costs.
 //!
 //! Runs go one at a time (two trainings side by side slow each other several times over).
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use serde_json::{json, Value};
 
-use super::bench::{eval_mean, read_json, run_with_cameras};
+use super::bench::{eval_mean, read_json, run_d2rf, run_with_cameras};
 use d2rf_measure::synth::BenchScene;
 
 /// The scenes trained when none are named: one sharp and static, two defocused (one handheld with
@@ -48,13 +51,16 @@ pub fn scene_row(scene: &BenchScene, dir: &Path, twin: Option<&Path>, preset: &s
     let mut runs = Vec::new();
     let mut variant = |name: &str, src: &Path, extra: &[String]| {
         let ws = out.join(&scene.name).join(name);
-        let r = train_and_score(src, dir, &ws, preset, &[sets, extra].concat()).unwrap_or_else(|e| json!({"error": format!("{e:#}")}));
+        let extra = [sets, extra].concat();
+        let r = if name == GT_PRIORS { train_on_ground_truth(dir, &ws, preset, &extra) } else { train_and_score(src, dir, &ws, preset, &extra) };
+        let r = r.unwrap_or_else(|e| json!({"error": format!("{e:#}")}));
         eprintln!("model {} / {name}: {}", scene.name, r["psnr"].as_f64().map_or_else(|| format!("failed: {}", r["error"]), |p| format!("{p:.2} dB after {:.0} s", r["stage_s"].as_f64().unwrap_or(f64::NAN))));
         runs.push(json!({"variant": name, "result": r}));
         r
     };
     let full = variant("full", dir, &[]);
     variant("no-defocus", dir, &["--ablation".into(), "no-defocus".into()]);
+    variant(GT_PRIORS, dir, &[]);
     if let Some(twin) = twin {
         variant("oracle", twin, &[]);
     }
@@ -67,10 +73,39 @@ pub fn scene_row(scene: &BenchScene, dir: &Path, twin: Option<&Path>, preset: &s
            "blur_px": if defocused(scene) { json!(scene.options.blur_px) } else { json!(0.0) }, "trivial": trivial, "runs": runs})
 }
 
+/// The variant trained on the scene's ground-truth priors.
+const GT_PRIORS: &str = "gt-priors";
+
 /// One pipeline run of `src`'s frames with its cameras imported, scored against `scene`'s sharp
 /// right views: PSNR/SSIM, the analyze decisions, training seconds and all stages' seconds.
 fn train_and_score(src: &Path, scene: &Path, ws: &Path, preset: &str, extra: &[String]) -> Result<Value> {
     run_with_cameras(&src.join("frames"), &src.join("transforms.json"), ws, preset, extra, &[])?;
+    score(scene, ws)
+}
+
+/// The pipeline up to the poses (the cameras imported), then the scene's true depth, flow and masks (at the frames the
+/// run chose) sealed as those stages' artifacts, then analyze and train on them, scored as
+/// [`train_and_score`]. A rerun rebuilds the priors and reuses the rest from the cache.
+fn train_on_ground_truth(scene: &Path, ws: &Path, preset: &str, extra: &[String]) -> Result<Value> {
+    let until = [extra, &["--until".into(), "poses".into()]].concat();
+    run_with_cameras(&scene.join("frames"), &scene.join("transforms.json"), ws, preset, &until, &[])?;
+    let w = super::open_workspace(ws)?;
+    let staging = w.store.tmp_path("gt-priors");
+    let _ = std::fs::remove_dir_all(&staging);
+    let dirs = d2rf_measure::gt_priors::write(scene, &super::tools::current_artifact(ws, "frames")?, &staging)?;
+    for (stage, dir) in ["depth", "flow", "masks"].into_iter().zip(&dirs) {
+        super::tools::seal(&w, stage, dir, json!({"ground_truth_from": scene}), json!({"ground_truth_from": scene}))?;
+    }
+    let _ = std::fs::remove_dir_all(&staging);
+    let ws_arg = ws.to_str().context("a UTF-8 path")?;
+    for stage in ["analyze", "train"] {
+        run_d2rf(&["stage", "run", stage, "-w", ws_arg], &[])?;
+    }
+    score(scene, ws)
+}
+
+/// A trained workspace's scores against `scene`, its decisions and its seconds.
+fn score(scene: &Path, ws: &Path) -> Result<Value> {
     let m = eval_mean(ws, scene, &[])?;
     let decisions = d2rf_stages::analyze::Decisions::read(&super::tools::current_artifact(ws, "analyze")?)?;
     let decided: serde_json::Map<String, Value> = decisions.all.iter().map(|d| (d.name.clone(), json!(d.value))).collect();
@@ -111,7 +146,7 @@ fn signed(v: Option<f64>) -> String {
 /// saved, and per half the means and the worst scene of each gain.
 pub fn section(rows: &[Value], header: &str) -> String {
     let mut md = format!("### model: novel-view PSNR dB / SSIM (higher is better)\n\n{header}\n\n");
-    md.push_str("| scene | half | size | CoC px | decisions | trivial | no-defocus | full | oracle | full − no-defocus | of the oracle's gain | oracle − trivial |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    md.push_str("| scene | half | size | CoC px | decisions | trivial | no-defocus | full | true priors | oracle | full − no-defocus | true priors − full | of the oracle's gain | oracle − trivial |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     let trivial = |r: &Value| r["trivial"]["psnr"].as_f64();
     // PSNR / SSIM; "failed" for a variant that ran and failed, "—" for one not run.
     let both = |r: &Value, v: &str| match (num(r, v, "psnr"), num(r, v, "ssim")) {
@@ -120,6 +155,7 @@ pub fn section(rows: &[Value], header: &str) -> String {
         _ => "—".into(),
     };
     let gain = |r: &Value| Some(num(r, "full", "psnr")? - num(r, "no-defocus", "psnr")?);
+    let priors_cost = |r: &Value| Some(num(r, GT_PRIORS, "psnr")? - num(r, "full", "psnr")?);
     let oracle_gain = |r: &Value| Some(num(r, "oracle", "psnr")? - num(r, "no-defocus", "psnr")?);
     let recovered = |r: &Value| {
         let o = oracle_gain(r)?;
@@ -133,7 +169,7 @@ pub fn section(rows: &[Value], header: &str) -> String {
             .map(|d| SWITCHES.iter().map(|s| format!("{s} {}", d.get(*s).and_then(Value::as_str).unwrap_or("?"))).collect::<Vec<_>>().join(", "))
             .unwrap_or_else(|| "—".into());
         md.push_str(&format!(
-            "| {} | {} | {} | {} | {decisions} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {decisions} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r["scene"].as_str().unwrap_or("?"),
             r["half"].as_str().unwrap_or("?"),
             r["size"].as_str().unwrap_or("?"),
@@ -141,8 +177,10 @@ pub fn section(rows: &[Value], header: &str) -> String {
             r["trivial"]["psnr"].as_f64().map_or_else(|| "—".into(), |p| format!("{p:.2} / {:.3}", r["trivial"]["ssim"].as_f64().unwrap_or(f64::NAN))),
             both(r, "no-defocus"),
             both(r, "full"),
+            both(r, GT_PRIORS),
             both(r, "oracle"),
             signed(gain(r)),
+            signed(priors_cost(r)),
             recovered(r).map_or_else(|| "—".into(), |f| format!("{:.0} %", 100.0 * f)),
             signed(over_trivial(r)),
         ));
@@ -182,6 +220,7 @@ pub fn section(rows: &[Value], header: &str) -> String {
         parts.push(summary("of the oracle's gain recovered", &defocused, &|r| recovered(r).map(|f| 100.0 * f), " %"));
         parts.push(summary("full − no-defocus on the strong-blur scenes (CoC ≥ 10 px)", &strong, &gain, " dB"));
         parts.push(summary("full − no-defocus on the sharp scenes", &sharp, &gain, " dB"));
+        parts.push(summary("the true depth, flow and masks − the estimated ones (full)", &rs, &priors_cost, " dB"));
         parts.push(summary("oracle (full where sharp) − trivial", &rs, &over_trivial, " dB"));
         md.push_str(&parts.into_iter().filter(|p| !p.is_empty()).collect::<Vec<_>>().join("; "));
         md.push_str("\n\n");
@@ -220,22 +259,24 @@ mod tests {
     #[test]
     fn the_section_gives_the_gains_the_share_of_the_oracle_and_the_time_the_decisions_save() {
         let rows = vec![
-            row("blurry", "check", 8.0, 18.0, &[("full", 22.0), ("no-defocus", 20.0), ("oracle", 24.0)]),
+            row("blurry", "check", 8.0, 18.0, &[("full", 22.0), ("no-defocus", 20.0), ("gt-priors", 23.0), ("oracle", 24.0)]),
             row("strong", "check", 12.0, 16.0, &[("full", 19.0), ("no-defocus", 18.5), ("oracle", 21.0)]),
             row("sharp", "check", 0.0, 19.0, &[("full", 25.0), ("no-defocus", 25.1), ("forced-on", 25.05)]),
             row("even", "tuning", 6.0, 19.0, &[("full", 20.1), ("no-defocus", 20.0), ("oracle", 20.05)]),
         ];
         let md = section(&rows, "header");
         // blurry: +2.00 of the oracle's +4.00 is 50 %; strong: +0.50 of +2.50 is 20 %.
-        assert!(md.contains("| +2.00 | 50 % | +6.00 |"), "{md}");
-        assert!(md.contains("| +0.50 | 20 % | +5.00 |"), "{md}");
+        // blurry's true priors score 1 dB above its estimated ones; strong has no such run.
+        assert!(md.contains("| 22.00 / 0.500 | 23.00 / 0.500 | 24.00 / 0.500 | +2.00 | +1.00 | 50 % | +6.00 |"), "{md}");
+        assert!(md.contains("| +0.50 | — | 20 % | +5.00 |"), "{md}");
+        assert!(md.contains("the true depth, flow and masks − the estimated ones (full): mean +1.00 dB, worst +1.00 dB (blurry)"), "{md}");
         assert!(md.contains("full − no-defocus on the defocused scenes: mean +1.25 dB, worst +0.50 dB (strong)"), "{md}");
         assert!(md.contains("of the oracle's gain recovered: mean 35 %, worst 20 % (strong)"), "{md}");
         assert!(md.contains("on the sharp scenes: mean -0.10 dB, worst -0.10 dB (sharp)"), "{md}");
         // The sharp scene's skip: 100 s against 200 s forced on, 0.05 dB given up.
         assert!(md.contains("| sharp | blur off | 100 | 200 | 50 % | 25.00 | 25.05 | +0.05 |"), "{md}");
         // An oracle 0.05 dB above no-defocus leaves no gain to take a share of.
-        assert!(md.contains("| +0.10 | — | +1.05 |"), "{md}");
+        assert!(md.contains("| +0.10 | — | — | +1.05 |"), "{md}");
         assert!(!md.contains("| blurry | blur"), "only runs with a skip are in the decisions table: {md}");
     }
 

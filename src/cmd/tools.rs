@@ -242,7 +242,7 @@ pub fn export(a: ExportArgs) -> Result<ExitCode> {
 /// Converts the scene folder, then seals each converted folder as the artifact of the stage it
 /// replaces (keyed by the scene folder's digest) and points the workspace at it.
 pub fn import(a: ImportArgs) -> Result<ExitCode> {
-    use d2rf_pipeline::{cache, KeyInputs, Plan, WorkspaceLock};
+    use d2rf_pipeline::{cache, Plan, WorkspaceLock};
     let scene = super::existing(&a.scene, "scene folder")?;
     let _lock = WorkspaceLock::acquire(&a.workspace, false, &format!("d2rf import {}", scene.display()))?;
     let ws = super::open_or_create(&a.workspace)?;
@@ -271,17 +271,7 @@ pub fn import(a: ImportArgs) -> Result<ExitCode> {
             missing.push(stage);
             continue;
         };
-        let s = graph.get(stage)?;
-        let key_inputs = KeyInputs {
-            stage: stage.to_string(),
-            version: s.version(),
-            params: json!({"imported_from": scene, "scene_digest": digest}),
-            inputs: Default::default(),
-            files: Default::default(),
-            python: None,
-        };
-        let m = ws.store.commit(&dir, key_inputs, cache::now_s(), super::tool_versions(), imported.report.clone())?;
-        ws.set_pointer(&d2rf_pipeline::workspace::Pointer { stage: stage.to_string(), version: s.version(), key: m.key })?;
+        seal(&ws, stage, &dir, json!({"imported_from": scene, "scene_digest": digest}), imported.report.clone())?;
         if !a.json {
             println!("{stage:<8} imported");
         }
@@ -296,6 +286,16 @@ pub fn import(a: ImportArgs) -> Result<ExitCode> {
         println!("next: {next}");
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Seals the folder `dir` as the current `stage` artifact of `ws`, keyed by `params` alone (it was
+/// made outside the pipeline: imported, or a bench's ground truth), with `summary` in its manifest.
+pub(crate) fn seal(ws: &d2rf_pipeline::Workspace, stage: &str, dir: &Path, params: serde_json::Value, summary: serde_json::Value) -> Result<()> {
+    let version = d2rf_stages::graph().get(stage)?.version();
+    let key_inputs = d2rf_pipeline::KeyInputs { stage: stage.to_string(), version, params, inputs: Default::default(), files: Default::default(), python: None };
+    let m = ws.store.commit(dir, key_inputs, d2rf_pipeline::cache::now_s(), super::tool_versions(), summary)?;
+    ws.set_pointer(&d2rf_pipeline::workspace::Pointer { stage: stage.to_string(), version, key: m.key })?;
+    Ok(())
 }
 
 fn copy_dir(from: &Path, to: &Path) -> Result<()> {
