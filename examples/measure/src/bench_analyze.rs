@@ -46,12 +46,12 @@ pub fn estimate_and_truth(scene: &Path) -> Result<(f64, f64), StageError> {
     Ok((blur::quantile(&mut est, 0.9), blur::quantile(&mut truth, 0.9)))
 }
 
-/// Writes the analyze stage's four inputs for a synth scene into `out/{frames,flow,sfm,masks}`
-/// from its ground truth; returns those four folders.
-pub fn ground_truth_inputs(scene: &Path, out: &Path) -> Result<[PathBuf; 4], StageError> {
-    let dirs = [out.join("frames"), out.join("flow"), out.join("sfm"), out.join("masks")];
+/// Writes the analyze stage's inputs for a synth scene into `out/{frames,flow,sfm,masks,depth}`
+/// from its ground truth (the depth as disparity 1/z); returns those folders.
+pub fn ground_truth_inputs(scene: &Path, out: &Path) -> Result<[PathBuf; 5], StageError> {
+    let dirs = [out.join("frames"), out.join("flow"), out.join("sfm"), out.join("masks"), out.join("depth")];
     let io = |what: String| move |e: std::io::Error| StageError::io(what, e);
-    for d in [dirs[0].join("frames"), dirs[1].join("flow"), dirs[2].clone(), dirs[3].join("masks")] {
+    for d in [dirs[0].join("frames"), dirs[1].join("flow"), dirs[2].clone(), dirs[3].join("masks"), dirs[4].join("depth")] {
         std::fs::create_dir_all(&d).map_err(io(format!("creating {}", d.display())))?;
     }
     let mut tf = read_json(&scene.join("transforms.json"))?;
@@ -69,6 +69,10 @@ pub fn ground_truth_inputs(scene: &Path, out: &Path) -> Result<[PathBuf; 4], Sta
             let to = dirs[1].join(format!("flow/{name}_fwd.npy"));
             ndarray_npy::write_npy(&to, &a).map_err(|e| StageError::input(&to, format!("cannot write: {e}")))?;
         }
+        let z = scene.join(format!("gt/depth/{name}.npy"));
+        let z: Array2<f32> = ndarray_npy::read_npy(&z).map_err(|e| StageError::input(&z, format!("unreadable .npy: {e}")))?;
+        let to = dirs[4].join(format!("depth/{name}.npy"));
+        ndarray_npy::write_npy(&to, &z.mapv(|v| 1.0 / v.max(1e-6))).map_err(|e| StageError::input(&to, format!("cannot write: {e}")))?;
         f["bounds"] = sc["depth_range"].clone();
         let t = i as f64 / (n.max(2) - 1) as f64;
         records.push(json!({"file": format!("frames/{name}.png"), "source_index": i, "timestamp": t, "time": t}));
@@ -77,6 +81,7 @@ pub fn ground_truth_inputs(scene: &Path, out: &Path) -> Result<[PathBuf; 4], Sta
     let write = |path: PathBuf, v: Value| std::fs::write(&path, v.to_string()).map_err(io(format!("writing {}", path.display())));
     write(dirs[0].join("frames.json"), json!({"width": w, "height": h, "frames": records}))?;
     write(dirs[2].join("transforms.json"), tf)?;
+    write(dirs[4].join("summary.json"), json!({"method": "ground-truth"}))?;
     Ok(dirs)
 }
 
@@ -87,8 +92,8 @@ pub fn rows(scenes: &[BenchScene], dirs: &[PathBuf], params: &AnalyzeParams, wor
         let t0 = std::time::Instant::now();
         let out = work.join("analyze").join(&sc.name);
         let _ = std::fs::remove_dir_all(&out);
-        let [frames, flow, sfm, masks] = ground_truth_inputs(dir, &out)?;
-        let m = analyze::measure(&frames, &flow, &sfm, &masks, params)?;
+        ground_truth_inputs(dir, &out)?;
+        let m = analyze::measure(&analyze::Inputs::in_folder(&out), params)?;
         let seconds = t0.elapsed().as_secs_f64();
         let decided = analyze::decide(&m, params);
         let value = |name: &str| decided.iter().find(|d| d.name == name).map(|d| d.value.clone());
@@ -97,6 +102,10 @@ pub fn rows(scenes: &[BenchScene], dirs: &[PathBuf], params: &AnalyzeParams, wor
         let (est, truth) = if sharp { (m.defocus.blur_px, 0.0) } else { estimate_and_truth(dir)? };
         let moving = o.motion != Motion::None && o.movers != Some(0);
         let pulled = !sharp && o.focus_sweep.is_none_or(|(a, b)| a != b);
+        // The lens's c = aperture · focal / near with the inputs' near bound (the depth range's).
+        let sj = read_json(&dir.join("scene.json"))?;
+        let true_c = (!sharp).then(|| Some(sj["aperture"].as_f64()? * sj["focal_px"].as_f64()? / sj["depth_range"][0].as_f64()?)).flatten();
+        let lens_c = m.lens.as_ref().map(|l| l.coc_px);
         rows.push(json!({
             "scene": sc.name, "half": sc.half, "stage": "analyze",
             "size": format!("{}x{}", o.width, o.height), "frames": o.frames,
@@ -104,6 +113,7 @@ pub fn rows(scenes: &[BenchScene], dirs: &[PathBuf], params: &AnalyzeParams, wor
             "blur": value("blur"), "blur_expected": if sharp { "off" } else { "on" },
             "dynamic": value("dynamic"), "dynamic_expected": if moving { "on" } else { "off" },
             "focus_pull": m.focus_pull, "focus_pull_expected": pulled,
+            "true_lens_c_px": true_c, "lens_c_px": lens_c, "lens_err": true_c.zip(lens_c).map(|(t, e)| e / t - 1.0),
             "moving_fraction": m.motion.moving_fraction, "s": seconds,
         }));
     }
@@ -115,13 +125,13 @@ pub fn rows(scenes: &[BenchScene], dirs: &[PathBuf], params: &AnalyzeParams, wor
 /// what a scene needs; a missed skip only costs time).
 pub fn report(rows: &[&Value], header: &str) -> String {
     let mut md = format!(
-        "### analyze: measurements and decisions against the truth\n\n{header} The analyze inputs are the scenes' ground truth (frames, flow, masks, cameras), so this judges the measurements and decisions alone.\n\n\
-         | scene | half | size×frames | true CoC p90 px | estimate px | error | blur (truth) | dynamic (truth) | focus pull (truth) | s |\n|---|---|---|---|---|---|---|---|---|---|\n"
+        "### analyze: measurements and decisions against the truth\n\n{header} The analyze inputs are the scenes' ground truth (frames, flow, masks, depth, cameras with the depth range as bounds), so this judges the measurements and decisions alone; the lens's true c is aperture · focal / near.\n\n\
+         | scene | half | size×frames | true CoC p90 px | estimate px | error | lens c px (truth) | estimate px | error | blur (truth) | dynamic (truth) | focus pull (truth) | s |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     let mark = |got: &Value, want: &Value| if got == want { format!("{}", got.as_str().map_or(got.to_string(), str::to_string)) } else { format!("**{}** ({})", got.as_str().map_or(got.to_string(), str::to_string), want.as_str().map_or(want.to_string(), str::to_string)) };
     for r in rows {
         md.push_str(&format!(
-            "| {} | {} | {}×{} | {:.2} | {:.2} | {} | {} | {} | {} | {:.2} |\n",
+            "| {} | {} | {}×{} | {:.2} | {:.2} | {} | {} | {} | {} | {} | {} | {} | {:.2} |\n",
             r["scene"].as_str().unwrap_or(""),
             r["half"].as_str().unwrap_or(""),
             r["size"].as_str().unwrap_or(""),
@@ -129,6 +139,9 @@ pub fn report(rows: &[&Value], header: &str) -> String {
             r["true_coc_px"].as_f64().unwrap_or(f64::NAN),
             r["blur_px"].as_f64().unwrap_or(f64::NAN),
             r["blur_err"].as_f64().map_or("—".into(), |e| format!("{:+.0} %", 100.0 * e)),
+            r["true_lens_c_px"].as_f64().map_or("—".into(), |c| format!("{c:.2}")),
+            r["lens_c_px"].as_f64().map_or("—".into(), |c| format!("{c:.2}")),
+            r["lens_err"].as_f64().map_or("—".into(), |e| format!("{:+.0} %", 100.0 * e)),
             mark(&r["blur"], &r["blur_expected"]),
             mark(&r["dynamic"], &r["dynamic_expected"]),
             mark(&r["focus_pull"], &r["focus_pull_expected"]),
@@ -143,16 +156,22 @@ pub fn report(rows: &[&Value], header: &str) -> String {
         let errs: Vec<(f64, &str)> = hr.iter().filter_map(|r| Some((r["blur_err"].as_f64()?, r["scene"].as_str().unwrap_or("")))).collect();
         let mean = errs.iter().map(|e| e.0.abs()).sum::<f64>() / errs.len().max(1) as f64;
         let worst = errs.iter().max_by(|a, b| a.0.abs().total_cmp(&b.0.abs()));
+        let lens: Vec<(f64, &str)> = hr.iter().filter_map(|r| Some((r["lens_err"].as_f64()?, r["scene"].as_str().unwrap_or("")))).collect();
+        let lens_mean = lens.iter().map(|e| e.0.abs()).sum::<f64>() / lens.len().max(1) as f64;
+        let lens_worst = lens.iter().max_by(|a, b| a.0.abs().total_cmp(&b.0.abs()));
         let wrong = |key: &str, skip: &str| -> Vec<String> {
             hr.iter().filter(|r| r[key] != r[format!("{key}_expected")] && r[key] == skip).map(|r| r["scene"].as_str().unwrap_or("").to_string()).collect()
         };
         let list = |v: Vec<String>| if v.is_empty() { "none".to_string() } else { v.join(", ") };
         md.push_str(&format!(
-            "\n**{half} half** ({} scenes): blur estimate |error| mean {:.0} % over {} defocused scenes, worst {}; wrong skips (needed, switched off): blur {}, dynamic {}; missed skips (not needed, kept): blur {}, dynamic {}\n",
+            "\n**{half} half** ({} scenes): blur estimate |error| mean {:.0} % over {} defocused scenes, worst {}; lens c |error| mean {:.0} % over {} scenes, worst {}; wrong skips (needed, switched off): blur {}, dynamic {}; missed skips (not needed, kept): blur {}, dynamic {}\n",
             hr.len(),
             100.0 * mean,
             errs.len(),
             worst.map_or("—".into(), |w| format!("{} {:+.0} %", w.1, 100.0 * w.0)),
+            100.0 * lens_mean,
+            lens.len(),
+            lens_worst.map_or("—".into(), |w| format!("{} {:+.0} %", w.1, 100.0 * w.0)),
             list(wrong("blur", "off")),
             list(wrong("dynamic", "off")),
             list(wrong("blur", "on")),

@@ -50,7 +50,7 @@ fn artifacts(scene: &Path, out: &Path) {
 
 fn decisions_of(dir: &Path) -> Decisions {
     let p = AnalyzeParams::default();
-    let m = analyze::measure(&dir.join("frames"), &dir.join("flow"), &dir.join("sfm"), &dir.join("masks"), &p).unwrap();
+    let m = analyze::measure(&analyze::Inputs::in_folder(dir), &p).unwrap();
     let file = analyze::DecisionsFile { decisions: analyze::decide(&m, &p), measurements: m };
     for d in &file.decisions {
         println!("{}: {} ({}): {}", d.name, d.value, d.setting, d.reason);
@@ -75,14 +75,36 @@ fn decisions_on_a_sharp_static_and_a_defocused_dynamic_scene() {
     assert!(b.blur && b.dynamic && !b.low_parallax, "defocused dynamic: {:?}", b.all);
 
     let mut cfg = d2rf_models::TrainConfig::smoke();
-    let notes = a.apply(&mut cfg);
+    let notes = a.apply(&mut cfg, &[]);
     assert_eq!((cfg.ablation, cfg.static_only, notes.len()), (d2rf_models::Ablation::NoDefocus, true, 2));
     assert!(cfg.lens_fit_run().is_none(), "no lens fit for a sharp clip");
+    // The defocused clip keeps everything; its lens (the blur against the true depth) is within
+    // a third of the scene's c = aperture · focal / near.
+    let sc: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(tmp.path().join("scene_b/scene.json")).unwrap()).unwrap();
+    let truth = sc["aperture"].as_f64().unwrap() * sc["focal_px"].as_f64().unwrap() / sc["depth_range"][0].as_f64().unwrap();
+    let lens = b.lens.clone().expect("a lens estimate for the defocused clip");
+    assert!((lens.coc_px / truth - 1.0).abs() < 0.35, "c {} against {truth}", lens.coc_px);
+    let frames: Vec<usize> = (0..12).collect();
+    // By default the estimate is held: c and every training frame's focus, no lens fit.
+    let mut held = d2rf_models::TrainConfig::fast();
+    assert_eq!(b.apply(&mut held, &frames).len(), 1);
+    let fixed = held.kernel.lens.clone().expect("the estimate held");
+    assert!((fixed.coc_px as f64 - lens.coc_px).abs() < 1e-4 && fixed.focus.len() == 12 && held.lens_fit_run().is_none());
+    // The focus follows the pull: the scene's first frame is focused nearer (a larger δ) than its last.
+    assert!(fixed.focus[0] > fixed.focus[11] + 0.1, "focus {:?}", fixed.focus);
+    // Not held, the fit's c starts at the estimate or the preset's start, whichever is larger.
+    let start = |cfg: &d2rf_models::TrainConfig| 2.0 * cfg.kernel.lens_fit.radius_px as f64 * lens.width as f64 / cfg.kernel.reference_width as f64;
+    let mut fit = d2rf_models::TrainConfig::fast();
+    fit.kernel.lens_fit.hold_estimate = false;
+    let preset = start(&fit);
+    b.apply(&mut fit, &frames);
+    assert!(fit.kernel.lens.is_none() && (start(&fit) - lens.coc_px.max(preset)).abs() < 1e-3, "learned from {}", start(&fit));
+    // A config without a lens fit of its own keeps its kernel, and says so.
     let mut cfg = d2rf_models::TrainConfig::smoke();
-    assert!(b.apply(&mut cfg).is_empty() && cfg == d2rf_models::TrainConfig::smoke());
+    assert!(b.apply(&mut cfg, &frames)[0].starts_with("lens estimate not applied") && cfg == d2rf_models::TrainConfig::smoke());
 
     let p = AnalyzeParams { blur: analyze::Switch::On, dynamic: analyze::Switch::On, ..AnalyzeParams::default() };
-    let m = analyze::measure(&sharp_static.join("frames"), &sharp_static.join("flow"), &sharp_static.join("sfm"), &sharp_static.join("masks"), &p).unwrap();
+    let m = analyze::measure(&analyze::Inputs::in_folder(&sharp_static), &p).unwrap();
     let forced = Decisions::from_file(analyze::DecisionsFile { decisions: analyze::decide(&m, &p), measurements: m });
     assert!(forced.blur && forced.dynamic && forced.all[0].setting == "set", "{:?}", forced.all);
 }

@@ -63,11 +63,15 @@ pub struct LensFit {
     /// focus form: learned from step 0, c follows the early, blurry fields down and climbs back
     /// only part of the way.
     pub hold: usize,
+    /// Where the pipeline measured the lens from the frames (the analyze stage's estimate of c
+    /// and every frame's focus): hold that lens (no run of its own; the fields' run uses it as
+    /// `lens`) rather than start this run's c from it.
+    pub hold_estimate: bool,
 }
 
 impl Default for LensFit {
     fn default() -> Self {
-        Self { steps: 0, points: 6, radius_px: 30.0, tv: 0.001, still: 0.1, hold: 600 }
+        Self { steps: 0, points: 6, radius_px: 30.0, tv: 0.001, still: 0.1, hold: 600, hold_estimate: true }
     }
 }
 

@@ -76,10 +76,16 @@ pub(super) fn training(src: &Sources) -> Option<String> {
 
 pub(super) fn lens(src: &Sources) -> Option<String> {
     let train = src.artifact("train")?;
-    let learned = read_json(&train.join("summary.json")).and_then(|s| s.get("lens").cloned()).filter(|l| !l.is_null());
+    let summary = read_json(&train.join("summary.json"));
+    let learned = summary.as_ref().and_then(|s| s.get("lens").cloned()).filter(|l| !l.is_null());
+    // The analyze stage's estimate, held: its line among the decisions train applied.
+    let estimated = summary.as_ref().and_then(|s| s["applied"].as_array().cloned()).unwrap_or_default().iter().any(|a| a.as_str().is_some_and(|a| a.starts_with("lens: the estimate held")));
     let (lens, how) = match learned {
         Some(l) => (l, "fitted"),
-        None => (read_json(&train.join("model/model.json"))?.pointer("/config/kernel/lens").cloned().filter(|l| !l.is_null())?, "given (held fixed)"),
+        None => {
+            let held = read_json(&train.join("model/model.json"))?.pointer("/config/kernel/lens").cloned().filter(|l| !l.is_null())?;
+            (held, if estimated { "measured from the frames' blur against their depth (the analyze stage) and held" } else { "given (held fixed)" })
+        }
     };
     let coc = lens.get("coc_px").and_then(Value::as_f64)?;
     let focus: Vec<f64> = lens.get("focus").and_then(Value::as_array).map(|a| a.iter().filter_map(Value::as_f64).collect()).unwrap_or_default();

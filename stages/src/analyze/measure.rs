@@ -1,5 +1,6 @@
-//! The clip's measurements, each from one upstream artifact: defocus from the frames, motion from
-//! the masks and the flow, camera parallax from the sfm result, redundancy from the flow.
+//! The clip's measurements, each from its upstream artifacts: defocus from the frames, the lens
+//! from the frames' blur against the depth, motion from the masks and the flow, camera parallax
+//! from the sfm result, redundancy from the flow.
 
 use std::path::Path;
 
@@ -9,8 +10,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use super::blur::{self, quantile};
+use super::lens::LensEstimate;
 use crate::common::arrays::stem;
 use crate::common::pose_files::PosesArtifact;
+use crate::depth::DepthArtifact;
 use crate::flow::FlowArtifact;
 use crate::masks::MasksArtifact;
 use crate::frames::FramesIndex;
@@ -68,30 +71,76 @@ pub fn gray(path: &Path) -> Result<Array2<f32>, StageError> {
     Ok(Array2::from_shape_vec((h as usize, w as usize), img.into_raw()).expect("w·h pixels"))
 }
 
-/// The blur of up to `max_frames` evenly spaced frames.
-pub fn defocus(frames_dir: &Path, index: &FramesIndex, max_frames: usize) -> Result<Defocus, StageError> {
-    let n = index.frames.len();
-    let step = n.div_ceil(max_frames.max(1)).max(1);
-    let mut per_frame: Vec<Vec<Option<f64>>> = Vec::new();
-    for f in index.frames.iter().step_by(step) {
-        per_frame.push(blur::tile_coc(&gray(&frames_dir.join(&f.file))?));
-    }
-    let mut all: Vec<f64> = per_frame.iter().flatten().flatten().copied().collect();
+/// The tiles' CoC radius ([`blur::tile_coc`]) of up to `max_frames` evenly spaced frames, with
+/// each frame's position in the index.
+pub fn frame_tiles(frames_dir: &Path, index: &FramesIndex, max_frames: usize) -> Result<Vec<(usize, Vec<Option<f64>>)>, StageError> {
+    let step = index.frames.len().div_ceil(max_frames.max(1)).max(1);
+    index.frames.iter().enumerate().step_by(step).map(|(i, f)| Ok((i, blur::tile_coc(&gray(&frames_dir.join(&f.file))?)))).collect()
+}
+
+/// The blur of the measured frames' tiles ([`frame_tiles`]).
+pub fn defocus(tiles: &[(usize, Vec<Option<f64>>)]) -> Defocus {
+    let per_frame: Vec<&[Option<f64>]> = tiles.iter().map(|(_, t)| t.as_slice()).collect();
+    let mut all: Vec<f64> = per_frame.iter().flat_map(|t| t.iter().flatten()).copied().collect();
     let per_frame_px = per_frame.iter().map(|t| quantile(&mut t.iter().flatten().copied().collect::<Vec<_>>(), 0.9)).collect();
-    let tiles = per_frame.first().map_or(0, Vec::len);
+    let tiles = per_frame.first().map_or(0, |t| t.len());
     let mut spreads: Vec<f64> = (0..tiles)
         .filter_map(|j| {
             let mut v: Vec<f64> = per_frame.iter().filter_map(|t| t.get(j).copied().flatten()).collect();
             (v.len() >= 3).then(|| quantile(&mut v, 0.9) - quantile(&mut v, 0.1))
         })
         .collect();
-    Ok(Defocus {
+    Defocus {
         blur_px: quantile(&mut all, 0.9),
         per_frame_px,
         variation_px: quantile(&mut spreads, 0.5),
         frames_measured: per_frame.len(),
         tiles_measured: all.len(),
-    })
+    }
+}
+
+/// The thin lens of the measured frames' tiles against the depth artifact's disparity (in the
+/// sfm's scale; δ = `near` · disparity), the tiles with moving pixels left out
+/// ([`super::lens`]), frames without a depth map measure nothing; `None` where too few tiles
+/// remain.
+pub fn lens(tiles: &[(usize, Vec<Option<f64>>)], index: &FramesIndex, depth_dir: &Path, masks_dir: &Path, near: f64) -> Result<Option<LensEstimate>, StageError> {
+    let (w, h) = (index.width as usize, index.height as usize);
+    let tiles_x = w / blur::TILE;
+    let mut frames = Vec::new();
+    let positions: Vec<usize> = tiles.iter().map(|(i, _)| *i).collect();
+    for (i, t) in tiles {
+        let name = stem(&index.frames[*i].file);
+        let path = DepthArtifact(depth_dir).disparity(&name);
+        if !path.exists() {
+            // A frame the depth stage has no map for (one SfM did not register) measures nothing.
+            frames.push(Vec::new());
+            continue;
+        }
+        let disparity: Array2<f32> = ndarray_npy::read_npy(&path).map_err(|e| StageError::input(&path, format!("unreadable .npy: {e}")))?;
+        if disparity.dim() != (h, w) {
+            return Err(StageError::input(&path, format!("disparity of {}×{}, frames of {w}×{h}", disparity.dim().1, disparity.dim().0)));
+        }
+        let mask_path = MasksArtifact(masks_dir).mask(&name);
+        let moving = if mask_path.exists() { read_mask(&mask_path)? } else { vec![false; w * h] };
+        if moving.len() != w * h {
+            return Err(StageError::input(&mask_path, format!("{} pixels, frames of {w}×{h}", moving.len())));
+        }
+        let mut pairs = Vec::new();
+        for (j, coc) in t.iter().enumerate() {
+            let Some(coc) = coc else { continue };
+            let (y0, x0) = ((j / tiles_x) * blur::TILE, (j % tiles_x) * blur::TILE);
+            let pixels = || (y0..y0 + blur::TILE).flat_map(move |y| (x0..x0 + blur::TILE).map(move |x| (y, x)));
+            if pixels().any(|(y, x)| moving[y * w + x]) {
+                continue;
+            }
+            let mut d: Vec<f64> = pixels().map(|p| disparity[p] as f64).filter(|v| v.is_finite()).collect();
+            if !d.is_empty() {
+                pairs.push((near * blur::median(&mut d), *coc));
+            }
+        }
+        frames.push(pairs);
+    }
+    Ok(super::lens::fit(&frames, &positions, index.width))
 }
 
 fn read_flow(path: &Path) -> Result<Array3<f32>, StageError> {

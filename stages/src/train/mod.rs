@@ -61,10 +61,10 @@ impl Stage for Train {
     fn run(&self, ctx: &StageContext) -> Result<(), StageError> {
         let (mut cfg, device_name) = config(ctx.params).map_err(StageError::Params)?;
         let decisions = Decisions::read(ctx.input("analyze")?)?;
-        let applied = decisions.apply(&mut cfg);
+        let (dataset, positions) = load_dataset(ctx)?;
+        let applied = decisions.apply(&mut cfg, &positions);
         cfg.validate().map_err(|e| StageError::Params(format!("train with the analyze decisions: {e}")))?;
         let device = device(&device_name)?;
-        let dataset = load_dataset(ctx)?;
         // With `kernel.lens_fit`, the lens's own run counts too.
         ctx.progress.set_length(cfg.total_steps() as u64);
         let mut on_progress = |p: &d2rf_models::TrainProgress| {
@@ -161,8 +161,9 @@ pub fn device(name: &str) -> Result<Device, StageError> {
 }
 
 /// Builds the model's dataset from the artifacts: the frames `poses` lists, in order, with the
-/// priors whose neighbours survived (a flow to a dropped frame is dropped too).
-pub fn load_dataset(ctx: &StageContext) -> Result<Dataset, StageError> {
+/// priors whose neighbours survived (a flow to a dropped frame is dropped too); and each
+/// training frame's position in the frames index.
+pub fn load_dataset(ctx: &StageContext) -> Result<(Dataset, Vec<usize>), StageError> {
     let frames_dir = ctx.input("frames")?;
     let index = FramesIndex::read(frames_dir)?;
     let poses = PosesArtifact(ctx.input("poses")?);
@@ -235,5 +236,5 @@ pub fn load_dataset(ctx: &StageContext) -> Result<Dataset, StageError> {
     };
     let ds = Dataset::new(w, h, cams.fx as f32, cams.fy as f32, cams.cx as f32, cams.cy as f32, near, far, frames);
     ds.validate().map_err(|e| StageError::Internal(format!("train: {e}")))?;
-    Ok(ds)
+    Ok((ds, chosen.iter().map(|(i, _)| *i).collect()))
 }
