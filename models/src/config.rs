@@ -224,8 +224,10 @@ impl TrainConfig {
     /// paper's MLPs on a CPU), the dynamic field's time planes as one frame volume, few samples,
     /// and enough steps for the deblurred fields to finish sharpening; the depth prior is kept
     /// strong for the first `decay_iter` steps. The blur model is the thin lens (aperture +
-    /// per-frame focus), fitted first by a run of its own (kernel on from step 0, so its fields
-    /// never learn the blur) and then held, with the opacity term that keeps the fields opaque;
+    /// per-frame focus): in the pipeline the one the analyze stage measures from the frames, held
+    /// (`kernel.lens_fit.hold_estimate`); without a measurement fitted first by a run of its own
+    /// (kernel on from step 0, so its fields never learn the blur) and then held; with the opacity
+    /// term that keeps the fields opaque;
     /// the fields' run compares its first steps and the pixels the dynamic field renders
     /// unblurred. Why: the paper's schedule with a learned kernel leaves the blur in the fields;
     /// a lens learned with the frame volume comes out too small; without the warm-up and with the
