@@ -78,8 +78,7 @@ pub(super) fn lens(src: &Sources) -> Option<String> {
     let train = src.artifact("train")?;
     let summary = read_json(&train.join("summary.json"));
     let learned = summary.as_ref().and_then(|s| s.get("lens").cloned()).filter(|l| !l.is_null());
-    // The analyze stage's estimate, held: its line among the decisions train applied.
-    let estimated = summary.as_ref().and_then(|s| s["applied"].as_array().cloned()).unwrap_or_default().iter().any(|a| a.as_str().is_some_and(|a| a.starts_with("lens: the estimate held")));
+    let estimated = summary.as_ref().is_some_and(|s| s["lens_source"] == "analyze");
     let (lens, how) = match learned {
         Some(l) => (l, "fitted"),
         None => {

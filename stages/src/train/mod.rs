@@ -6,7 +6,8 @@
 //! [`crate::analyze`]). Params: every field of `d2rf_models::TrainConfig` (the preset sets them
 //! all; `--set train.iterations=…` overrides one) plus `device`.
 //! Checkpoints go to the stage's scratch directory, so an interrupted run resumes.
-//! Artifact: `model/` (`model.safetensors`, `model.json`), `train_log.jsonl`, `summary.json`.
+//! Artifact: `model/` (`model.safetensors`, `model.json`), `train_log.jsonl`, `summary.json`
+//! (`lens_source`: `analyze` for the analyze stage's estimate held, `given`, `fitted` or `none`).
 
 
 use d2rf_models::{Dataset, Device, Frame, TrainConfig};
@@ -62,7 +63,10 @@ impl Stage for Train {
         let (mut cfg, device_name) = config(ctx.params).map_err(StageError::Params)?;
         let decisions = Decisions::read(ctx.input("analyze")?)?;
         let (dataset, positions) = load_dataset(ctx)?;
+        let given_lens = cfg.kernel.lens.is_some();
         let applied = decisions.apply(&mut cfg, &positions);
+        // Held from the analyze stage's estimate (not the user's `kernel.lens`, not fitted).
+        let lens_estimated = !given_lens && cfg.kernel.lens.is_some();
         cfg.validate().map_err(|e| StageError::Params(format!("train with the analyze decisions: {e}")))?;
         let device = device(&device_name)?;
         // With `kernel.lens_fit`, the lens's own run counts too.
@@ -96,6 +100,7 @@ impl Stage for Train {
         s["frames"] = Value::from(dataset.frames.len());
         s["decisions"] = serde_json::to_value(&decisions.all).expect("decisions serialise");
         s["applied"] = serde_json::to_value(&applied).expect("strings serialise");
+        s["lens_source"] = Value::from(if lens_estimated { "analyze" } else if given_lens { "given" } else if summary.lens.is_some() { "fitted" } else { "none" });
         s["device"] = Value::String(device_name);
         // How this build went (timings, resumes, memory) is not the model's content.
         let mut run = serde_json::Map::new();
