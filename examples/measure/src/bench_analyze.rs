@@ -8,7 +8,7 @@
 use std::path::{Path, PathBuf};
 
 use d2rf_pipeline::StageError;
-use ndarray::{Array2, Array3};
+use ndarray::Array2;
 use serde_json::{json, Value};
 
 use d2rf_stages::analyze::measure::gray;
@@ -47,11 +47,12 @@ pub fn estimate_and_truth(scene: &Path) -> Result<(f64, f64), StageError> {
 }
 
 /// Writes the analyze stage's inputs for a synth scene into `out/{frames,flow,sfm,masks,depth}`
-/// from its ground truth (the depth as disparity 1/z); returns those folders.
+/// from its ground truth: the frames, the cameras with the depth range as bounds, and the true
+/// depth, flow and masks of [`crate::gt_priors`]; returns those folders.
 pub fn ground_truth_inputs(scene: &Path, out: &Path) -> Result<[PathBuf; 5], StageError> {
-    let dirs = [out.join("frames"), out.join("flow"), out.join("sfm"), out.join("masks"), out.join("depth")];
+    let (frames, sfm) = (out.join("frames"), out.join("sfm"));
     let io = |what: String| move |e: std::io::Error| StageError::io(what, e);
-    for d in [dirs[0].join("frames"), dirs[1].join("flow"), dirs[2].clone(), dirs[3].join("masks"), dirs[4].join("depth")] {
+    for d in [frames.join("frames"), sfm.clone()] {
         std::fs::create_dir_all(&d).map_err(io(format!("creating {}", d.display())))?;
     }
     let mut tf = read_json(&scene.join("transforms.json"))?;
@@ -60,29 +61,18 @@ pub fn ground_truth_inputs(scene: &Path, out: &Path) -> Result<[PathBuf; 5], Sta
     let mut records = Vec::new();
     for (i, f) in tf["frames"].as_array_mut().into_iter().flatten().enumerate() {
         let name = format!("{i:06}");
-        let copy = |from: PathBuf, to: PathBuf| std::fs::copy(&from, &to).map(|_| ()).map_err(io(format!("copying {}", from.display())));
-        copy(scene.join(format!("frames/{name}.png")), dirs[0].join(format!("frames/{name}.png")))?;
-        copy(scene.join(format!("gt/masks_left/{name}.png")), dirs[3].join(format!("masks/{name}.png")))?;
-        let fwd = scene.join(format!("gt/flow_fwd/{name}.npy"));
-        if fwd.exists() {
-            let a: Array3<f32> = ndarray_npy::read_npy(&fwd).map_err(|e| StageError::input(&fwd, format!("unreadable .npy: {e}")))?;
-            let to = dirs[1].join(format!("flow/{name}_fwd.npy"));
-            ndarray_npy::write_npy(&to, &a).map_err(|e| StageError::input(&to, format!("cannot write: {e}")))?;
-        }
-        let z = scene.join(format!("gt/depth/{name}.npy"));
-        let z: Array2<f32> = ndarray_npy::read_npy(&z).map_err(|e| StageError::input(&z, format!("unreadable .npy: {e}")))?;
-        let to = dirs[4].join(format!("depth/{name}.npy"));
-        ndarray_npy::write_npy(&to, &z.mapv(|v| 1.0 / v.max(1e-6))).map_err(|e| StageError::input(&to, format!("cannot write: {e}")))?;
+        let from = scene.join(format!("frames/{name}.png"));
+        std::fs::copy(&from, frames.join(format!("frames/{name}.png"))).map_err(io(format!("copying {}", from.display())))?;
         f["bounds"] = sc["depth_range"].clone();
         let t = i as f64 / (n.max(2) - 1) as f64;
         records.push(json!({"file": format!("frames/{name}.png"), "source_index": i, "timestamp": t, "time": t}));
     }
     let (w, h) = (sc["intrinsics"]["width"].clone(), sc["intrinsics"]["height"].clone());
     let write = |path: PathBuf, v: Value| std::fs::write(&path, v.to_string()).map_err(io(format!("writing {}", path.display())));
-    write(dirs[0].join("frames.json"), json!({"width": w, "height": h, "frames": records}))?;
-    write(dirs[2].join("transforms.json"), tf)?;
-    write(dirs[4].join("summary.json"), json!({"method": "ground-truth"}))?;
-    Ok(dirs)
+    write(frames.join("frames.json"), json!({"width": w, "height": h, "frames": records}))?;
+    write(sfm.join("transforms.json"), tf)?;
+    let [depth, flow, masks] = crate::gt_priors::write(scene, &frames, out)?;
+    Ok([frames, flow, sfm, masks, depth])
 }
 
 /// One row per scene: the measurements and decisions beside the truth.
