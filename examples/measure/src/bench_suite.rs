@@ -183,12 +183,13 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
                 r["half"].as_str().unwrap_or(""),
                 r["size"].as_str().unwrap_or(""),
                 r["frames"],
-                cell(&r["ours"], &r["ours_registered"], digits),
+                still_cell(r, &r["moving_fraction"]).unwrap_or_else(|| cell(&r["ours"], &r["ours_registered"], digits)),
                 fmt(&r["ours_s"], 3)
             ));
             for n in &names {
                 let b = &r["baselines"][n];
-                md.push_str(&format!(" {} | {} |", cell(&b["value"], &b["registered"], digits), fmt(&b["s"], 3)));
+                let value = still_cell(r, &b["moving_fraction"]).unwrap_or_else(|| cell(&b["value"], &b["registered"], digits));
+                md.push_str(&format!(" {value} | {} |", fmt(&b["s"], 3)));
             }
             md.push_str(&format!(" {} |\n", ratio_to_best(stage, r, &names).map(|x| format!("{x:.2}")).unwrap_or("—".into())));
         }
@@ -228,9 +229,46 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
         if stage == "poses" {
             md.push_str(&pose_outcomes(&rs, &names));
         }
+        if stage == "masks" {
+            md.push_str(&still_scenes(&rs, &names));
+        }
         sections.push((stage, md));
     }
     sections
+}
+
+/// A masks row of a scene where nothing moves has no IoU: its cell is the share of pixels marked
+/// moving instead (all of them wrong).
+fn still_cell(r: &Value, moving: &Value) -> Option<String> {
+    (r["stage"] == "masks" && r["has_mover"] == false).then(|| match moving.as_f64() {
+        Some(m) => format!("— ({:.2} % moving)", 100.0 * m),
+        None => "—".into(),
+    })
+}
+
+/// Per half, the share of pixels marked moving on the scenes where nothing moves: mean and worst,
+/// d2rf's and each baseline's.
+fn still_scenes(rs: &[&Value], names: &[String]) -> String {
+    let mut md = String::new();
+    for half in ["tuning", "check"] {
+        let still: Vec<&&Value> = rs.iter().filter(|r| r["half"] == half && r["has_mover"] == false).collect();
+        if still.is_empty() {
+            continue;
+        }
+        let summary = |f: &dyn Fn(&Value) -> Option<f64>| {
+            let v: Vec<(f64, &str)> = still.iter().filter_map(|r| f(r).map(|x| (100.0 * x, r["scene"].as_str().unwrap_or("")))).collect();
+            match v.iter().copied().max_by(|a, b| a.0.total_cmp(&b.0)) {
+                Some((worst, scene)) => format!("mean {:.2} %, worst {scene} {worst:.2} %", v.iter().map(|x| x.0).sum::<f64>() / v.len() as f64),
+                None => "—".into(),
+            }
+        };
+        md.push_str(&format!("\n**{half} half, scenes where nothing moves** ({}): pixels marked moving, d2rf {}", still.len(), summary(&|r| r["moving_fraction"].as_f64())));
+        for n in names {
+            md.push_str(&format!("; {n} {}", summary(&|r| r["baselines"][n]["moving_fraction"].as_f64())));
+        }
+        md.push('\n');
+    }
+    md
 }
 
 /// What became of each scene's poses, per half: right (≥ 95 % registered, ATE ≤ 1 % of the path),
@@ -324,6 +362,21 @@ mod tests {
         assert!(md.contains("d2rf mean 2.000, lib 2.000; worst scene b 3.000; more than 10 % worse than a baseline on 1 of 2 (b)"), "{md}");
         assert!(md.contains("worst scene c 0.5000; more than 10 % worse than a baseline on 1 of 1 (c)"), "{md}");
         assert!(md.contains("| a | check | 8x8×2 | 1.000 | 0.100 | 2.000 | 0.050 | 0.50 |"), "{md}");
+    }
+
+    #[test]
+    fn a_scene_where_nothing_moves_reports_the_pixels_marked_moving() {
+        let still = |scene: &str, ours: f64, base: f64| {
+            json!({"scene": scene, "half": "check", "stage": "masks", "metric": "IoU", "size": "8x8", "frames": 2,
+                   "ours": Value::Null, "ours_s": 0.1, "has_mover": false, "moving_fraction": ours,
+                   "baselines": {"lib": {"value": Value::Null, "s": 0.05, "moving_fraction": base}}})
+        };
+        let rows = vec![row("a", "check", "masks", 0.8, 0.5), still("s1", 0.01, 0.2), still("s2", 0.03, 0.1)];
+        let md: String = report(&rows, "header").into_iter().map(|(_, m)| m).collect();
+        assert!(md.contains("| s2 | check | 8x8×2 | — (3.00 % moving) | 0.100 | — (10.00 % moving) | 0.050 |"), "{md}");
+        assert!(md.contains("scenes where nothing moves** (2): pixels marked moving, d2rf mean 2.00 %, worst s2 3.00 %; lib mean 15.00 %, worst s1 20.00 %"), "{md}");
+        // the IoU means leave the still scenes out
+        assert!(md.contains("(1 scenes): d2rf mean 0.8000"), "{md}");
     }
 
     #[test]

@@ -154,7 +154,8 @@ def suite_scene(sd, name, p, work):
         rows.append(dict(label, stage="masks", metric="IoU", ours=iou_or_none(ours_i, ours_u), ours_s=tm / n,
                          false_positive_fraction=float(np.mean(fp)) if fp else None, has_mover=has_mover,
                          moving_fraction=rm["moving_fraction"],
-                         baselines={"homography residual": {"value": iou_or_none(th_i, th_u), "s": tb}}))
+                         baselines={"homography residual": {"value": iou_or_none(th_i, th_u), "s": tb,
+                                                            "moving_fraction": float(np.mean([b.mean() for b in base]))}}))
         log(f"bench suite: {name} masks IoU {rows[-1]['ours']}")
     return rows
 
