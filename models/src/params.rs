@@ -34,6 +34,7 @@ pub struct ParamBuilder {
     prefix: String,
     rng: Rc<RefCell<StdRng>>,
     device: Device,
+    frozen: bool,
 }
 
 impl ParamBuilder {
@@ -43,7 +44,16 @@ impl ParamBuilder {
             prefix: String::new(),
             rng: Rc::new(RefCell::new(StdRng::seed_from_u64(seed))),
             device: device.clone(),
+            frozen: false,
         }
+    }
+
+    /// For inference: the model's layers get the variables' tensors detached (the same storage,
+    /// so loading the `VarMap` still sets them), and nothing computed from them records a graph.
+    /// candle keeps every intermediate of a tracked computation alive until its result is dropped;
+    /// untracked, each is freed as soon as it is used.
+    pub fn frozen(map: &VarMap, seed: u64, device: &Device) -> Self {
+        Self { frozen: true, ..Self::new(map, seed, device) }
     }
 
     /// A builder whose names are prefixed by `name.`.
@@ -74,7 +84,7 @@ impl ParamBuilder {
         let var = Var::from_tensor(&t)?;
         let full = if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
         self.map.data().lock().expect("varmap lock").insert(full, var.clone());
-        Ok(var.as_tensor().clone())
+        Ok(if self.frozen { var.as_tensor().detach() } else { var.as_tensor().clone() })
     }
 }
 

@@ -39,9 +39,19 @@ impl SceneModel {
     }
 
     /// Built in a fixed order from `cfg.seed`, so the same config gives the same initial weights.
-    pub fn new(cfg: &TrainConfig, frames: usize, (width, height): (usize, usize), device: &Device) -> Result<Self> {
+    pub fn new(cfg: &TrainConfig, frames: usize, size: (usize, usize), device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
-        let pb = ParamBuilder::new(&varmap, cfg.seed, device);
+        Self::build(ParamBuilder::new(&varmap, cfg.seed, device), varmap, cfg, frames, size)
+    }
+
+    /// The same model for inference only ([`ParamBuilder::frozen`]): load its `varmap`, then
+    /// evaluate it without a graph; nothing can be trained through it.
+    pub fn frozen(cfg: &TrainConfig, frames: usize, size: (usize, usize), device: &Device) -> Result<Self> {
+        let varmap = VarMap::new();
+        Self::build(ParamBuilder::frozen(&varmap, cfg.seed, device), varmap, cfg, frames, size)
+    }
+
+    fn build(pb: ParamBuilder, varmap: VarMap, cfg: &TrainConfig, frames: usize, (width, height): (usize, usize)) -> Result<Self> {
         let planes = cfg.representation == Representation::Planes;
         let res = cfg.planes.resolution(width, height, frames);
         let statics = match (cfg.ablation.uses_static(), planes) {
@@ -261,6 +271,30 @@ impl SceneModel {
 mod tests {
     use super::*;
     use crate::field::Representation;
+
+    /// A frozen model loaded from a trainable one's weights evaluates the same, and records no
+    /// graph (so a render keeps no intermediates alive).
+    #[test]
+    fn a_frozen_model_evaluates_like_the_trainable_one_without_a_graph() {
+        let dev = Device::Cpu;
+        let cfg = TrainConfig { representation: Representation::Planes, ..TrainConfig::preset("smoke").unwrap() };
+        let model = SceneModel::new(&cfg, 4, (16, 12), &dev).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("w.safetensors");
+        model.varmap.save(&file).unwrap();
+        let frozen = SceneModel::frozen(&TrainConfig { seed: cfg.seed + 1, ..cfg.clone() }, 4, (16, 12), &dev).unwrap();
+        let mut vm = frozen.varmap.clone();
+        vm.load(&file).unwrap();
+        let (m, s) = (5, 6);
+        let pts = Tensor::rand(-1f32, 1.0, (m, s, 3), &dev).unwrap();
+        let dirs = Tensor::rand(-1f32, 1.0, (m, 3), &dev).unwrap();
+        let z = Tensor::rand(0f32, 1.0, (m, s), &dev).unwrap();
+        let rays = RaySet { pts, dirs, z: z.clone(), dists: z };
+        let (a, b) = (model.evaluate(&rays, 0.25, None).unwrap(), frozen.evaluate(&rays, 0.25, None).unwrap());
+        assert!(a.rgb_dy.track_op() && !b.rgb_dy.track_op() && !b.alpha_dy.track_op());
+        let d = (&a.rgb_dy - &b.rgb_dy).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d == 0.0, "the loaded weights differ by {d}");
+    }
 
     /// One batched evaluation of two warped point sets equals two separate evaluations.
     #[test]
