@@ -134,6 +134,47 @@ impl SceneNormalization {
         Self { avg_c2w: avg, scale, ndc, near: (min_near as f64 * scale * 0.9) as f32, far: (far as f64 * scale) as f32 }
     }
 
+    /// The size, in pixels of the training images, of the span the fields' grids cover: the NDC
+    /// space's (which [`Self::cover_cameras`] may have widened past the image), else the image.
+    pub fn grid_size(&self, width: usize, height: usize) -> (usize, usize) {
+        match &self.ndc {
+            Some(ndc) => ((ndc.width.round() as usize).max(width), (ndc.height.round() as usize).max(height)),
+            None => (width, height),
+        }
+    }
+
+    /// Widens the NDC space so that every ray of the cameras `c2ws` (user frame; `k`, `width` ×
+    /// `height` pixels) stays inside x, y ∈ [−1, 1] at every NDC depth, by at most `max_factor`
+    /// along each axis. The NDC box is the reference camera's frustum: a camera that pans
+    /// or moves towards the scene sees past its sides, and a grid lookup there clamps to the
+    /// edge (on the suite's scenes 10–23 % of a frame's samples). A widened space keeps the
+    /// image's focal, so the same point lands at the same place, scaled by width / ndc.width.
+    pub fn cover_cameras(&mut self, c2ws: &[Mat4], k: Intrinsics, (width, height): (usize, usize), max_factor: f32) {
+        let Some(ndc) = self.ndc else { return };
+        let (ax, ay) = (2.0 * ndc.fx as f64 / ndc.width as f64, 2.0 * ndc.fy as f64 / ndc.height as f64);
+        let near = ndc.near as f64;
+        let (mut ex, mut ey) = (1.0f64, 1.0f64);
+        let border = (0..width).flat_map(|u| [(u, 0), (u, height - 1)]).chain((0..height).flat_map(|v| [(0, v), (width - 1, v)]));
+        let border: Vec<(usize, usize)> = border.collect();
+        for c2w in c2ws {
+            let m = self.normalize_c2w(c2w);
+            for &(u, v) in &border {
+                let dc = [((u as f32 + 0.5 - k.cx) / k.fx) as f64, (-(v as f32 + 0.5 - k.cy) / k.fy) as f64, -1.0];
+                let d: [f64; 3] = std::array::from_fn(|r| (0..3).map(|c| m[r][c] as f64 * dc[c]).sum());
+                if d[2] > -1e-6 {
+                    continue; // parallel to the image plane or facing away: ndc_rays clamps it
+                }
+                let t = -(near + m[2][3] as f64) / d[2];
+                let (ox, oy) = (m[0][3] as f64 + t * d[0], m[1][3] as f64 + t * d[1]);
+                // NDC x, y are linear in NDC depth along a ray: its extremes are at the near plane and at infinity.
+                ex = ex.max((ax * ox / near).abs()).max((ax * d[0] / d[2]).abs());
+                ey = ey.max((ay * oy / near).abs()).max((ay * d[1] / d[2]).abs());
+            }
+        }
+        let f = |e: f64| e.min(max_factor as f64) as f32;
+        self.ndc = Some(NdcSpace { width: ndc.width * f(ex), height: ndc.height * f(ey), ..ndc });
+    }
+
     /// A user-frame camera-to-world → normalised camera-to-world.
     pub fn normalize_c2w(&self, c2w: &Mat4) -> Mat4 {
         let a = &self.avg_c2w;

@@ -136,6 +136,12 @@ pub struct TrainConfig {
     pub chain: bool,
     /// Scene flow is zeroed for samples beyond this NDC depth (D2RF: 0.95).
     pub sf_far_cutoff: f32,
+    /// How far the NDC space may widen past the reference camera's frustum, per axis, so that
+    /// every training ray stays inside it (1 = the frustum, the paper's; the planes' grid widens
+    /// with it, so cost grows with the factor's square). A camera that pans far for its nearest
+    /// surface, or one a mover comes at (which brings the near bound in), sees past the
+    /// frustum's sides, where a lookup clamps to the grid's edge.
+    pub ndc_widening: f32,
     pub weights: LossWeights,
     /// Write a checkpoint every this many steps (and at the end).
     pub checkpoint_every: usize,
@@ -207,6 +213,7 @@ impl TrainConfig {
             kernel_cross_time: true,
             chain: true,
             sf_far_cutoff: 0.95,
+            ndc_widening: 1.0,
             weights: LossWeights::default(),
             checkpoint_every: 5000,
             keep_checkpoints: 2,
@@ -316,6 +323,9 @@ impl TrainConfig {
         let bad = |m: &str| Err(Error::InvalidConfig(m.to_string()));
         if self.iterations == 0 {
             return bad("iterations must be > 0");
+        }
+        if !(self.ndc_widening >= 1.0 && self.ndc_widening <= 4.0) {
+            return bad("ndc_widening must be in [1, 4]");
         }
         if self.samples < 2 {
             return bad("samples must be >= 2");

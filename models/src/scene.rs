@@ -39,21 +39,23 @@ impl SceneModel {
     }
 
     /// Built in a fixed order from `cfg.seed`, so the same config gives the same initial weights.
-    pub fn new(cfg: &TrainConfig, frames: usize, size: (usize, usize), device: &Device) -> Result<Self> {
+    /// `size`: the training images' pixels; `grid`: the span the planes cover, in those pixels
+    /// ([`crate::camera::SceneNormalization::grid_size`]).
+    pub fn new(cfg: &TrainConfig, frames: usize, size: (usize, usize), grid: (usize, usize), device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
-        Self::build(ParamBuilder::new(&varmap, cfg.seed, device), varmap, cfg, frames, size)
+        Self::build(ParamBuilder::new(&varmap, cfg.seed, device), varmap, cfg, frames, size, grid)
     }
 
     /// The same model for inference only ([`ParamBuilder::frozen`]): load its `varmap`, then
     /// evaluate it without a graph; nothing can be trained through it.
-    pub fn frozen(cfg: &TrainConfig, frames: usize, size: (usize, usize), device: &Device) -> Result<Self> {
+    pub fn frozen(cfg: &TrainConfig, frames: usize, size: (usize, usize), grid: (usize, usize), device: &Device) -> Result<Self> {
         let varmap = VarMap::new();
-        Self::build(ParamBuilder::frozen(&varmap, cfg.seed, device), varmap, cfg, frames, size)
+        Self::build(ParamBuilder::frozen(&varmap, cfg.seed, device), varmap, cfg, frames, size, grid)
     }
 
-    fn build(pb: ParamBuilder, varmap: VarMap, cfg: &TrainConfig, frames: usize, (width, height): (usize, usize)) -> Result<Self> {
+    fn build(pb: ParamBuilder, varmap: VarMap, cfg: &TrainConfig, frames: usize, (width, _): (usize, usize), grid: (usize, usize)) -> Result<Self> {
         let planes = cfg.representation == Representation::Planes;
-        let res = cfg.planes.resolution(width, height, frames);
+        let res = cfg.planes.resolution(grid.0, grid.1, frames);
         let statics = match (cfg.ablation.uses_static(), planes) {
             (false, _) => None,
             (true, false) => Some(StaticField::mlp(pb.pp("static"), &cfg.static_field, cfg.density, !cfg.static_only)?),
@@ -278,11 +280,11 @@ mod tests {
     fn a_frozen_model_evaluates_like_the_trainable_one_without_a_graph() {
         let dev = Device::Cpu;
         let cfg = TrainConfig { representation: Representation::Planes, ..TrainConfig::preset("smoke").unwrap() };
-        let model = SceneModel::new(&cfg, 4, (16, 12), &dev).unwrap();
+        let model = SceneModel::new(&cfg, 4, (16, 12), (16, 12), &dev).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let file = dir.path().join("w.safetensors");
         model.varmap.save(&file).unwrap();
-        let frozen = SceneModel::frozen(&TrainConfig { seed: cfg.seed + 1, ..cfg.clone() }, 4, (16, 12), &dev).unwrap();
+        let frozen = SceneModel::frozen(&TrainConfig { seed: cfg.seed + 1, ..cfg.clone() }, 4, (16, 12), (16, 12), &dev).unwrap();
         let mut vm = frozen.varmap.clone();
         vm.load(&file).unwrap();
         let (m, s) = (5, 6);
@@ -302,7 +304,7 @@ mod tests {
         let dev = Device::Cpu;
         for representation in [Representation::Mlp, Representation::Planes] {
             let cfg = TrainConfig { representation, ..TrainConfig::preset("smoke").unwrap() };
-            let model = SceneModel::new(&cfg, 4, (16, 12), &dev).unwrap();
+            let model = SceneModel::new(&cfg, 4, (16, 12), (16, 12), &dev).unwrap();
             let (m, s) = (5, 6);
             let pts = Tensor::rand(-1f32, 1.0, (m, s, 3), &dev).unwrap();
             let dirs = Tensor::rand(-1f32, 1.0, (m, 3), &dev).unwrap();

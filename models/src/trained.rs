@@ -45,7 +45,8 @@ impl TrainedModel {
         if meta.format_version != FORMAT_VERSION {
             return Err(Error::BadModel { dir, reason: format!("format version {} (this build reads {FORMAT_VERSION})", meta.format_version) });
         }
-        let model = SceneModel::frozen(&meta.config, meta.cameras.len(), (meta.width, meta.height), device)?;
+        let grid = meta.normalization.grid_size(meta.width, meta.height);
+        let model = SceneModel::frozen(&meta.config, meta.cameras.len(), (meta.width, meta.height), grid, device)?;
         let mut vm = model.varmap.clone();
         vm.load(dir.join(MODEL_WEIGHTS))?;
         Ok(Self { meta, model, device: device.clone() })

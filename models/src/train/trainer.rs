@@ -13,13 +13,16 @@ use crate::error::Result;
 use crate::kernel::{BlurKernel, FixedLens};
 use crate::scene::{to_world, Evaluated, RaySet, SceneModel, Warped};
 
-/// The normalisation `train` uses for a dataset (LLFF recentring and scaling; NDC with near 1).
-pub fn scene_normalization(dataset: &Dataset) -> SceneNormalization {
+/// The normalisation `train` uses for a dataset (LLFF recentring and scaling; NDC with near 1,
+/// widened by up to `max_widening` per axis to cover every training camera's rays).
+pub fn scene_normalization(dataset: &Dataset, max_widening: f32) -> SceneNormalization {
     let poses: Vec<Mat4> = dataset.frames.iter().map(|f| f.c2w).collect();
     let k = dataset.intrinsics;
     let ndc = dataset.ndc.then_some(NdcSpace { width: dataset.width as f32, height: dataset.height as f32, fx: k.fx, fy: k.fy, near: 1.0 });
     let far = dataset.frames.iter().filter_map(|f| f.near_far.map(|b| b[1])).fold(dataset.far, f32::max);
-    SceneNormalization::from_poses(&poses, &dataset.nears(), far, ndc)
+    let mut norm = SceneNormalization::from_poses(&poses, &dataset.nears(), far, ndc);
+    norm.cover_cameras(&poses, k, (dataset.width, dataset.height), max_widening);
+    norm
 }
 
 /// A training frame as the losses use it: its normalised pose, its network time and its
@@ -49,7 +52,7 @@ pub(super) struct Trainer<'a> {
 
 impl<'a> Trainer<'a> {
     pub(super) fn new(data: &'a Dataset, cfg: &'a TrainConfig, device: &Device) -> Result<Self> {
-        let norm = scene_normalization(data);
+        let norm = scene_normalization(data, cfg.ndc_widening);
         let n = data.frames.len();
         let times: Vec<f32> = data.frames.iter().map(|f| 2.0 * f.time - 1.0).collect();
         let dt = if n > 1 { (times[n - 1] - times[0]) / (n - 1) as f32 } else { 0.0 };
@@ -72,7 +75,7 @@ impl<'a> Trainer<'a> {
                 motion_pixels,
             });
         }
-        let model = SceneModel::new(cfg, n, (data.width, data.height), device)?;
+        let model = SceneModel::new(cfg, n, (data.width, data.height), norm.grid_size(data.width, data.height), device)?;
         Ok(Self { cfg, data, norm, intr: data.intrinsics, frames, model, device: device.clone() })
     }
 
