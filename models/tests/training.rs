@@ -121,6 +121,11 @@ fn a_static_only_model_learns_every_variable_and_renders_static() {
     let out = model.render(&cam, t, 64).unwrap();
     assert!(out.dynamic_weight.iter().all(|&w| w == 0.0) && out.rgb_dynamic.iter().all(|&c| c == 0.0));
     assert_eq!(out.rgb, out.rgb_static);
+    // The scene has a disparity prior, but a static field is fitted by its views alone.
+    assert!(data.frames.iter().all(|f| f.disparity.is_some()));
+    let log = std::fs::read_to_string(dir.path().join(d2rf_models::LOG_FILE)).unwrap();
+    let steps: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).filter(|v: &serde_json::Value| v.get("loss").is_some()).collect();
+    assert!(!steps.is_empty() && steps.iter().all(|v| v.get("depth").is_none() && v.get("full").is_some()), "no depth term: {log}");
 }
 
 /// `kernel.lens_fit`: the lens is fitted by a run of its own (paired-centre, from its own

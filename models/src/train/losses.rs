@@ -1,7 +1,7 @@
 //! The D²RF loss of one step (method-notes §3): the photometric terms (blended, dynamic,
 //! cross-time and the chain), the scene-flow priors (disocclusion, cycle consistency, L1,
 //! smoothness), the blend priors and the data terms (depth, optical flow), summed in that order;
-//! a static-only model's loss is its colour, depth, opacity and TV.
+//! a static-only model's loss is its colour, opacity and TV.
 
 use candle_core::Tensor;
 use rand::rngs::StdRng;
@@ -126,8 +126,12 @@ impl Trainer<'_> {
         Ok(StepLoss { total: sum.total, terms: sum.terms, mse })
     }
 
-    /// A static-only model's loss: its colour (through the blur kernel once it is on), depth,
-    /// opacity and the planes' TV; nothing moves, so no scene-flow, cross-time or flow term.
+    /// A static-only model's loss: its colour (through the blur kernel once it is on), opacity
+    /// and the planes' TV; nothing moves, so no scene-flow, cross-time or flow term. No depth
+    /// term either: in the full model it supervises the dynamic field (as NSFF's), which sees
+    /// each time from one view; a static field is fitted by every view at once, and the monocular
+    /// depth's errors only pull it off (on the suite's static scene, `preview`: 25.15 dB without
+    /// it, 18.51 with it).
     fn static_only_losses(&self, b: &Batch, step: usize, rng: &mut StdRng) -> Result<StepLoss> {
         let (cfg, dev) = (self.cfg, &self.device);
         let (r, s) = (b.len(), cfg.samples);
@@ -160,7 +164,6 @@ impl Trainer<'_> {
         };
         let mut sum = LossSum::new("full", full);
         self.opacity_and_tv(&mut sum, &centre.acc)?;
-        self.depth_term(&mut sum, b, step, &centre.weights, &z)?;
         if let Some(a) = align {
             if (step as f64) < cfg.weights.align_end * cfg.iterations as f64 {
                 sum.add_weighted("align", a, cfg.weights.align)?;
