@@ -45,7 +45,7 @@ impl Stage for Train {
         "train"
     }
     fn version(&self) -> u32 {
-        5
+        6
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "poses", "depth", "flow", "masks", "analyze"]
