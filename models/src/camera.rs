@@ -147,7 +147,7 @@ impl SceneNormalization {
     /// `height` pixels) stays inside x, y ∈ [−1, 1] at every NDC depth, by at most `max_factor`
     /// along each axis. The NDC box is the reference camera's frustum: a camera that pans
     /// or moves towards the scene sees past its sides, and a grid lookup there clamps to the
-    /// edge (on the suite's scenes 10–23 % of a frame's samples). A widened space keeps the
+    /// edge (RESULTS.md, "NDC widening"). A widened space keeps the
     /// image's focal, so the same point lands at the same place, scaled by width / ndc.width.
     pub fn cover_cameras(&mut self, c2ws: &[Mat4], k: Intrinsics, (width, height): (usize, usize), max_factor: f32) {
         let Some(ndc) = self.ndc else { return };

@@ -130,8 +130,7 @@ impl Trainer<'_> {
     /// and the planes' TV; nothing moves, so no scene-flow, cross-time or flow term. No depth
     /// term either: in the full model it supervises the dynamic field (as NSFF's), which sees
     /// each time from one view; a static field is fitted by every view at once, and the monocular
-    /// depth's errors only pull it off (on the suite's static scene, `preview`: 25.15 dB without
-    /// it, 18.51 with it).
+    /// depth's errors only pull it off (RESULTS.md, "analyze on the tuning half").
     fn static_only_losses(&self, b: &Batch, step: usize, rng: &mut StdRng) -> Result<StepLoss> {
         let (cfg, dev) = (self.cfg, &self.device);
         let (r, s) = (b.len(), cfg.samples);
