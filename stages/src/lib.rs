@@ -75,7 +75,8 @@ fn frames_overrides(max_frames: u32, long_side: u32) -> Vec<(String, serde_json:
 
 /// `preview`: `fast`'s model on fewer, smaller frames, with a coarser plane grid (half a cell
 /// per pixel: each ray updates more of it, so it fills in fewer steps), a short lens fit, fewer
-/// rays per step and fewer steps; and shorter videos.
+/// rays per step and fewer steps, the blend's mask prior (`weights.still`: chosen on the suite's
+/// tuning half at this preset; RESULTS.md, "The blend's mask prior"); and shorter videos.
 fn preview_overrides() -> Vec<(String, serde_json::Value)> {
     let mut v = [frames_overrides(12, 160), train::preset_overrides("fast")].concat();
     let set = [
@@ -89,6 +90,7 @@ fn preview_overrides() -> Vec<(String, serde_json::Value)> {
         ("train.hard_rays", json!(32)),
         ("train.kernel_rays", json!(96)),
         ("train.late_rays", json!(32)),
+        ("train.weights.still", json!(0.1)),
         ("train.checkpoint_every", json!(100)),
         ("train.log_every", json!(10)),
         ("train.snapshot_every", json!(25)),
