@@ -17,8 +17,9 @@ use crate::synth::{self, BenchScene, BenchSuite, SuiteHalf};
 /// The stages `bench suite` measures.
 pub const STAGES: [&str; 6] = ["flow", "depth", "masks", "poses", "analyze", "model"];
 
-/// Where each suite scene is generated: `dir/scenes/<name>`, regenerated only when its options
-/// changed (the PNG frames and ground truth are all the benches read; no video is encoded).
+/// Where each suite scene is generated: `dir/scenes/<name>`, regenerated only when its options or
+/// the generator's version changed (the PNG frames and ground truth are all the benches read; no
+/// video is encoded).
 pub fn prepare_scenes(scenes: &[BenchScene], dir: &Path, progress: &Progress) -> Result<Vec<PathBuf>, synth::SynthError> {
     let mut out = Vec::new();
     for (k, sc) in scenes.iter().enumerate() {
@@ -27,8 +28,8 @@ pub fn prepare_scenes(scenes: &[BenchScene], dir: &Path, progress: &Progress) ->
         let recorded = std::fs::read_to_string(path.join("scene.json"))
             .ok()
             .and_then(|t| serde_json::from_str::<Value>(&t).ok())
-            .map(|v| v["options"].clone());
-        if recorded != serde_json::to_value(&opts).ok() {
+            .map(|v| (v["version"].as_u64(), v["options"].clone()));
+        if recorded != Some((Some(synth::SYNTH_VERSION.into()), serde_json::to_value(&opts).unwrap_or_default())) {
             progress.set_message(format!("synth {}", sc.name));
             synth::generate(&opts, &path, &|_, _| {})?;
         }

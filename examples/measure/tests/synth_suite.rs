@@ -144,3 +144,26 @@ fn bad_new_options_are_errors() {
         assert!(e.contains(what), "{e}");
     }
 }
+
+#[test]
+fn bench_scenes_are_regenerated_when_the_generator_version_changes() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = synth::BenchScene { name: "tiny".into(), half: SuiteHalf::Tuning, description: String::new(), options: opts(5) };
+    let progress = d2rf_pipeline::Progress::hidden();
+    let paths = d2rf_measure::bench_suite::prepare_scenes(std::slice::from_ref(&scene), dir.path(), &progress).unwrap();
+    let meta = paths[0].join("scene.json");
+    let frame = paths[0].join("frames/000000.png");
+    let made = std::fs::metadata(&frame).unwrap().modified().unwrap();
+    // unchanged options and version: kept as they are
+    d2rf_measure::bench_suite::prepare_scenes(std::slice::from_ref(&scene), dir.path(), &progress).unwrap();
+    assert_eq!(std::fs::metadata(&frame).unwrap().modified().unwrap(), made);
+    // a scene from an older generator: regenerated, and its record says the current version
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&meta).unwrap()).unwrap();
+    v["version"] = 0.into();
+    std::fs::write(&meta, v.to_string()).unwrap();
+    std::fs::remove_file(&frame).unwrap();
+    d2rf_measure::bench_suite::prepare_scenes(std::slice::from_ref(&scene), dir.path(), &progress).unwrap();
+    assert!(frame.exists(), "the scene was not regenerated");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&meta).unwrap()).unwrap();
+    assert_eq!(v["version"].as_u64(), Some(synth::SYNTH_VERSION as u64));
+}
