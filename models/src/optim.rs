@@ -54,8 +54,9 @@ impl Adam {
 
     /// One Adam update with learning rate `lr`, gradients scaled by `scale` (clipping). On the CPU
     /// the moments and the parameters are updated in place, one pass each ([`Moment`],
-    /// [`Update`]): the composed update allocates about ten temporaries per variable, which for
-    /// a frame volume of millions of values costs more than the step's backward pass.
+    /// [`Update`]), a large variable's pass in pieces on the thread pool: the composed update
+    /// allocates about ten temporaries per variable, which for a frame volume of millions of
+    /// values costs more than the step's backward pass.
     pub fn step(&mut self, grads: &GradStore, lr: f64, scale: f64) -> Result<()> {
         self.t += 1;
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
@@ -141,6 +142,21 @@ impl Adam {
     }
 }
 
+/// Values per piece of an in-place pass: large variables (the planes, the frame volume) are
+/// updated piece by piece on the thread pool, small ones on this thread. Each value's update is the
+/// same whichever piece holds it, so the result does not depend on the thread count.
+const PIECE: usize = 1 << 16;
+
+/// Runs `f(offset, piece)` over `values` in pieces side by side on the thread pool.
+fn split(values: &mut [f32], f: impl Fn(usize, &mut [f32]) + Sync) {
+    use rayon::prelude::*;
+    if values.len() <= PIECE {
+        f(0, values);
+    } else {
+        values.par_chunks_mut(PIECE).enumerate().for_each(|(k, piece)| f(k * PIECE, piece));
+    }
+}
+
 fn f32_slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> candle_core::Result<&'a mut [f32]> {
     let (start, end) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg(format!("adam: {what} must be contiguous")))?;
     match s {
@@ -167,11 +183,13 @@ impl InplaceOp2 for Moment {
         if m.len() != g.len() {
             candle_core::bail!("adam: moment of {} values, gradient of {}", m.len(), g.len());
         }
-        let (b, s) = (self.beta, self.scale);
-        for (m, g) in m.iter_mut().zip(g) {
-            let g = s * g;
-            *m = b * *m + (1.0 - b) * if self.square { g * g } else { g };
-        }
+        let (b, s, square) = (self.beta, self.scale, self.square);
+        split(m, |at, m| {
+            for (m, g) in m.iter_mut().zip(&g[at..]) {
+                let g = s * g;
+                *m = b * *m + (1.0 - b) * if square { g * g } else { g };
+            }
+        });
         Ok(())
     }
 }
@@ -194,9 +212,12 @@ impl InplaceOp3 for Update {
         if m.len() != p.len() || v.len() != p.len() {
             candle_core::bail!("adam: parameter of {} values, moments of {} and {}", p.len(), m.len(), v.len());
         }
-        for ((p, m), v) in p.iter_mut().zip(m).zip(v) {
-            *p -= self.lr * m / ((v / self.bc2).sqrt() + self.eps);
-        }
+        let (lr, bc2, eps) = (self.lr, self.bc2, self.eps);
+        split(p, |at, p| {
+            for ((p, m), v) in p.iter_mut().zip(&m[at..]).zip(&v[at..]) {
+                *p -= lr * m / ((v / bc2).sqrt() + eps);
+            }
+        });
         Ok(())
     }
 }
@@ -215,11 +236,19 @@ mod tests {
     use candle_core::Device;
 
     /// The in-place update and the composed one take the same steps (with clipping, from zero
-    /// moments and after restoring a snapshot).
+    /// moments and after restoring a snapshot), for a small variable and for one large enough to be
+    /// updated in pieces on the thread pool (not a whole number of pieces).
     #[test]
     fn the_fused_update_matches_the_composed_one() {
+        for shape in [(37, 5), (3, 70_001)] {
+            fused_matches_composed(shape);
+        }
+    }
+
+    fn fused_matches_composed(shape: (usize, usize)) {
+        assert!(shape.0 * shape.1 <= PIECE || (shape.0 * shape.1) % PIECE != 0);
         let dev = Device::Cpu;
-        let init = Tensor::randn(0f32, 1.0, (37, 5), &dev).unwrap();
+        let init = Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
         let make = |fused: bool| {
             let var = Var::from_tensor(&init.copy().unwrap()).unwrap();
             let mut adam = Adam::new(vec![("w".to_string(), var.clone())]).unwrap();
@@ -230,7 +259,7 @@ mod tests {
         let snap = (a.snapshot().unwrap(), b.snapshot().unwrap());
         for round in 0..2 {
             for step in 0..4 {
-                let target = Tensor::randn(0f32, 1.0, (37, 5), &dev).unwrap();
+                let target = Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
                 let mut grads = Vec::new();
                 for v in [&va, &vb] {
                     let loss = (v.as_tensor() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
