@@ -320,3 +320,31 @@ print(round(near(60), 3), round(near(10), 3))
     assert!(v[0] > 3.0, "near bound {} from 60 long tracks beside 20 two-view points at 0.1", v[0]);
     assert!(v[1] < 0.2, "near bound {} with only 10 long tracks: every point counts", v[1]);
 }
+
+/// A collapsed reconstruction puts frames at one camera centre (bricks-pan-fast's had 8 of 24
+/// there to 2e-7 of the median distance between centres); a camera that stops for a while keeps
+/// SfM's noise and is not flagged.
+#[test]
+fn frames_at_one_camera_centre_are_found() {
+    let Some(e) = env() else { return };
+    let code = r#"
+import sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from d2rf_workers.sfm_quality import _coincident
+rng = np.random.default_rng(0)
+t = np.linspace(0, 1, 24)
+path = np.stack([t, 0.1 * np.sin(3 * t), 0.05 * t], 1)
+stops = path.copy()
+stops[8:12] = stops[8] + 1e-4 * rng.standard_normal((4, 3))  # the camera stands still, SfM's noise
+collapsed = path.copy()
+collapsed[[14, 16, 17, 18, 19, 20, 22, 23]] = [2.55, 0.593, 0.608] + 1e-7 * rng.standard_normal((8, 3))
+print(_coincident(path), _coincident(stops), _coincident(collapsed), sep="|")
+"#;
+    let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
+    let out = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let parts: Vec<&str> = text.trim().split('|').collect();
+    assert_eq!(parts, ["[]", "[]", "[14, 16, 17, 18, 19, 20, 22, 23]"], "{text}");
+}

@@ -11,7 +11,8 @@ from .sfm_result import _camera_dict
 def _evaluate(rec, names, long_side, gate, lens_known):
     """Registered count, reprojection error, the baseline/depth ratio and the quality signals of a
     reconstruction: the focal as a factor of the frames' longer side (`long_side`, px at the SIFT
-    scale) and the camera path's outlier frames (see `_path_outliers`). `gate` holds the limits
+    scale) and the frames off the camera path (`_path_outliers`) or at another frame's camera
+    centre (`_coincident`): a few are dropped, more fail. `gate` holds the limits
     (max_path_outliers, min/max_focal_factor, max_abs_k1; the lens limits unchecked when
     `lens_known`: given intrinsics are the user's word); "quality" lists what fails them (empty:
     trusted)."""
@@ -39,18 +40,39 @@ def _evaluate(rec, names, long_side, gate, lens_known):
     cam = _camera_dict(next(iter(rec.cameras.values())), 1)
     focal = cam["fx"] / long_side
     outliers = [ordered[k][1] for k in _path_outliers(centres, [i for i, _ in ordered])]
+    collapsed = {ordered[k][1] for k in _coincident(centres)}
+    outliers = [nm for _, nm in ordered if nm in collapsed or nm in outliers]
+    limit = gate["max_path_outliers"] * max(len(ordered), 1)
     quality = []
+    if len(collapsed) > limit:
+        quality.append(f"collapsed reconstruction ({len(collapsed)} of {len(ordered)} frames at one "
+                       "camera centre)")
+    elif len(outliers) > limit:
+        quality.append(f"broken camera path ({len(outliers)} of {len(ordered)} frames jump off it)")
     if not lens_known and not gate["min_focal_factor"] <= focal <= gate["max_focal_factor"]:
         quality.append(f"implausible focal ({focal:.2f} x the longer side, expected "
                        f"{gate['min_focal_factor']:g}-{gate['max_focal_factor']:g})")
     if not lens_known and cam["k1"] is not None and abs(cam["k1"]) > gate["max_abs_k1"]:
         quality.append(f"implausible lens distortion (k1 = {cam['k1']:.2f}, expected within "
                        f"±{gate['max_abs_k1']:g})")
-    if len(outliers) > gate["max_path_outliers"] * max(len(ordered), 1):
-        quality.append(f"broken camera path ({len(outliers)} of {len(ordered)} frames jump off it)")
     return {"registered": len(reg) - len(outliers), "reproj_error": err, "baseline_ratio": ratio,
             "points": rec.num_points3D(), "focal_factor": focal, "path_outliers": outliers,
             "quality": quality}
+
+
+def _coincident(centres, rel=1e-5):
+    """Frames whose camera centre coincides with another frame's: within `rel` × the median
+    distance between centres. A reconstruction that has collapsed puts frames there (seen: 8 of 24
+    frames to 2e-7); a camera that really stops still gets SfM's noise, orders of magnitude more.
+    Returns positions into `centres`."""
+    if len(centres) < 3:
+        return []
+    d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    scale = float(np.median(d[np.triu_indices(len(centres), 1)]))
+    if scale <= 0:
+        return list(range(len(centres)))
+    np.fill_diagonal(d, np.inf)
+    return [int(k) for k in np.nonzero(d.min(1) < rel * scale)[0]]
 
 
 def _path_outliers(centres, index, jump=8.0):
