@@ -323,7 +323,7 @@ print(round(near(60), 3), round(near(10), 3))
 
 /// A collapsed reconstruction puts frames at one camera centre (bricks-pan-fast's had 8 of 24
 /// there to 2e-7 of the median distance between centres); a camera that stops for a while keeps
-/// SfM's noise and is not flagged.
+/// SfM's noise, and a video's duplicated frames are one image twice: neither is flagged.
 #[test]
 fn frames_at_one_camera_centre_are_found() {
     let Some(e) = env() else { return };
@@ -339,12 +339,14 @@ stops = path.copy()
 stops[8:12] = stops[8] + 1e-4 * rng.standard_normal((4, 3))  # the camera stands still, SfM's noise
 collapsed = path.copy()
 collapsed[[14, 16, 17, 18, 19, 20, 22, 23]] = [2.55, 0.593, 0.608] + 1e-7 * rng.standard_normal((8, 3))
-print(_coincident(path), _coincident(stops), _coincident(collapsed), sep="|")
+dup = [14, 16, 17, 18, 19, 20, 22, 23]
+differ = lambda a, b: not (a in dup and b in dup)  # the duplicates are one image
+print(_coincident(path), _coincident(stops), _coincident(collapsed), _coincident(collapsed, differ), sep="|")
 "#;
     let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
     let out = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
     let parts: Vec<&str> = text.trim().split('|').collect();
-    assert_eq!(parts, ["[]", "[]", "[14, 16, 17, 18, 19, 20, 22, 23]"], "{text}");
+    assert_eq!(parts, ["[]", "[]", "[14, 16, 17, 18, 19, 20, 22, 23]", "[]"], "{text}");
 }

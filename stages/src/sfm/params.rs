@@ -91,8 +91,8 @@ pub struct SfmParams {
     pub mask_dilate: u32,
     /// Quality gate of a rung's reconstruction (a video's camera moves smoothly, and its lens is a
     /// plausible one): at most this fraction of the registered frames may jump off the camera path
-    /// or share another frame's camera centre, as a collapsed reconstruction's do (those few are
-    /// dropped; more fail the rung)…
+    /// (those few are dropped; more fail the rung), and at most this fraction may share another
+    /// frame's camera centre, as a collapsed reconstruction's do…
     pub max_path_outliers: f64,
     /// …the focal must lie in [min_focal_factor, max_focal_factor] × the longer image side, and the
     /// radial distortion |k1| (SIMPLE_RADIAL, normalised coordinates) at most `max_abs_k1` (both

@@ -11,11 +11,11 @@ from .sfm_result import _camera_dict
 def _evaluate(rec, names, long_side, gate, lens_known):
     """Registered count, reprojection error, the baseline/depth ratio and the quality signals of a
     reconstruction: the focal as a factor of the frames' longer side (`long_side`, px at the SIFT
-    scale) and the frames off the camera path (`_path_outliers`) or at another frame's camera
-    centre (`_coincident`): a few are dropped, more fail. `gate` holds the limits
-    (max_path_outliers, min/max_focal_factor, max_abs_k1; the lens limits unchecked when
-    `lens_known`: given intrinsics are the user's word); "quality" lists what fails them (empty:
-    trusted)."""
+    scale), the frames off the camera path (`_path_outliers`: a few are dropped, more fail) and
+    the frames at another frame's camera centre (`_coincident`: a few are kept, more fail).
+    `gate` holds the limits (max_path_outliers, min/max_focal_factor, max_abs_k1; the lens limits
+    unchecked when `lens_known`: given intrinsics are the user's word); "quality" lists what fails
+    them (empty: trusted)."""
     if rec is None:
         return {"registered": 0, "reproj_error": None, "baseline_ratio": None, "points": 0,
                 "path_outliers": [], "quality": ["nothing registered"]}
@@ -40,15 +40,16 @@ def _evaluate(rec, names, long_side, gate, lens_known):
     cam = _camera_dict(next(iter(rec.cameras.values())), 1)
     focal = cam["fx"] / long_side
     outliers = [ordered[k][1] for k in _path_outliers(centres, [i for i, _ in ordered])]
-    collapsed = {ordered[k][1] for k in _coincident(centres)}
-    outliers = [nm for _, nm in ordered if nm in collapsed or nm in outliers]
+    def differ(a, b):  # not one image twice (a video's duplicated frames register as one pose)
+        return _image_shift(reg[ordered[a][1]], reg[ordered[b][1]]) > 0.5
+    collapsed = _coincident(centres, differ)
     limit = gate["max_path_outliers"] * max(len(ordered), 1)
     quality = []
-    if len(collapsed) > limit:
-        quality.append(f"collapsed reconstruction ({len(collapsed)} of {len(ordered)} frames at one "
-                       "camera centre)")
-    elif len(outliers) > limit:
+    if len(outliers) > limit:
         quality.append(f"broken camera path ({len(outliers)} of {len(ordered)} frames jump off it)")
+    if len(collapsed) > limit:
+        quality.append(f"collapsed reconstruction ({len(collapsed)} of {len(ordered)} frames at "
+                       "another frame's camera centre)")
     if not lens_known and not gate["min_focal_factor"] <= focal <= gate["max_focal_factor"]:
         quality.append(f"implausible focal ({focal:.2f} x the longer side, expected "
                        f"{gate['min_focal_factor']:g}-{gate['max_focal_factor']:g})")
@@ -60,19 +61,28 @@ def _evaluate(rec, names, long_side, gate, lens_known):
             "quality": quality}
 
 
-def _coincident(centres, rel=1e-5):
+def _coincident(centres, differ=lambda a, b: True, rel=1e-5):
     """Frames whose camera centre coincides with another frame's: within `rel` × the median
-    distance between centres. A reconstruction that has collapsed puts frames there (seen: 8 of 24
-    frames to 2e-7); a camera that really stops still gets SfM's noise, orders of magnitude more.
-    Returns positions into `centres`."""
+    distance between centres, and `differ(a, b)` (positions into `centres`): the two are not the
+    same image. A reconstruction that has collapsed puts frames there (seen: 8 of 24 frames to
+    2e-7); a camera that really stops still gets SfM's noise, orders of magnitude more. Returns
+    positions into `centres`."""
     if len(centres) < 3:
         return []
     d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
     scale = float(np.median(d[np.triu_indices(len(centres), 1)]))
-    if scale <= 0:
-        return list(range(len(centres)))
     np.fill_diagonal(d, np.inf)
-    return [int(k) for k in np.nonzero(d.min(1) < rel * scale)[0]]
+    close = d <= rel * scale
+    return [k for k in range(len(centres)) if any(differ(k, int(j)) for j in np.nonzero(close[k])[0])]
+
+
+def _image_shift(a, b):
+    """Median image distance (px) between two registered images' observations of the 3D points
+    they share; inf when they share none."""
+    seen = {p.point3D_id: np.asarray(p.xy) for p in a.points2D if p.has_point3D()}
+    shifts = [np.linalg.norm(np.asarray(p.xy) - seen[p.point3D_id]) for p in b.points2D
+              if p.has_point3D() and p.point3D_id in seen]
+    return float(np.median(shifts)) if shifts else float("inf")
 
 
 def _path_outliers(centres, index, jump=8.0):
