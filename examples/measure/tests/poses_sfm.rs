@@ -313,10 +313,7 @@ def near(long_tracks):
     return _bounds(Rec(pts), Image(range(len(pts))), [])[0]
 print(round(near(60), 3), round(near(10), 3))
 "#;
-    let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
-    let out = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: Vec<f64> = String::from_utf8_lossy(&out.stdout).split_whitespace().map(|x| x.parse().unwrap()).collect();
+    let v: Vec<f64> = workers_python(e, code).split_whitespace().map(|x| x.parse().unwrap()).collect();
     assert!(v[0] > 3.0, "near bound {} from 60 long tracks beside 20 two-view points at 0.1", v[0]);
     assert!(v[1] < 0.2, "near bound {} with only 10 long tracks: every point counts", v[1]);
 }
@@ -343,10 +340,16 @@ dup = [14, 16, 17, 18, 19, 20, 22, 23]
 differ = lambda a, b: not (a in dup and b in dup)  # the duplicates are one image
 print(_coincident(path), _coincident(stops), _coincident(collapsed), _coincident(collapsed, differ), sep="|")
 "#;
+    let text = workers_python(e, code);
+    let parts: Vec<&str> = text.trim().split('|').collect();
+    assert_eq!(parts, ["[]", "[]", "[14, 16, 17, 18, 19, 20, 22, 23]", "[]"], "{text}");
+}
+
+/// Runs `code` in the worker environment's Python with the workers' folder as its first argument;
+/// its standard output.
+fn workers_python(e: &Env, code: &str) -> String {
     let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
     let out = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let text = String::from_utf8_lossy(&out.stdout);
-    let parts: Vec<&str> = text.trim().split('|').collect();
-    assert_eq!(parts, ["[]", "[]", "[14, 16, 17, 18, 19, 20, 22, 23]", "[]"], "{text}");
+    String::from_utf8_lossy(&out.stdout).into_owned()
 }
