@@ -8,8 +8,16 @@
 //! generic tensor ops ([`lookup_generic`], also the reference the fused op is tested against).
 //! Composed, a lookup costs about fifteen tensor ops and a grid-sized zero fill per call; fused,
 //! one pass over the points each way.
+//!
+//! A grid read several times in one step (the frame volume: by the centre, kernel and cross-time
+//! renders) would still get a grid-sized gradient per read, which candle then adds up, each sum a
+//! new grid-sized tensor. Under [`backward`] the reads of a grid *variable* scatter into one
+//! buffer per grid instead, which becomes the variable's gradient in the store.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
+use std::cell::RefCell;
+
+use candle_core::backprop::GradStore;
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Shape, Storage, Tensor};
 
 use crate::error::{Error, Result};
 
@@ -109,6 +117,18 @@ impl Lookup {
     fn upper(&self, m: usize, a: usize) -> bool {
         m >> (self.n - 1 - a) & 1 == 1
     }
+
+    /// Adds d loss / d grid of the output gradient `grad` (N, C) at `coords` (N, D) into `out`
+    /// (cells · C): each point's gradient scattered back to its corners.
+    fn scatter(&self, coords: &[f32], d: usize, grad: &[f32], c: usize, out: &mut [f32]) {
+        for (p, g) in grad.chunks_exact(c).enumerate() {
+            for (row, wk) in self.weighted_rows(&self.corners(coords, d, p)) {
+                for (o, g) in out[row * c..(row + 1) * c].iter_mut().zip(g) {
+                    *o += wk * g;
+                }
+            }
+        }
+    }
 }
 
 /// The f32 values of a contiguous CPU tensor (`what` names it in the error).
@@ -150,11 +170,11 @@ impl CustomOp2 for Lookup {
         crate::profile::time("plane lookup backward", || {
             let grad = grad.contiguous()?;
             let coords = coords.contiguous()?;
-            let g_grid = coords.apply_op2_no_bwd(&grad, &GridGrad { op: *self })?;
+            let g_grid = if grid.is_variable() && sink(self, grid, &coords, &grad)? { None } else { Some(coords.apply_op2_no_bwd(&grad, &GridGrad { op: *self })?) };
             // Coordinates made from constants only (rays through pixel centres at fixed depths)
             // take no gradient: their pass is skipped.
             let g_coords = if coords.track_op() { Some(grid.contiguous()?.apply_op3_no_bwd(&coords, &grad, &CoordGrad { op: *self })?) } else { None };
-            Ok((Some(g_grid), g_coords))
+            Ok((g_grid, g_coords))
         })
     }
 }
@@ -176,15 +196,7 @@ impl CustomOp2 for GridGrad {
         let (_, c) = dims2(gl, "the gradient")?;
         let cells = self.op.cells();
         let mut out = vec![0f32; cells * c];
-        for p in 0..n {
-            let g = &grad[p * c..(p + 1) * c];
-            for (row, wk) in self.op.weighted_rows(&self.op.corners(coords, d, p)) {
-                let row = &mut out[row * c..(row + 1) * c];
-                for (o, g) in row.iter_mut().zip(g) {
-                    *o += wk * g;
-                }
-            }
-        }
+        self.op.scatter(coords, d, &grad[..n * c], c, &mut out);
         Ok((CpuStorage::F32(out), Shape::from((cells, c))))
     }
 }
@@ -228,6 +240,54 @@ impl CustomOp3 for CoordGrad {
         }
         Ok((CpuStorage::F32(out), Shape::from((n, d))))
     }
+}
+
+thread_local! {
+    /// The open [`backward`] passes of this thread, innermost last (a pass can run inside another
+    /// when the thread pool hands a waiting thread another shard's whole step).
+    static SINKS: RefCell<Vec<Vec<(Tensor, Vec<f32>)>>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Within a [`backward`] pass, scatters the lookup's grid gradient into that pass's buffer for
+/// `grid` (made on its first read): false outside one, or where the tensors are not on the CPU.
+fn sink(op: &Lookup, grid: &Tensor, coords: &Tensor, grad: &Tensor) -> candle_core::Result<bool> {
+    let (cs, cl) = coords.storage_and_layout();
+    let (gs, gl) = grad.storage_and_layout();
+    let (Storage::Cpu(cs), Storage::Cpu(gs)) = (&*cs, &*gs) else { return Ok(false) };
+    let (coords, grad) = (contiguous(cs, cl, "grid lookup: the coordinates")?, contiguous(gs, gl, "grid lookup: the gradient")?);
+    let (d, c) = (cl.shape().dims()[1], gl.shape().dims()[1]);
+    SINKS.with(|s| {
+        let mut s = s.borrow_mut();
+        let Some(pass) = s.last_mut() else { return Ok(false) };
+        let at = match pass.iter().position(|(g, _)| g.id() == grid.id()) {
+            Some(i) => i,
+            None => {
+                pass.push((grid.clone(), vec![0f32; grid.elem_count()]));
+                pass.len() - 1
+            }
+        };
+        op.scatter(coords, d, grad, c, &mut pass[at].1);
+        Ok(true)
+    })
+}
+
+/// `loss.backward()`, with each grid variable's lookups scattered into one gradient buffer (module
+/// docs); the result is the same store.
+pub fn backward(loss: &Tensor) -> Result<GradStore> {
+    SINKS.with(|s| s.borrow_mut().push(Vec::new()));
+    let store = loss.backward();
+    let pass = SINKS.with(|s| s.borrow_mut().pop()).unwrap_or_default();
+    let mut store = store?;
+    for (grid, values) in pass {
+        let g = Tensor::from_vec(values, grid.shape(), grid.device())?;
+        // Any other use of the grid (a roughness term) has its own share in the store.
+        let total = match store.remove(&grid) {
+            Some(other) => (other + g)?,
+            None => g,
+        };
+        store.insert(&grid, total);
+    }
+    Ok(store)
 }
 
 /// Multilinear lookup of `grid` (R_0·R_1[·R_2], C) at the coordinate columns `axes` = [(column,
@@ -337,6 +397,32 @@ mod tests {
                 assert!(x.iter().any(|v| *v != 0.0), "{axes:?} {name}: all zero");
             }
         }
+    }
+
+    /// Under [`backward`] a grid read twice, and also used by another op, gets the same gradient
+    /// as from candle's own backward pass (the reads' share through one buffer); a grid computed
+    /// from a variable (not one itself) and the coordinates get theirs as before.
+    #[test]
+    fn one_buffer_per_grid_gives_the_same_gradients() {
+        let dev = Device::Cpu;
+        let grid = Var::from_tensor(&Tensor::randn(0f32, 1.0, (20, 3), &dev).unwrap()).unwrap();
+        let plain = Var::from_tensor(&Tensor::randn(0f32, 1.0, (12, 3), &dev).unwrap()).unwrap();
+        let coords = Var::from_tensor(&Tensor::rand(-1f32, 1.0, (50, 3), &dev).unwrap()).unwrap();
+        let loss = || {
+            let a = lookup(grid.as_tensor(), coords.as_tensor(), &[(0, 4), (1, 5)]).unwrap();
+            let b = lookup(grid.as_tensor(), &coords.as_tensor().affine(0.5, 0.1).unwrap(), &[(2, 4), (0, 5)]).unwrap();
+            let c = lookup(&(plain.as_tensor() * 2.0).unwrap(), coords.as_tensor(), &[(1, 3), (2, 4)]).unwrap();
+            let rough = grid.as_tensor().sqr().unwrap().sum_all().unwrap();
+            (((a * b).unwrap() + c).unwrap().sqr().unwrap().sum_all().unwrap() + rough).unwrap()
+        };
+        let flat = |g: &GradStore, t: &Tensor| g.get(t).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (reference, pooled) = (loss().backward().unwrap(), backward(&loss()).unwrap());
+        for (name, t) in [("grid", grid.as_tensor()), ("derived grid", plain.as_tensor()), ("coordinates", coords.as_tensor())] {
+            let (x, y) = (flat(&reference, t), flat(&pooled, t));
+            let err = x.iter().zip(&y).map(|(a, b)| (a - b).abs() / (1.0 + a.abs())).fold(0f32, f32::max);
+            assert!(err < 1e-5 && x.iter().any(|v| *v != 0.0), "{name}: relative difference {err}");
+        }
+        SINKS.with(|s| assert!(s.borrow().is_empty(), "the pass's buffers outlived it"));
     }
 
     /// A volume lookup at a grid point returns that point's row (row-major over the axes), and

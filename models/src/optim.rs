@@ -37,19 +37,41 @@ impl Adam {
         self.names.iter().map(|s| s.as_str()).zip(self.vars.iter())
     }
 
-    /// √(Σ‖g‖²) over all variables with a gradient (may be NaN/Inf).
+    /// √(Σ‖g‖²) over all variables with a gradient (may be NaN/Inf). On the CPU one pass over each
+    /// gradient, a large one in pieces on the thread pool, summed in a fixed order.
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
-        let mut parts = Vec::new();
+        let mut total = 0f64;
         for v in &self.vars {
-            if let Some(g) = grads.get(v.as_tensor()) {
-                parts.push(g.sqr()?.sum_all()?);
+            let Some(g) = grads.get(v.as_tensor()) else { continue };
+            total += match with_cpu_values(g, squares) {
+                Some(t) => t,
+                None => g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?,
+            };
+        }
+        Ok(total.sqrt())
+    }
+
+    /// Adds the gradients of `other` (another shard's backward pass) into `sum`, per variable; on
+    /// the CPU in place, a large gradient in pieces on the thread pool. In place is safe because
+    /// each gradient in a store is its own tensor: the result of the backward pass's own sum (or a
+    /// lookup's buffer, [`crate::grid::backward`]), which nothing else reads.
+    pub fn accumulate(&self, sum: &mut GradStore, other: &GradStore) -> Result<()> {
+        for v in &self.vars {
+            let Some(x) = other.get(v.as_tensor()) else { continue };
+            match sum.get(v.as_tensor()) {
+                Some(acc) if acc.device().is_cpu() && acc.dtype() == candle_core::DType::F32 && acc.is_contiguous() && x.dtype() == candle_core::DType::F32 => {
+                    acc.inplace_op2(&x.contiguous()?, &Accumulate)?;
+                }
+                Some(acc) => {
+                    let total = (acc + x)?;
+                    sum.insert(v.as_tensor(), total);
+                }
+                None => {
+                    sum.insert(v.as_tensor(), x.clone());
+                }
             }
         }
-        if parts.is_empty() {
-            return Ok(0.0);
-        }
-        let total = Tensor::stack(&parts, 0)?.sum_all()?.to_scalar::<f32>()? as f64;
-        Ok(total.sqrt())
+        Ok(())
     }
 
     /// One Adam update with learning rate `lr`, gradients scaled by `scale` (clipping). On the CPU
@@ -222,6 +244,61 @@ impl InplaceOp3 for Update {
     }
 }
 
+/// `f` of the values of a contiguous f32 CPU tensor (None: another device, type or layout).
+fn with_cpu_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
+    let (storage, layout) = t.storage_and_layout();
+    match (&*storage, layout.contiguous_offsets()) {
+        (candle_core::Storage::Cpu(CpuStorage::F32(v)), Some((start, end))) => Some(f(&v[start..end])),
+        _ => None,
+    }
+}
+
+/// Σx² in f64, a large slice in pieces on the thread pool (summed in piece order: the result does
+/// not depend on the thread count).
+fn squares(values: &[f32]) -> f64 {
+    use rayon::prelude::*;
+    // Eight sums side by side (vector lanes), each over at most PIECE / 8 values.
+    let piece = |p: &[f32]| {
+        let mut lanes = [0f32; 8];
+        let rows = p.chunks_exact(8);
+        let rest: f64 = rows.remainder().iter().map(|&x| f64::from(x * x)).sum();
+        for row in rows {
+            for (l, x) in lanes.iter_mut().zip(row) {
+                *l += x * x;
+            }
+        }
+        rest + lanes.iter().map(|&l| f64::from(l)).sum::<f64>()
+    };
+    if values.len() <= PIECE {
+        piece(values)
+    } else {
+        values.par_chunks(PIECE).map(piece).collect::<Vec<_>>().into_iter().sum()
+    }
+}
+
+/// In place: a ← a + b.
+struct Accumulate;
+
+impl InplaceOp2 for Accumulate {
+    fn name(&self) -> &'static str {
+        "gradient-sum"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
+        let a = f32_slice_mut(s1, l1, "the gradient sum")?;
+        let b = contiguous(s2, l2, "adam: the gradient")?;
+        if a.len() != b.len() {
+            candle_core::bail!("gradient sum of {} values, gradient of {}", a.len(), b.len());
+        }
+        split(a, |at, a| {
+            for (a, b) in a.iter_mut().zip(&b[at..]) {
+                *a += b;
+            }
+        });
+        Ok(())
+    }
+}
+
 /// Parameters and optimizer moments at some step.
 pub struct Snapshot {
     params: Vec<Tensor>,
@@ -243,6 +320,33 @@ mod tests {
         for shape in [(37, 5), (3, 70_001)] {
             fused_matches_composed(shape);
         }
+    }
+
+    /// The in-place sum of two stores and the norm's one pass agree with candle's composed ops,
+    /// for a small gradient and one summed in pieces; a variable only the second store has is
+    /// taken over.
+    #[test]
+    fn the_in_place_gradient_sum_and_norm_match_the_composed_ones() {
+        let dev = Device::Cpu;
+        let big = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 70_001), &dev).unwrap()).unwrap();
+        let small = Var::from_tensor(&Tensor::randn(0f32, 1.0, (4, 5), &dev).unwrap()).unwrap();
+        let adam = Adam::new(vec![("big".into(), big.clone()), ("small".into(), small.clone())]).unwrap();
+        let store = |w: f64, with_small: bool| {
+            let mut l = (big.as_tensor().sqr().unwrap() * w).unwrap().sum_all().unwrap();
+            if with_small {
+                l = (l + small.as_tensor().sum_all().unwrap()).unwrap();
+            }
+            l.backward().unwrap()
+        };
+        let (mut sum, other) = (store(1.0, false), store(0.5, true));
+        adam.accumulate(&mut sum, &other).unwrap();
+        let want = (big.as_tensor() * 3.0).unwrap();
+        let d = (sum.get(big.as_tensor()).unwrap() - &want).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-5, "sum differs by {d}");
+        assert_eq!(sum.get(small.as_tensor()).unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 20.0);
+        let composed = (want.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() as f64 + 20.0).sqrt();
+        let norm = adam.grad_norm(&sum).unwrap();
+        assert!((norm - composed).abs() < 1e-4 * composed, "norm {norm}, composed {composed}");
     }
 
     fn fused_matches_composed(shape: (usize, usize)) {

@@ -249,7 +249,7 @@ fn step_gradients(trainer: &Trainer, adam: &Adam, step: usize) -> Result<StepGra
         let batch = profile::time("sampling", || trainer.sample_batch(step, s, &mut rng));
         let l = profile::time("forward", || trainer.losses(&batch, step, &mut rng))?;
         let v = if cfg.poison_steps.contains(&step) { f32::NAN } else { l.total.to_scalar::<f32>()? };
-        let g = if v.is_finite() { Some(profile::time("backward", || l.total.backward())?) } else { None };
+        let g = if v.is_finite() { Some(profile::time("backward", || crate::grid::backward(&l.total))?) } else { None };
         Ok((v, l.mse.to_scalar::<f32>()?, l.terms, g))
     };
     let parts = if cfg.shards == 1 { vec![shard(0)?] } else { (0..cfg.shards).into_par_iter().map(shard).collect::<Result<Vec<_>>>()? };
@@ -270,15 +270,7 @@ fn step_gradients(trainer: &Trainer, adam: &Adam, step: usize) -> Result<StepGra
         Some(mut sum) => {
             for g in stores {
                 let Some(g) = g else { return Ok(StepGradients { loss, mse, terms, grads: Err(format!("loss {loss}")) }) };
-                for (_, var) in adam.vars() {
-                    if let Some(x) = g.get(var.as_tensor()) {
-                        let total = match sum.get(var.as_tensor()) {
-                            Some(acc) => (acc + x)?,
-                            None => x.clone(),
-                        };
-                        sum.insert(var.as_tensor(), total);
-                    }
-                }
+                adam.accumulate(&mut sum, &g)?;
             }
             let norm = adam.grad_norm(&sum)? / n as f64;
             profile::since("gradient sum and norm", merge);
