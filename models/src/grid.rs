@@ -9,8 +9,8 @@
 //! Composed, a lookup costs about fifteen tensor ops and a grid-sized zero fill per call; fused,
 //! one pass over the points each way.
 //!
-//! A grid read several times in one step (the frame volume: by the centre, kernel and cross-time
-//! renders) would still get a grid-sized gradient per read, which candle then adds up, each sum a
+//! A grid read several times in one step (the frame volume: by the centre and kernel renders and
+//! the scene-flow warp to the neighbouring times) would still get a grid-sized gradient per read, which candle then adds up, each sum a
 //! new grid-sized tensor. Under [`backward`] the reads of a grid *variable* scatter into one
 //! buffer per grid instead, which becomes the variable's gradient in the store.
 
