@@ -255,7 +255,7 @@ fn sink(op: &Lookup, grid: &Tensor, coords: &Tensor, grad: &Tensor) -> candle_co
     let (gs, gl) = grad.storage_and_layout();
     let (Storage::Cpu(cs), Storage::Cpu(gs)) = (&*cs, &*gs) else { return Ok(false) };
     let (coords, grad) = (contiguous(cs, cl, "grid lookup: the coordinates")?, contiguous(gs, gl, "grid lookup: the gradient")?);
-    let (d, c) = (cl.shape().dims()[1], gl.shape().dims()[1]);
+    let ((_, d), (_, c)) = (dims2(cl, "the coordinates")?, dims2(gl, "the gradient")?);
     SINKS.with(|s| {
         let mut s = s.borrow_mut();
         let Some(pass) = s.last_mut() else { return Ok(false) };

@@ -60,7 +60,7 @@ impl Adam {
             let Some(x) = other.get(v.as_tensor()) else { continue };
             match sum.get(v.as_tensor()) {
                 Some(acc) if acc.device().is_cpu() && acc.dtype() == candle_core::DType::F32 && acc.is_contiguous() && x.dtype() == candle_core::DType::F32 => {
-                    acc.inplace_op2(&x.contiguous()?, &Accumulate)?;
+                    acc.inplace_op2(&x.contiguous()?, &Pairwise { what: "the gradient sum", f: |a: &mut f32, b: f32| *a += b })?;
                 }
                 Some(acc) => {
                     let total = (acc + x)?;
@@ -75,7 +75,7 @@ impl Adam {
     }
 
     /// One Adam update with learning rate `lr`, gradients scaled by `scale` (clipping). On the CPU
-    /// the moments and the parameters are updated in place, one pass each ([`Moment`],
+    /// the moments and the parameters are updated in place, one pass each ([`Pairwise`],
     /// [`Update`]), a large variable's pass in pieces on the thread pool: the composed update
     /// allocates about ten temporaries per variable, which for a frame volume of millions of
     /// values costs more than the step's backward pass.
@@ -89,8 +89,14 @@ impl Adam {
             let fused = self.fused && [p, &self.m[i], &self.v[i], g].iter().all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32) && [p, &self.m[i], &self.v[i]].iter().all(|t| t.is_contiguous());
             if fused {
                 let g = g.contiguous()?;
-                self.m[i].inplace_op2(&g, &Moment { beta: self.beta1 as f32, scale: scale as f32, square: false })?;
-                self.v[i].inplace_op2(&g, &Moment { beta: self.beta2 as f32, scale: scale as f32, square: true })?;
+                // m ← β₁·m + (1 − β₁)·(s·g), v ← β₂·v + (1 − β₂)·(s·g)². The closures take the
+                // constants by value (`move`): by reference, the passes ran about 1.5× slower.
+                let (b1, b2, s) = (self.beta1 as f32, self.beta2 as f32, scale as f32);
+                self.m[i].inplace_op2(&g, &Pairwise { what: "the first moment", f: move |m: &mut f32, g: f32| *m = b1 * *m + (1.0 - b1) * (s * g) })?;
+                self.v[i].inplace_op2(&g, &Pairwise { what: "the second moment", f: move |v: &mut f32, g: f32| {
+                    let g = s * g;
+                    *v = b2 * *v + (1.0 - b2) * (g * g)
+                } })?;
                 p.inplace_op3(&self.m[i], &self.v[i], &Update { lr: (lr / bc1) as f32, bc2: bc2 as f32, eps: self.eps as f32 })?;
                 continue;
             }
@@ -187,29 +193,28 @@ fn f32_slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> candle_co
     }
 }
 
-/// In place: m ← β·m + (1 − β)·(s·g), or with `square` v ← β·v + (1 − β)·(s·g)².
-struct Moment {
-    beta: f32,
-    scale: f32,
-    square: bool,
+/// In place, value by value: `f(a, b)` for each value `a` of the first tensor and `b` of the second
+/// (f32, contiguous, of one size), a large tensor in pieces on the thread pool ([`split`]). `what`
+/// names the pass and its first tensor in errors.
+struct Pairwise<F> {
+    what: &'static str,
+    f: F,
 }
 
-impl InplaceOp2 for Moment {
+impl<F: Fn(&mut f32, f32) + Send + Sync> InplaceOp2 for Pairwise<F> {
     fn name(&self) -> &'static str {
-        "adam-moment"
+        self.what
     }
 
     fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
-        let m = f32_slice_mut(s1, l1, "the moment")?;
-        let g = contiguous(s2, l2, "adam: the gradient")?;
-        if m.len() != g.len() {
-            candle_core::bail!("adam: moment of {} values, gradient of {}", m.len(), g.len());
+        let a = f32_slice_mut(s1, l1, self.what)?;
+        let b = contiguous(s2, l2, "adam: the gradient")?;
+        if a.len() != b.len() {
+            candle_core::bail!("adam: {} of {} values, gradient of {}", self.what, a.len(), b.len());
         }
-        let (b, s, square) = (self.beta, self.scale, self.square);
-        split(m, |at, m| {
-            for (m, g) in m.iter_mut().zip(&g[at..]) {
-                let g = s * g;
-                *m = b * *m + (1.0 - b) * if square { g * g } else { g };
+        split(a, |at, a| {
+            for (a, &b) in a.iter_mut().zip(&b[at..]) {
+                (self.f)(a, b);
             }
         });
         Ok(())
@@ -247,10 +252,8 @@ impl InplaceOp3 for Update {
 /// `f` of the values of a contiguous f32 CPU tensor (None: another device, type or layout).
 fn with_cpu_values<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Option<R> {
     let (storage, layout) = t.storage_and_layout();
-    match (&*storage, layout.contiguous_offsets()) {
-        (candle_core::Storage::Cpu(CpuStorage::F32(v)), Some((start, end))) => Some(f(&v[start..end])),
-        _ => None,
-    }
+    let candle_core::Storage::Cpu(s) = &*storage else { return None };
+    contiguous(s, layout, "").ok().map(f)
 }
 
 /// Σx² in f64, a large slice in pieces on the thread pool (summed in piece order: the result does
@@ -273,29 +276,6 @@ fn squares(values: &[f32]) -> f64 {
         piece(values)
     } else {
         values.par_chunks(PIECE).map(piece).collect::<Vec<_>>().into_iter().sum()
-    }
-}
-
-/// In place: a ← a + b.
-struct Accumulate;
-
-impl InplaceOp2 for Accumulate {
-    fn name(&self) -> &'static str {
-        "gradient-sum"
-    }
-
-    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
-        let a = f32_slice_mut(s1, l1, "the gradient sum")?;
-        let b = contiguous(s2, l2, "adam: the gradient")?;
-        if a.len() != b.len() {
-            candle_core::bail!("gradient sum of {} values, gradient of {}", a.len(), b.len());
-        }
-        split(a, |at, a| {
-            for (a, b) in a.iter_mut().zip(&b[at..]) {
-                *a += b;
-            }
-        });
-        Ok(())
     }
 }
 
