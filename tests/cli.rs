@@ -38,6 +38,48 @@ fn artifacts(ws: &Path, stage: &str) -> usize {
     std::fs::read_dir(ws.join("cache").join(format!("{stage}-v1"))).map(|d| d.count()).unwrap_or(0)
 }
 
+/// A frozen or repeated frame is dropped, one with a small mover or camera motion is kept, and
+/// `frames.duplicate_below=0` keeps every frame.
+#[test]
+fn near_duplicate_frames_are_dropped_and_named() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("shots");
+    std::fs::create_dir_all(&dir).unwrap();
+    // 0-2 pan; 3 repeats 2; 4 is 2 with ±1 grey level of noise; 5 is 2 with a 6×6 patch changed
+    // (a mover); 6 pans on; 7 repeats 6 (the last frame, kept).
+    py(&format!(
+        "import cv2, numpy as np\n\
+         rng = np.random.default_rng(1)\n\
+         base = (rng.random((52, 80, 3)) * 200 + 20).astype(np.uint8)\n\
+         shot = lambda x: np.ascontiguousarray(base[:48, x:x + 64])\n\
+         f2 = shot(2)\n\
+         noisy = np.clip(f2.astype(int) + rng.integers(-1, 2, f2.shape), 0, 255).astype(np.uint8)\n\
+         mover = f2.copy(); mover[20:26, 30:36] = 255 - mover[20:26, 30:36]\n\
+         for i, img in enumerate([shot(0), shot(1), f2, f2, noisy, mover, shot(4), shot(4)]):\n    cv2.imwrite('{d}/%02d.png' % i, img)\n",
+        d = dir.display()
+    ));
+    let source = |ws: &Path| -> Vec<u64> {
+        let key = serde_json::from_slice::<Value>(&std::fs::read(ws.join("current/frames.json")).unwrap()).unwrap()["key"].as_str().unwrap().to_string();
+        let index: Value = serde_json::from_slice(&std::fs::read(ws.join(format!("cache/frames-v1/{key}/frames.json"))).unwrap()).unwrap();
+        index["frames"].as_array().unwrap().iter().map(|f| f["source_index"].as_u64().unwrap()).collect()
+    };
+    let ws = tmp.path().join("ws");
+    let o = d2rf(&["pipeline", "run", dir.to_str().unwrap(), "-w", ws.to_str().unwrap(), "--until", "frames"]);
+    let (out, err) = text(&o);
+    assert!(o.status.success(), "{out}{err}");
+    assert_eq!(source(&ws), vec![0, 1, 2, 5, 6, 7], "the repeat and the noisy repeat of frame 2 dropped");
+    let key = serde_json::from_slice::<Value>(&std::fs::read(ws.join("current/frames.json")).unwrap()).unwrap()["key"].as_str().unwrap().to_string();
+    let summary = std::fs::read_to_string(ws.join(format!("cache/frames-v1/{key}/summary.json"))).unwrap();
+    assert!(summary.contains("2 near-duplicate frame(s) dropped") && summary.contains("source frames 3, 4"), "{summary}");
+    let all = tmp.path().join("all");
+    let o = d2rf(&["pipeline", "run", dir.to_str().unwrap(), "-w", all.to_str().unwrap(), "--until", "frames", "--set", "frames.duplicate_below=0"]);
+    assert!(o.status.success(), "{:?}", text(&o));
+    assert_eq!(source(&all), (0..8).collect::<Vec<u64>>());
+    let o = d2rf(&["pipeline", "run", dir.to_str().unwrap(), "-w", all.to_str().unwrap(), "--until", "frames", "--set", "frames.duplicate_below=-1"]);
+    let (out, err) = text(&o);
+    assert!(!o.status.success() && format!("{out}{err}").contains("frames.duplicate_below must be in [0, 255]"), "{out}{err}");
+}
+
 #[test]
 fn run_status_and_rerun_are_cached_and_explained() {
     let tmp = tempfile::tempdir().unwrap();

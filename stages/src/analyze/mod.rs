@@ -309,7 +309,7 @@ pub fn decide(m: &Measurements, p: &AnalyzeParams) -> Vec<Decision> {
         name: "redundancy".into(),
         value: if r.near_duplicate_pairs > 0 { "redundant" } else { "ok" }.into(),
         setting: "auto".into(),
-        reason: format!("{} of {} neighbouring pairs move less than {} px (near-duplicates); every frame is kept", r.near_duplicate_pairs, r.pair_flow_px.len(), p.duplicate_below_px),
+        reason: format!("{} of {} neighbouring pairs move less than {} px (near-duplicates); every frame is kept here; the frames stage drops those in which nothing changes (frames.duplicate_below)", r.near_duplicate_pairs, r.pair_flow_px.len(), p.duplicate_below_px),
     };
     vec![blur, lens, dynamic, parallax, redundancy]
 }

@@ -24,16 +24,25 @@ pub struct FramesParams {
     pub end_s: Option<f64>,
     /// Downscale so the longer side is at most this many pixels (0: keep the size).
     pub long_side: u32,
+    /// A frame in which no pixel differs from the last kept frame by this many grey levels (of
+    /// 255; the 0.1 % that differ most aside, at a long side of 160 px after a 3×3 blur) is
+    /// dropped: a frozen or repeated frame gives SfM no baseline and training nothing new. The
+    /// summary's notes name the dropped frames; 0 keeps every frame. Not applied when a poses file
+    /// names the frames.
+    pub duplicate_below: f64,
 }
 
 impl Default for FramesParams {
     fn default() -> Self {
-        FramesParams { max_frames: 32, stride: 0, start_s: None, end_s: None, long_side: 320 }
+        FramesParams { max_frames: 32, stride: 0, start_s: None, end_s: None, long_side: 320, duplicate_below: 2.0 }
     }
 }
 
 impl StageParams for FramesParams {
     fn validate(&self) -> Result<(), StageError> {
+        if !(self.duplicate_below.is_finite() && (0.0..=255.0).contains(&self.duplicate_below)) {
+            return Err(StageError::Params(format!("frames.duplicate_below must be in [0, 255] grey levels, got {}", self.duplicate_below)));
+        }
         Ok(())
     }
 }

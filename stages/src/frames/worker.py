@@ -2,7 +2,9 @@
 exact frames at the working resolution, `frames/000000.png…` and `frames.json`.
 
 Params: max_frames, stride (every n-th frame instead of an even spread), start_s / end_s (time
-range, seconds), long_side (downscale so the longer side is at most this; 0 keeps the size).
+range, seconds), long_side (downscale so the longer side is at most this; 0 keeps the size),
+duplicate_below (a frame in which no pixel differs from the last kept one by this many grey levels
+is dropped: a frozen or repeated frame gives SfM no baseline and training nothing new; 0 keeps all).
 When a poses file is given (files.poses), exactly the frames it describes are kept, with its times.
 """
 import json
@@ -33,6 +35,8 @@ def run(request):
     else:
         raise WorkerError(f"{src}: no such file or folder", src)
 
+    if posed is None:
+        frames = drop_duplicates(frames, float(p["duplicate_below"]), notes)
     n = len(frames)
     h0, w0 = frames[0]["image"].shape[:2]
     w, h = working_size(w0, h0, int(p["long_side"]))
@@ -65,6 +69,39 @@ def run(request):
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=1)
     return summary
+
+
+def drop_duplicates(frames, below, notes):
+    """The frames without those that repeat the last kept one: every pixel within ``below`` grey
+    levels (of 255) of it, but for the 0.1 % that differ most, compared at a long side of at most
+    160 px after a 3×3 box blur (against sensor noise and compression). A mover of a few pixels, or
+    any camera motion over texture, keeps a frame. The first and the last frame are always kept."""
+    if below <= 0 or len(frames) < 3:
+        return frames
+
+    def small(img):
+        g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+        h, w = g.shape[:2]
+        s = min(1.0, 160.0 / max(h, w))
+        if s < 1.0:
+            g = cv2.resize(g, (max(2, round(w * s)), max(2, round(h * s))), interpolation=cv2.INTER_AREA)
+        return cv2.blur(g.astype(np.float32), (3, 3))
+
+    kept, dropped = [frames[0]], []
+    last = small(frames[0]["image"])
+    for k, f in enumerate(frames[1:], start=1):
+        cur = small(f["image"])
+        if k < len(frames) - 1 and cur.shape == last.shape and float(np.quantile(np.abs(cur - last), 0.999)) < below:
+            dropped.append(f["source_index"])
+            continue
+        kept.append(f)
+        last = cur
+    if dropped:
+        shown = ", ".join(str(i) for i in dropped[:10]) + (", …" if len(dropped) > 10 else "")
+        notes.append(f"{len(dropped)} near-duplicate frame(s) dropped (no pixel differs from the frame "
+                     f"before by {below:g} grey levels; frames.duplicate_below=0 keeps them): source frames {shown}")
+        log(f"frames: {notes[-1]}")
+    return kept
 
 
 def working_size(w, h, long_side):
