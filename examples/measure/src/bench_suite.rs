@@ -185,12 +185,12 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
                 r["size"].as_str().unwrap_or(""),
                 r["frames"],
                 still_cell(r, &r["moving_fraction"]).unwrap_or_else(|| cell(&r["ours"], &r["ours_registered"], digits)),
-                fmt(&r["ours_s"], 3)
+                fmt(&r["ours_s"], 4)
             ));
             for n in &names {
                 let b = &r["baselines"][n];
                 let value = still_cell(r, &b["moving_fraction"]).unwrap_or_else(|| cell(&b["value"], &b["registered"], digits));
-                md.push_str(&format!(" {value} | {} |", fmt(&b["s"], 3)));
+                md.push_str(&format!(" {value} | {} |", fmt(&b["s"], 4)));
             }
             md.push_str(&format!(" {} |\n", ratio_to_best(stage, r, &names).map(|x| format!("{x:.2}")).unwrap_or("—".into())));
         }
@@ -221,11 +221,13 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
                 .map(|r| r["scene"].as_str().unwrap_or("").to_string())
                 .collect();
             md.push_str(&format!(
-                "; worst scene {worst}; more than 10 % worse than a baseline on {} of {}{}\n",
+                "; worst scene {worst}; more than 10 % worse than a baseline on {} of {}{}",
                 worse.len(),
                 hr.len(),
                 if worse.is_empty() { String::new() } else { format!(" ({})", worse.join(", ")) }
             ));
+            md.push_str(&time_ratio(&hr, names.first().map(String::as_str)));
+            md.push('\n');
         }
         if stage == "poses" {
             md.push_str(&pose_outcomes(&rs, &names));
@@ -343,6 +345,25 @@ pub fn write_results<S: AsRef<str>>(path: &Path, heading: &str, sections: &[(S, 
     std::fs::rename(&tmp, path)
 }
 
+/// "; time against BASELINE: median R×, most R× (scene)": d2rf's seconds over the first baseline's,
+/// per scene of the half; empty without a baseline or its times.
+fn time_ratio(rows: &[&&Value], baseline: Option<&str>) -> String {
+    let Some(n) = baseline else { return String::new() };
+    let mut ratios: Vec<(f64, &str)> = rows
+        .iter()
+        .filter_map(|r| Some((r["ours_s"].as_f64()? / r["baselines"][n]["s"].as_f64().filter(|s| *s > 0.0)?, r["scene"].as_str().unwrap_or(""))))
+        .filter(|(x, _)| x.is_finite())
+        .collect();
+    if ratios.is_empty() {
+        return String::new();
+    }
+    ratios.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let k = ratios.len();
+    let median = (ratios[(k - 1) / 2].0 + ratios[k / 2].0) / 2.0;
+    let (most, scene) = ratios[ratios.len() - 1];
+    format!("; time against {n}: median {median:.1}×, most {most:.1}× ({scene})")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -360,9 +381,9 @@ mod tests {
             row("c", "check", "masks", 0.5, 0.9), // masks: higher is better, so c is worse
         ];
         let md: String = report(&rows, "header").into_iter().map(|(_, m)| m).collect();
-        assert!(md.contains("d2rf mean 2.000, lib 2.000; worst scene b 3.000; more than 10 % worse than a baseline on 1 of 2 (b)"), "{md}");
+        assert!(md.contains("d2rf mean 2.000, lib 2.000; worst scene b 3.000; more than 10 % worse than a baseline on 1 of 2 (b); time against lib: median 2.0×, most 2.0× (b)"), "{md}");
         assert!(md.contains("worst scene c 0.5000; more than 10 % worse than a baseline on 1 of 1 (c)"), "{md}");
-        assert!(md.contains("| a | check | 8x8×2 | 1.000 | 0.100 | 2.000 | 0.050 | 0.50 |"), "{md}");
+        assert!(md.contains("| a | check | 8x8×2 | 1.000 | 0.1000 | 2.000 | 0.0500 | 0.50 |"), "{md}");
     }
 
     #[test]
@@ -374,7 +395,7 @@ mod tests {
         };
         let rows = vec![row("a", "check", "masks", 0.8, 0.5), still("s1", 0.01, 0.2), still("s2", 0.03, 0.1)];
         let md: String = report(&rows, "header").into_iter().map(|(_, m)| m).collect();
-        assert!(md.contains("| s2 | check | 8x8×2 | — (3.00 % moving) | 0.100 | — (10.00 % moving) | 0.050 |"), "{md}");
+        assert!(md.contains("| s2 | check | 8x8×2 | — (3.00 % moving) | 0.1000 | — (10.00 % moving) | 0.0500 |"), "{md}");
         assert!(md.contains("scenes where nothing moves** (2): pixels marked moving, d2rf mean 2.00 %, worst s2 3.00 %; lib mean 15.00 %, worst s1 20.00 %"), "{md}");
         // the IoU means leave the still scenes out
         assert!(md.contains("(1 scenes): d2rf mean 0.8000"), "{md}");
