@@ -53,12 +53,13 @@ pub struct FlowParams {
 }
 
 /// The flow stage's DIS: OpenCV's DIS medium (half-resolution patches, stride 3, 25 gradient
-/// steps, 25 variational iterations per pyramid level: weak and repetitive textures, where the
+/// steps, 15 variational iterations per pyramid level: weak and repetitive textures, where the
 /// patches find no match, need the smoothness term to fill them in) followed by 10 × 5 iterations
 /// of the full-resolution variational refinement, chosen on the benchmark suite's tuning half
-/// (`d2rf bench suite`). Depth and masks keep `DisParams::default()`.
+/// (`d2rf bench suite`; 25 iterations per level gain a little more, at over 3 × DIS medium's
+/// time). Depth and masks keep `DisParams::default()`.
 pub fn flow_dis_default() -> DisParams {
-    DisParams { finest_scale: 1, patch_stride: 3, grad_iters: 25, var_iters: 25, refine_iters: 10, ..DisParams::default() }
+    DisParams { finest_scale: 1, patch_stride: 3, grad_iters: 25, var_iters: 15, refine_iters: 10, ..DisParams::default() }
 }
 
 /// `dis` given partially: the missing keys come from `flow_dis_default()`, not `default()`.
@@ -206,7 +207,7 @@ mod tests {
         assert!(serde_json::from_value::<FlowParams>(json!({"dis": {"magic": 1}})).is_err());
         assert!(serde_json::from_value::<FlowParams>(json!({"dis": 3})).is_err());
         // the flow stage refines DIS medium at full resolution; depth and masks keep plain DIS
-        assert_eq!((flow_dis_default().finest_scale, flow_dis_default().var_iters, flow_dis_default().refine_iters), (1, 25, 10));
+        assert_eq!((flow_dis_default().finest_scale, flow_dis_default().var_iters, flow_dis_default().refine_iters), (1, 15, 10));
         assert_eq!(DisParams::default().refine_iters, 0);
     }
 
