@@ -34,6 +34,19 @@ fn redact(s: &str, tmp: &Path) -> String {
     out
 }
 
+/// The key of the workspace's current frames artifact, and its `frames.json`.
+fn current_frames(ws: &Path) -> (String, Value) {
+    let pointer: Value = serde_json::from_slice(&std::fs::read(ws.join("current/frames.json")).unwrap()).unwrap();
+    let key = pointer["key"].as_str().unwrap().to_string();
+    let index = serde_json::from_slice(&std::fs::read(ws.join(format!("cache/frames-v1/{key}/frames.json"))).unwrap()).unwrap();
+    (key, index)
+}
+
+/// The source index of each frame of the workspace's current frames artifact.
+fn source_indices(ws: &Path) -> Vec<u64> {
+    current_frames(ws).1["frames"].as_array().unwrap().iter().map(|f| f["source_index"].as_u64().unwrap()).collect()
+}
+
 fn artifacts(ws: &Path, stage: &str) -> usize {
     std::fs::read_dir(ws.join("cache").join(format!("{stage}-v1"))).map(|d| d.count()).unwrap_or(0)
 }
@@ -58,23 +71,18 @@ fn near_duplicate_frames_are_dropped_and_named() {
          for i, img in enumerate([shot(0), shot(1), f2, f2, noisy, mover, shot(4), shot(4)]):\n    cv2.imwrite('{d}/%02d.png' % i, img)\n",
         d = dir.display()
     ));
-    let source = |ws: &Path| -> Vec<u64> {
-        let key = serde_json::from_slice::<Value>(&std::fs::read(ws.join("current/frames.json")).unwrap()).unwrap()["key"].as_str().unwrap().to_string();
-        let index: Value = serde_json::from_slice(&std::fs::read(ws.join(format!("cache/frames-v1/{key}/frames.json"))).unwrap()).unwrap();
-        index["frames"].as_array().unwrap().iter().map(|f| f["source_index"].as_u64().unwrap()).collect()
-    };
     let ws = tmp.path().join("ws");
     let o = d2rf(&["pipeline", "run", dir.to_str().unwrap(), "-w", ws.to_str().unwrap(), "--until", "frames"]);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{out}{err}");
-    assert_eq!(source(&ws), vec![0, 1, 2, 5, 6, 7], "the repeat and the noisy repeat of frame 2 dropped");
-    let key = serde_json::from_slice::<Value>(&std::fs::read(ws.join("current/frames.json")).unwrap()).unwrap()["key"].as_str().unwrap().to_string();
+    assert_eq!(source_indices(&ws), vec![0, 1, 2, 5, 6, 7], "the repeat and the noisy repeat of frame 2 dropped");
+    let (key, _) = current_frames(&ws);
     let summary = std::fs::read_to_string(ws.join(format!("cache/frames-v1/{key}/summary.json"))).unwrap();
     assert!(summary.contains("2 near-duplicate frame(s) dropped") && summary.contains("source frames 3, 4"), "{summary}");
     let all = tmp.path().join("all");
     let o = d2rf(&["pipeline", "run", dir.to_str().unwrap(), "-w", all.to_str().unwrap(), "--until", "frames", "--set", "frames.duplicate_below=0"]);
     assert!(o.status.success(), "{:?}", text(&o));
-    assert_eq!(source(&all), (0..8).collect::<Vec<u64>>());
+    assert_eq!(source_indices(&all), (0..8).collect::<Vec<u64>>());
     let o = d2rf(&["pipeline", "run", dir.to_str().unwrap(), "-w", all.to_str().unwrap(), "--until", "frames", "--set", "frames.duplicate_below=-1"]);
     let (out, err) = text(&o);
     assert!(!o.status.success() && format!("{out}{err}").contains("frames.duplicate_below must be in [0, 255]"), "{out}{err}");
@@ -90,11 +98,8 @@ fn run_status_and_rerun_are_cached_and_explained() {
     let o = d2rf(&["pipeline", "run", video.to_str().unwrap(), "-w", ws_s, "--until", "frames", "--set", "frames.max_frames=4"]);
     let (out, err) = text(&o);
     assert!(o.status.success(), "{out}\n{err}");
-    let frames_json: Value = serde_json::from_slice(&std::fs::read(ws.join("current/frames.json")).unwrap()).unwrap();
-    let key = frames_json["key"].as_str().unwrap();
-    let index: Value = serde_json::from_slice(&std::fs::read(ws.join(format!("cache/frames-v1/{key}/frames.json"))).unwrap()).unwrap();
-    let src: Vec<u64> = index["frames"].as_array().unwrap().iter().map(|f| f["source_index"].as_u64().unwrap()).collect();
-    assert_eq!(src, vec![0, 4, 7, 11], "evenly spaced exact frames (nearest to linspace(0, 11, 4))");
+    let (key, index) = current_frames(&ws);
+    assert_eq!(source_indices(&ws), vec![0, 4, 7, 11], "evenly spaced exact frames (nearest to linspace(0, 11, 4))");
     assert_eq!((index["width"].as_u64(), index["height"].as_u64()), (Some(64), Some(48)));
 
     // Unchanged rerun: everything reused.

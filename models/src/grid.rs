@@ -10,9 +10,10 @@
 //! one pass over the points each way.
 //!
 //! A grid read several times in one step (the frame volume: by the centre and kernel renders and
-//! the scene-flow warp to the neighbouring times) would still get a grid-sized gradient per read, which candle then adds up, each sum a
-//! new grid-sized tensor. Under [`backward`] the reads of a grid *variable* scatter into one
-//! buffer per grid instead, which becomes the variable's gradient in the store.
+//! the scene-flow warp to the neighbouring times) would still get a grid-sized gradient per read,
+//! which candle then adds up, each sum a new grid-sized tensor. Under [`backward`] the reads of a
+//! grid *variable* scatter into one buffer per grid instead, which becomes the variable's gradient
+//! in the store.
 
 use std::cell::RefCell;
 

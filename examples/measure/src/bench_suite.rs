@@ -360,7 +360,7 @@ fn time_ratio(rows: &[&&Value], baseline: Option<&str>) -> String {
     ratios.sort_by(|a, b| a.0.total_cmp(&b.0));
     let k = ratios.len();
     let median = (ratios[(k - 1) / 2].0 + ratios[k / 2].0) / 2.0;
-    let (most, scene) = ratios[ratios.len() - 1];
+    let (most, scene) = ratios[k - 1];
     format!("; time against {n}: median {median:.1}×, most {most:.1}× ({scene})")
 }
 
