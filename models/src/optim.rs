@@ -343,10 +343,14 @@ mod tests {
         let snap = (a.snapshot().unwrap(), b.snapshot().unwrap());
         for round in 0..2 {
             for step in 0..4 {
-                let target = Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
+                // A linear loss: both variables get the same gradient, each value of magnitude
+                // 0.5 to 1.5. (A squared error against a random target made gradients near zero,
+                // where one rounding apart in the parameter moved the update by 1e-5.)
+                let sign = Tensor::randn(0f32, 1.0, shape, &dev).unwrap().ge(0f32).unwrap().to_dtype(candle_core::DType::F32).unwrap().affine(2.0, -1.0).unwrap();
+                let slope = (sign * Tensor::rand(0.5f32, 1.5, shape, &dev).unwrap()).unwrap();
                 let mut grads = Vec::new();
                 for v in [&va, &vb] {
-                    let loss = (v.as_tensor() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
+                    let loss = (v.as_tensor() * &slope).unwrap().sum_all().unwrap();
                     grads.push(loss.backward().unwrap());
                 }
                 let scale = if step % 2 == 0 { 1.0 } else { 0.3 };
