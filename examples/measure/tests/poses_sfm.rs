@@ -80,6 +80,31 @@ fn sfm_aligns_to_ground_truth_after_a_retry() {
     assert_eq!(s["dropped"].as_array().unwrap().len(), 12 - est.frames.len());
 }
 
+/// A rung of flow tracks in place of SIFT registers the test scene within the bound SIFT's rung
+/// is held to above, and says so.
+#[test]
+fn a_tracks_rung_registers_the_scene() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 12, "width": 160, "height": 90}));
+    let out = dir.path().join("sfm");
+    // The built-in ladder's two tracks rungs (the second holds the distortion at zero).
+    let ladder = json!([
+        {"name": "tracks", "features": "tracks", "feature_min_size": 0},
+        {"name": "tracks-no-distortion", "features": "tracks", "feature_min_size": 0, "refine_distortion": false}
+    ]);
+    run_stage(e, &Sfm, json!({"ladder": ladder, "num_threads": 1}), &[("frames", &sc)], &[], &out).expect("sfm");
+    let s = summary(&out);
+    assert!(s["chosen_attempt"].as_str().unwrap().starts_with("tracks"), "{s}");
+    let est = Cameras::read_transforms(&out.join("transforms.json")).unwrap();
+    let gt = Cameras::read_transforms(&sc.join("transforms.json")).unwrap();
+    assert_eq!(est.frames.len(), 12, "{s}");
+    let err = pose_errors(&est, &gt).unwrap();
+    assert!(err.ate_rel < 0.03, "ATE/path {:.4} ({err:?})", err.ate_rel);
+    assert!(err.rot_deg < 2.5, "rotation error {:.3}° ({err:?})", err.rot_deg);
+}
+
 #[test]
 fn import_skips_sfm_and_mismatch_is_rejected() {
     let Some(e) = env() else { return };
@@ -133,11 +158,11 @@ fn an_implausible_reconstruction_is_not_trusted() {
     // holds the distortion at zero where the first one's is implausible).
     run_stage(e, &Sfm, json!({"num_threads": 1}), &[("frames", &sc)], &[], &dir.path().join("ok")).expect("sfm");
     assert_eq!(summary(&dir.path().join("ok"))["focal_factor"].as_f64().map(|f| (f * 100.0).round()), Some(90.0));
-    // A distortion above the gate (here any: max_abs_k1 = 0) fails the first rung; the built-in
-    // ladder's second rung holds k1 at zero on the same matches and is trusted.
+    // A distortion above the gate (here any: max_abs_k1 = 0) fails the first rung; a later rung of
+    // the built-in ladder that holds k1 at zero (on the tracks or on SIFT's matches) is trusted.
     run_stage(e, &Sfm, json!({"max_abs_k1": 0.0, "num_threads": 1}), &[("frames", &sc)], &[], &dir.path().join("k1")).expect("sfm");
     let s = summary(&dir.path().join("k1"));
-    assert_eq!(s["chosen_attempt"], json!("sequential-no-distortion"), "{s}");
+    assert!(s["chosen_attempt"].as_str().unwrap().ends_with("-no-distortion"), "{s}");
     assert!(s["attempts"][0]["quality"][0].as_str().unwrap().contains("implausible lens distortion"), "{s}");
 }
 
@@ -343,6 +368,43 @@ print(_coincident(path), _coincident(stops), _coincident(collapsed), _coincident
     let text = workers_python(e, code);
     let parts: Vec<&str> = text.trim().split('|').collect();
     assert_eq!(parts, ["[]", "[]", "[14, 16, 17, 18, 19, 20, 22, 23]", "[]"], "{text}");
+}
+
+/// Tracks follow a textured image that slides by a known sub-pixel step to within 0.05 px, keep
+/// their ids from frame to frame, start no point where the mask says moving and end where one
+/// enters it; the matches of two frames are their shared tracks.
+#[test]
+fn flow_tracks_follow_a_sliding_image() {
+    let Some(e) = env() else { return };
+    let code = r#"
+import sys
+import numpy as np, cv2
+sys.path.insert(0, sys.argv[1])
+from d2rf_workers import sfm_tracks
+rng = np.random.default_rng(1)
+base = cv2.GaussianBlur((rng.random((140, 220)) * 255).astype(np.float32), (0, 0), 2.0)
+base = cv2.normalize(base, None, 0, 255, cv2.NORM_MINMAX)
+step = np.array([1.3, 0.6])
+shift = lambda k: cv2.warpAffine(base, np.float32([[1, 0, k * step[0]], [0, 1, k * step[1]]]), (220, 140),
+                                 flags=cv2.INTER_CUBIC)[20:120, 20:200].astype(np.uint8)
+greys = [shift(k) for k in range(3)]
+keeps = [np.ones((100, 180), bool) for _ in range(3)]
+keeps[2][:, 150:] = False  # frame 2: the right edge "moves"
+dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+points, ids = sfm_tracks.track(greys, keeps, 6, 0.1, lambda a, b: dis.calc(a, b, None))
+_, i0, i1 = np.intersect1d(ids[0], ids[1], return_indices=True)
+err = np.linalg.norm(points[1][i1] - points[0][i0] - step, axis=1)
+masked = int((points[2][:, 0] >= 149.5).sum())
+pairs = sfm_tracks.matches(ids, 1, 10)
+print(len(i0), len(points[0]), f"{np.median(err):.4f}", masked, [(a, b, len(m)) for a, b, m in pairs] == [(0, 1, len(i0)), (1, 2, len(np.intersect1d(ids[1], ids[2])))])
+"#;
+    let out = workers_python(e, code);
+    let v: Vec<&str> = out.split_whitespace().collect();
+    let (kept, seeded, err, masked) = (v[0].parse::<usize>().unwrap(), v[1].parse::<usize>().unwrap(), v[2].parse::<f64>().unwrap(), v[3]);
+    assert!(seeded > 300 && kept as f64 > 0.8 * seeded as f64, "{kept} of {seeded} points tracked into frame 1: {out}");
+    assert!(err < 0.05, "median tracking error {err} px: {out}");
+    assert_eq!(masked, "0", "points inside the moving mask: {out}");
+    assert_eq!(v[4], "True", "the matches are the shared tracks of neighbouring frames: {out}");
 }
 
 /// Runs `code` in the worker environment's Python with the workers' folder as its first argument;

@@ -1,9 +1,10 @@
 //! `sfm` stage: camera poses, first (unmasked) pass — or an import of given cameras.
 //!
 //! Writes the poses artifact ([`crate::common::pose_files`]). The SfM itself is the Python worker
-//! (`worker.py`; pycolmap 4.2.1: SIFT on CPU, sequential matching without loop detection, one
-//! shared camera, fixed seed, the largest reconstruction, a retry ladder of other settings while
-//! registration is below `min_registered`, and a clear error for a clip without parallax). [`Sfm`]
+//! (`worker.py`; pycolmap 4.2.1: first points tracked by optical flow (`tracks.py`), then SIFT on
+//! CPU with sequential matching without loop detection; one shared camera, fixed seed, the
+//! largest reconstruction, a retry ladder of other settings while a rung's reconstruction fails
+//! its quality gate, and a clear error for a clip without parallax). [`Sfm`]
 //! imports instead when the plan has the file `poses` (`--poses transforms.json|poses_bounds.npy`).
 //! The `poses` stage runs the same pass again with moving regions masked ([`run_pass`]).
 

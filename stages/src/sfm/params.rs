@@ -12,6 +12,10 @@ use crate::common::params::StageParams;
 pub struct LadderRung {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub name: Option<String>,
+    /// `sift` (COLMAP's features and matching) or `tracks` (points followed by optical flow;
+    /// `overlap` frames apart at most; `matching` unused).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub features: Option<String>,
     /// `sequential` or `exhaustive`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub matching: Option<String>,
@@ -53,6 +57,9 @@ pub struct LadderRung {
     /// Refine the lens distortion (k1) in bundle adjustment (default true; false keeps it at 0).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub refine_distortion: Option<bool>,
+    /// The mapper's time limit for this rung, seconds (unset: `max_runtime_s`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_runtime_s: Option<f64>,
 }
 
 /// Params of the `sfm` stage (and of the masked pass of `poses`, which reuses them).
@@ -184,6 +191,11 @@ impl StageParams for SfmParams {
             }
         }
         for r in &self.ladder {
+            if let Some(f) = &r.features {
+                if f != "sift" && f != "tracks" {
+                    return bad(format!("ladder features {f} (sift or tracks)"));
+                }
+            }
             if let Some(m) = &r.matching {
                 if m != "sequential" && m != "exhaustive" {
                     return bad(format!("ladder matching {m} (sequential or exhaustive)"));
@@ -204,6 +216,8 @@ impl SfmParams {
     pub(crate) fn worker_params(&self, use_masks: bool) -> Value {
         let mut v = serde_json::to_value(self).expect("params serialise");
         v["mode"] = json!("sfm");
+        // The `tracks` rungs follow points with the flow stage's default DIS.
+        v["tracks_dis"] = serde_json::to_value(crate::flow::flow_dis_default()).expect("params serialise");
         v["use_masks"] = json!(use_masks);
         if self.intrinsics.is_some() {
             v["camera_model"] = json!("PINHOLE");

@@ -34,6 +34,7 @@ from .protocol import WorkerError, log, progress
 from .sfm_inputs import _load_image, _prepare_images, _read_frames
 from .sfm_quality import _diagnose, _evaluate, _failure_message
 from .sfm_result import _result_from_reconstruction
+from . import sfm_tracks
 
 SUPPORTED_MODELS = ("SIMPLE_RADIAL", "PINHOLE", "SIMPLE_PINHOLE")
 
@@ -43,6 +44,14 @@ RELAXED = {"matching": "exhaustive", "init_min_tri_angle": 4.0, "init_min_num_in
            "abs_pose_min_num_inliers": 15, "abs_pose_min_inlier_ratio": 0.15, "min_num_matches": 10,
            "refine_focal": True}
 DEFAULT_LADDER = [
+    # Points followed by optical flow (sfm_tracks), at the frames' own size: where SIFT finds few
+    # features (small or blurred frames) they still match, and they are more accurate where it
+    # does (RESULTS.md, "poses").
+    # Their mapping is cut at 60 s: on a long clip (64 frames) it can take many minutes, and the
+    # SIFT rungs still get their turn within the ladder's time budget.
+    {"name": "tracks", "features": "tracks", "feature_min_size": 0, "overlap": 30, "max_runtime_s": 60},
+    {"name": "tracks-no-distortion", "features": "tracks", "feature_min_size": 0, "overlap": 30,
+     "refine_distortion": False, "max_runtime_s": 60},
     {"name": "sequential"},
     # The same matches, the distortion held at zero: a wrong reconstruction often bends itself
     # into a strong distortion (|k1| > max_abs_k1), and most videos' lenses are corrected.
@@ -58,14 +67,16 @@ DEFAULT_LADDER = [
 ]
 
 RUNG_KEYS = {
-    "name", "matching", "overlap", "mapper", "max_num_features", "peak_threshold", "feature_min_size",
+    "name", "features", "matching", "overlap", "mapper", "max_num_features", "peak_threshold", "feature_min_size",
     "init_min_tri_angle", "init_min_num_inliers", "abs_pose_min_num_inliers",
     "abs_pose_min_inlier_ratio", "min_num_matches", "subsample_init", "seed_offset",
     "filter_min_tri_angle", "min_model_size", "focal_factor", "refine_focal", "refine_distortion",
+    "max_runtime_s",
 }
 
 # The base settings of every rung that the sfm stage's params do not give (those are PARAM_KEYS).
 BASE = {
+    "features": "sift",
     "matching": "sequential",
     "mapper": "incremental",
     "init_min_tri_angle": 8.0,
@@ -78,6 +89,7 @@ BASE = {
     "filter_min_tri_angle": 1.5,
     "min_model_size": 0,  # 0 = automatic (min(10, a third of the frames))
     "refine_distortion": True,
+    "max_runtime_s": None,  # the mapper's limit for this rung (None: params["max_runtime_s"])
 }
 
 # Rung settings whose base value is the sfm stage's param of the same name (SfmParams, params.rs).
@@ -209,6 +221,35 @@ def _match(pycolmap, db_path, s, num_threads, n):
         raise WorkerError(f"poses: matching must be sequential or exhaustive, got {s['matching']!r}")
 
 
+def _tracks(img_dir, mask_dir, names, dis):
+    """Point tracks through the prepared images (sfm_tracks) by the DIS flow of the `dis` params
+    (the flow stage's default), away from the masked movers."""
+    import cv2
+
+    from .common.flow import ClassicalFlow
+
+    flow = ClassicalFlow("dis", dis, 1.0)
+    greys = [cv2.cvtColor(_load_image(os.path.join(img_dir, nm)), cv2.COLOR_BGR2GRAY) for nm in names]
+    keeps = None
+    if mask_dir is not None:
+        keeps = [cv2.imread(os.path.join(mask_dir, nm + ".png"), cv2.IMREAD_GRAYSCALE) > 127 for nm in names]
+    h, w = greys[0].shape
+    return sfm_tracks.track(greys, keeps, sfm_tracks.spacing_for(w, h), sfm_tracks.FB_PX, flow)
+
+
+def _match_tracks(pycolmap, db_path, names, tracked, s, work):
+    """The tracks' matches between frames up to `overlap` apart, geometrically verified."""
+    points, ids = tracked
+    pairs = sfm_tracks.matches(ids, int(s["overlap"]), int(s["min_num_matches"]))
+    pairs_path = os.path.join(work, "track-pairs.txt")
+    sfm_tracks.write_database(pycolmap, db_path, names, points, pairs, pairs_path)
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.min_num_inliers = int(s["min_num_matches"])
+    # Points tracked over a nearly still camera sit where they were, as a watermark's would.
+    vo.detect_watermark = False
+    pycolmap.verify_matches(db_path, pairs_path, vo)
+
+
 def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
     o = pycolmap.IncrementalPipelineOptions()
     o.random_seed = seed
@@ -218,7 +259,7 @@ def _incremental_options(pycolmap, s, seed, n, fixed, num_threads, max_runtime):
     o.multiple_models = True
     o.extract_colors = True
     if max_runtime:
-        o.max_runtime_seconds = float(max_runtime)
+        o.max_runtime_seconds = int(math.ceil(float(max_runtime)))  # pycolmap takes whole seconds
     if fixed or not s["refine_focal"]:
         o.ba_refine_focal_length = False
     if fixed or not s["refine_distortion"]:
@@ -314,7 +355,8 @@ def _run_sfm(request, pycolmap):
         first = _load_image(os.path.join(frames_dir, frames[0]["file"]))
         h0, w0 = first.shape[:2]
         prepared = {}  # feature_min_size -> (scale, img_dir, mask_dir)
-        extracted = {}  # (scale, features, peak) -> db path
+        extracted = {}  # (scale, features, peak) or (scale, "tracks") -> db path
+        tracked = {}  # (scale, "tracks") -> the tracks' keypoints and ids per frame
         matched = {}  # (extraction key, matching, overlap, min matches) -> db path
         attempts, attempt_s, best, parallax = [], [], None, None
         min_parallax = float(params["min_parallax_px"])
@@ -339,11 +381,22 @@ def _run_sfm(request, pycolmap):
             reader, fixed = _camera_setup(pycolmap, params, scale, w0, h0)
             if mask_dir is not None:
                 reader.mask_path = mask_dir
-            ekey = (scale, int(s["max_num_features"]), float(s["peak_threshold"]))
+            if s["features"] == "tracks":
+                ekey = (scale, "tracks")
+            elif s["features"] == "sift":
+                ekey = (scale, int(s["max_num_features"]), float(s["peak_threshold"]))
+            else:
+                raise WorkerError(f"poses: features must be sift or tracks, got {s['features']!r}")
             progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): features")
             if ekey not in extracted:
                 db = os.path.join(work, f"features-{len(extracted)}.db")
-                _extract(pycolmap, db, img_dir, names, reader, s, num_threads)
+                if s["features"] == "tracks":
+                    pycolmap.Database.open(db).close()  # import_images needs the file
+                    pycolmap.import_images(db, img_dir, camera_mode=pycolmap.CameraMode.SINGLE,
+                                           image_names=names, options=reader)
+                    tracked[ekey] = _tracks(img_dir, mask_dir, names, params["tracks_dis"])
+                else:
+                    _extract(pycolmap, db, img_dir, names, reader, s, num_threads)
                 extracted[ekey] = db
             # The focal prior enters matching: with a prior, two-view geometry is verified with an
             # essential matrix (calibrated), which is what makes blurred low-res clips register.
@@ -355,7 +408,10 @@ def _run_sfm(request, pycolmap):
                 if not fixed:
                     _set_focal_prior(pycolmap, db, float(s["focal_factor"]) * max(w0, h0) * scale)
                 progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): matching")
-                _match(pycolmap, db, s, num_threads, n)
+                if s["features"] == "tracks":
+                    _match_tracks(pycolmap, db, names, tracked[ekey], s, work)
+                else:
+                    _match(pycolmap, db, s, num_threads, n)
                 matched[mkey] = db
             db = matched[mkey]
             if parallax is None:
@@ -372,7 +428,7 @@ def _run_sfm(request, pycolmap):
             pycolmap.set_random_seed(run_seed)
             try:
                 rec = _map(pycolmap, db, img_dir, work, s, run_seed, names, fixed, num_threads,
-                           max_runtime)
+                           s["max_runtime_s"] if s["max_runtime_s"] is not None else max_runtime)
                 failure = None
             except WorkerError:
                 raise

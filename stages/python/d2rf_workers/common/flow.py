@@ -13,6 +13,8 @@ METHODS = ("dis", "farneback", "deepflow", "rlof", "tvl1")
 
 
 def _gray(rgb):
+    if rgb.ndim == 2:
+        return rgb
     c = cv2()
     return c.cvtColor(rgb, c.COLOR_RGB2GRAY)
 
