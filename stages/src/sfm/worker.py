@@ -414,7 +414,9 @@ def _run_sfm(request, pycolmap):
                     _match(pycolmap, db, s, num_threads, n)
                 matched[mkey] = db
             db = matched[mkey]
-            if parallax is None:
+            # Measured on the first rung whose matches verify (a textureless clip may give the
+            # tracks none where SIFT still finds some).
+            if parallax is None or not parallax.get("verified_pairs"):
                 parallax = _diagnose(pycolmap, db, scale)
                 log(f"poses: parallax check: {parallax}")
                 res = parallax.get("rotation_residual_px")
