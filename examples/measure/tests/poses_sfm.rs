@@ -89,12 +89,8 @@ fn a_tracks_rung_registers_the_scene() {
     let sc = dir.path().join("scene");
     scene(e, &sc, json!({"n": 12, "width": 160, "height": 90}));
     let out = dir.path().join("sfm");
-    // The built-in ladder's two tracks rungs (the second holds the distortion at zero).
-    let ladder = json!([
-        {"name": "tracks", "features": "tracks", "feature_min_size": 0},
-        {"name": "tracks-no-distortion", "features": "tracks", "feature_min_size": 0, "refine_distortion": false}
-    ]);
-    run_stage(e, &Sfm, json!({"ladder": ladder, "num_threads": 1}), &[("frames", &sc)], &[], &out).expect("sfm");
+    // The built-in ladder: its two tracks rungs come first (the second holds the distortion at zero).
+    run_stage(e, &Sfm, json!({"num_threads": 1}), &[("frames", &sc)], &[], &out).expect("sfm");
     let s = summary(&out);
     assert!(s["chosen_attempt"].as_str().unwrap().starts_with("tracks"), "{s}");
     let est = Cameras::read_transforms(&out.join("transforms.json")).unwrap();
