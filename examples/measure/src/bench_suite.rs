@@ -140,12 +140,17 @@ fn fmt(v: &Value, digits: usize) -> String {
     v.as_f64().map(|x| format!("{x:.digits$}")).unwrap_or_else(|| "—".into())
 }
 
-/// A value, with the registered fraction after it where not every frame was registered (poses).
-fn cell(v: &Value, registered: &Value, digits: usize) -> String {
-    match registered.as_f64() {
-        Some(r) if r < 1.0 => format!("{} ({:.0} % reg.)", fmt(v, digits), r * 100.0),
-        _ => fmt(v, digits),
+/// A value, with the registered fraction after it where not every frame was registered, and the
+/// focal's error where there is one (poses).
+fn cell(v: &Value, registered: &Value, focal_rel: &Value, digits: usize) -> String {
+    let mut s = fmt(v, digits);
+    if let Some(r) = registered.as_f64().filter(|r| *r < 1.0) {
+        s.push_str(&format!(" ({:.0} % reg.)", r * 100.0));
     }
+    if let (Some(f), true) = (focal_rel.as_f64(), v.is_number()) {
+        s.push_str(&format!(", f {:+.0} %", f * 100.0));
+    }
+    s
 }
 
 /// The markdown report, one section per stage measured: a table of every scene, and per half the
@@ -184,12 +189,12 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
                 r["half"].as_str().unwrap_or(""),
                 r["size"].as_str().unwrap_or(""),
                 r["frames"],
-                still_cell(r, &r["moving_fraction"]).unwrap_or_else(|| cell(&r["ours"], &r["ours_registered"], digits)),
+                still_cell(r, &r["moving_fraction"]).unwrap_or_else(|| cell(&r["ours"], &r["ours_registered"], &r["ours_focal_rel"], digits)),
                 fmt(&r["ours_s"], 4)
             ));
             for n in &names {
                 let b = &r["baselines"][n];
-                let value = still_cell(r, &b["moving_fraction"]).unwrap_or_else(|| cell(&b["value"], &b["registered"], digits));
+                let value = still_cell(r, &b["moving_fraction"]).unwrap_or_else(|| cell(&b["value"], &b["registered"], &b["focal_rel"], digits));
                 md.push_str(&format!(" {value} | {} |", fmt(&b["s"], 4)));
             }
             md.push_str(&format!(" {} |\n", ratio_to_best(stage, r, &names).map(|x| format!("{x:.2}")).unwrap_or("—".into())));
@@ -291,6 +296,21 @@ fn pose_outcomes(rs: &[&Value], names: &[String]) -> String {
         }
         format!("{} right, {} rough, {} wrong, {} failed", n[0], n[1], n[2], n[3])
     };
+    // Within 5 % on k of the n results, and the worst scene's error.
+    let focal = |half: &str, f: &dyn Fn(&Value) -> (&Value, &Value)| {
+        let errs: Vec<(f64, &str)> = rs
+            .iter()
+            .filter(|r| r["half"] == half)
+            .filter_map(|r| match f(r) {
+                (v, e) if v.is_number() => e.as_f64().map(|e| (e, r["scene"].as_str().unwrap_or(""))),
+                _ => None,
+            })
+            .collect();
+        match errs.iter().max_by(|a, b| a.0.abs().total_cmp(&b.0.abs())) {
+            Some((e, scene)) => format!("within 5 % on {} of {}, worst {scene} {:+.0} %", errs.iter().filter(|x| x.0.abs() <= 0.05).count(), errs.len(), e * 100.0),
+            None => "no results".into(),
+        }
+    };
     let mut md = String::new();
     for half in ["tuning", "check"] {
         if !rs.iter().any(|r| r["half"] == half) {
@@ -299,6 +319,10 @@ fn pose_outcomes(rs: &[&Value], names: &[String]) -> String {
         md.push_str(&format!("\n**{half} half, outcomes** (right: ≥ 95 % registered and ATE ≤ 1 %; rough: ATE ≤ 5 %; wrong: ATE > 5 %; failed: no result): d2rf {}", count(half, &|r| outcome(&r["ours"], &r["ours_registered"]))));
         for n in names {
             md.push_str(&format!("; {n} {}", count(half, &|r| outcome(&r["baselines"][n]["value"], &r["baselines"][n]["registered"]))));
+        }
+        md.push_str(&format!("\n\n**{half} half, focal** (f: the focal's error against the truth, of the results): d2rf {}", focal(half, &|r| (&r["ours"], &r["ours_focal_rel"]))));
+        for n in names {
+            md.push_str(&format!("; {n} {}", focal(half, &|r| (&r["baselines"][n]["value"], &r["baselines"][n]["focal_rel"]))));
         }
         md.push('\n');
     }
@@ -407,9 +431,19 @@ mod tests {
             json!({"scene": "s", "half": "check", "stage": "poses", "ours": ours, "ours_registered": reg,
                    "baselines": {"lib": {"value": base, "registered": 1.0}}})
         };
-        let rows = [pose(json!(0.5), 1.0, json!(0.5)), pose(json!(0.5), 0.9, json!(12.0)), pose(json!(30.0), 1.0, Value::Null), pose(Value::Null, 0.0, json!(3.0))];
+        let mut rows = [pose(json!(0.5), 1.0, json!(0.5)), pose(json!(0.5), 0.9, json!(12.0)), pose(json!(30.0), 1.0, Value::Null), pose(Value::Null, 0.0, json!(3.0))];
         let md = pose_outcomes(&rows.iter().collect::<Vec<_>>(), &["lib".to_string()]);
         assert!(md.contains("d2rf 1 right, 1 rough, 1 wrong, 1 failed; lib 1 right, 1 rough, 1 wrong, 1 failed"), "{md}");
+        // the focal: of the results only (a failure's focal is not counted), the worst by size
+        for (r, (scene, ours, lib)) in rows.iter_mut().zip([("a", 0.02, -0.3), ("b", -0.2, 0.01), ("c", 0.04, 0.0), ("d", 0.9, 0.03)]) {
+            r["scene"] = json!(scene);
+            r["ours_focal_rel"] = json!(ours);
+            r["baselines"]["lib"]["focal_rel"] = json!(lib);
+        }
+        let md = pose_outcomes(&rows.iter().collect::<Vec<_>>(), &["lib".to_string()]);
+        assert!(md.contains("d2rf within 5 % on 2 of 3, worst b -20 %; lib within 5 % on 2 of 3, worst a -30 %"), "{md}");
+        let table: String = report(&rows, "header").into_iter().map(|(_, m)| m).collect();
+        assert!(table.contains("| b | check | ×null | 0.500 (90 % reg.), f -20 % | — | 12.000, f +1 % |"), "{table}");
     }
 
     #[test]

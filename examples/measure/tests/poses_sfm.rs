@@ -93,12 +93,40 @@ fn a_tracks_rung_registers_the_scene() {
     run_stage(e, &Sfm, json!({"num_threads": 1}), &[("frames", &sc)], &[], &out).expect("sfm");
     let s = summary(&out);
     assert!(s["chosen_attempt"].as_str().unwrap().starts_with("tracks"), "{s}");
+    assert_eq!(s["focal_source"], json!("the prior, 0.9 x the longer side, held"), "{s}");
     let est = Cameras::read_transforms(&out.join("transforms.json")).unwrap();
     let gt = Cameras::read_transforms(&sc.join("transforms.json")).unwrap();
     assert_eq!(est.frames.len(), 12, "{s}");
     let err = pose_errors(&est, &gt).unwrap();
     assert!(err.ate_rel < 0.03, "ATE/path {:.4} ({err:?})", err.ate_rel);
     assert!(err.rot_deg < 2.5, "rotation error {:.3}° ({err:?})", err.rot_deg);
+}
+
+#[test]
+fn a_known_lens_is_held_in_every_rung() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    // A wider lens than the prior's 0.9 × the longer side.
+    scene(e, &sc, json!({"n": 12, "width": 160, "height": 90, "focal_factor": 0.7}));
+    let focal_35mm = 0.7 * 160.0 / (160.0f64).hypot(90.0) * 36.0f64.hypot(24.0);
+    let out = dir.path().join("sfm");
+    run_stage(e, &Sfm, json!({"num_threads": 1, "focal_35mm": focal_35mm}), &[("frames", &sc)], &[], &out).expect("sfm");
+    let est = Cameras::read_transforms(&out.join("transforms.json")).unwrap();
+    let gt = Cameras::read_transforms(&sc.join("transforms.json")).unwrap();
+    assert!((est.fx / gt.fx - 1.0).abs() < 1e-4, "focal {} against the lens's {}", est.fx, gt.fx);
+    let s = summary(&out);
+    assert!(s["focal_source"].as_str().unwrap().starts_with("given (sfm.focal_35mm = 26.397"), "{s}");
+    let err = pose_errors(&est, &gt).unwrap();
+    assert!(err.ate_rel < 0.03, "ATE/path {:.4} ({err:?})", err.ate_rel);
+    // With the lens held, the rungs that only try another focal prior run nothing new.
+    let code = "import sys; sys.path.insert(0, sys.argv[1]); from d2rf_workers import sfm\n\
+        P = dict(overlap=15, max_num_features=8192, peak_threshold=0.001, feature_min_size=320, focal_factor=0.9, refine_focal=False)\n\
+        for lens in (None, 0.7):\n\
+        \x20   ks = [sfm._settings_key(sfm._rung_settings(r, P, lens)) for r in sfm.DEFAULT_LADDER]\n\
+        \x20   print([r['name'] for i, (r, k) in enumerate(zip(sfm.DEFAULT_LADDER, ks)) if k in ks[:i]])\n";
+    let printed = workers_python(e, code);
+    assert_eq!(printed, "[]\n['focal-1.2', 'focal-0.6']\n", "{printed}");
 }
 
 #[test]

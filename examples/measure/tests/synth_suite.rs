@@ -57,6 +57,10 @@ fn the_suite_spans_every_axis_in_two_disjoint_halves() {
     assert!(all.iter().any(|o| o.sharp) && all.iter().any(|o| o.blur_px * 192.0 / o.width as f32 >= 10.0));
     assert!(all.iter().any(|o| o.focus_sweep.is_some_and(|(a, b)| a == b)), "no fixed-focus scene");
     assert!(all.iter().any(|o| o.width == 480) && all.iter().any(|o| o.frames >= 64));
+    // lenses other than the 60° most scenes have, wide and long, in each half
+    for h in [SuiteHalf::Tuning, SuiteHalf::Check] {
+        assert!(half(h).any(|o| o.hfov_deg >= 75.0) && half(h).any(|o| o.hfov_deg <= 45.0), "{h:?}: no wide or no long lens");
+    }
 }
 
 #[test]

@@ -70,6 +70,10 @@ pub struct SfmParams {
     pub camera_model: String,
     /// Known intrinsics `[fx, fy, cx, cy]` at the frames' resolution: a fixed PINHOLE camera.
     pub intrinsics: Option<[f64; 4]>,
+    /// The lens's 35 mm-equivalent focal length in mm, as cameras and phones state it (a phone's
+    /// main camera: 24–28 mm): the focal is held at it in every rung. None: unknown, `focal_factor`
+    /// is the prior. A short clip's frames cannot tell the focal (RESULTS.md, "poses").
+    pub focal_35mm: Option<f64>,
     /// Initial focal as a factor of the longer image side (0.9 ≈ 58° horizontal field of view).
     pub focal_factor: f64,
     /// Refine the focal in bundle adjustment in the first rung (false: keep `focal_factor`'s focal
@@ -131,6 +135,7 @@ impl Default for SfmParams {
         SfmParams {
             camera_model: "SIMPLE_RADIAL".into(),
             intrinsics: None,
+            focal_35mm: None,
             focal_factor: 0.9,
             refine_focal: false,
             seed: 0,
@@ -167,6 +172,14 @@ impl StageParams for SfmParams {
         }
         if !(self.focal_factor.is_finite() && self.focal_factor > 0.05 && self.focal_factor < 20.0) {
             return bad(format!("focal_factor {} must be in (0.05, 20)", self.focal_factor));
+        }
+        if let Some(f) = self.focal_35mm {
+            if !(f.is_finite() && (4.0..=2000.0).contains(&f)) {
+                return bad(format!("focal_35mm {f} must be a 35 mm-equivalent focal length in mm, 4–2000"));
+            }
+            if self.intrinsics.is_some() {
+                return bad("focal_35mm and intrinsics both given: give one".into());
+            }
         }
         if !(0.0..1.0).contains(&self.max_path_outliers) {
             return bad(format!("max_path_outliers {} must be in [0, 1)", self.max_path_outliers));
@@ -226,3 +239,19 @@ impl SfmParams {
     }
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_known_lens_is_a_plausible_focal_length_and_not_given_twice() {
+        let lens = |f: f64| SfmParams { focal_35mm: Some(f), ..SfmParams::default() };
+        assert!(lens(26.0).validate().is_ok());
+        for f in [0.0, 2.0, f64::NAN, 5000.0] {
+            assert!(lens(f).validate().is_err(), "{f}");
+        }
+        let both = SfmParams { intrinsics: Some([100.0, 100.0, 80.0, 45.0]), ..lens(26.0) };
+        assert!(both.validate().unwrap_err().to_string().contains("give one"));
+    }
+}

@@ -8,14 +8,14 @@ from .protocol import log
 from .sfm_result import _camera_dict
 
 
-def _evaluate(rec, names, long_side, gate, lens_known):
+def _evaluate(rec, names, long_side, gate, lens_known, focal_known=False):
     """Registered count, reprojection error, the baseline/depth ratio and the quality signals of a
     reconstruction: the focal as a factor of the frames' longer side (`long_side`, px at the SIFT
     scale), the frames off the camera path (`_path_outliers`: a few are dropped, more fail) and
     the frames at another frame's camera centre (`_coincident`: a few are kept, more fail).
     `gate` holds the limits (max_path_outliers, min/max_focal_factor, max_abs_k1; the lens limits
-    unchecked when `lens_known`: given intrinsics are the user's word); "quality" lists what fails
-    them (empty: trusted)."""
+    unchecked when `lens_known`: given intrinsics are the user's word; the focal's alone when
+    `focal_known`); "quality" lists what fails them (empty: trusted)."""
     if rec is None:
         return {"registered": 0, "reproj_error": None, "baseline_ratio": None, "points": 0,
                 "path_outliers": [], "quality": ["nothing registered"]}
@@ -50,7 +50,7 @@ def _evaluate(rec, names, long_side, gate, lens_known):
     if len(collapsed) > limit:
         quality.append(f"collapsed reconstruction ({len(collapsed)} of {len(ordered)} frames at "
                        "another frame's camera centre)")
-    if not lens_known and not gate["min_focal_factor"] <= focal <= gate["max_focal_factor"]:
+    if not (lens_known or focal_known) and not gate["min_focal_factor"] <= focal <= gate["max_focal_factor"]:
         quality.append(f"implausible focal ({focal:.2f} x the longer side, expected "
                        f"{gate['min_focal_factor']:g}-{gate['max_focal_factor']:g})")
     if not lens_known and cam["k1"] is not None and abs(cam["k1"]) > gate["max_abs_k1"]:

@@ -137,14 +137,29 @@ def run(request):
 
 # ------------------------------------------------------------------------------------------ SfM
 
-def _rung_settings(rung, params):
+def _rung_settings(rung, params, lens_factor=None):
+    """A rung's settings: BASE, the stage's params, the rung's own; a known lens (`lens_factor`,
+    the focal as a factor of the longer side) is held in every rung."""
     bad = set(rung) - RUNG_KEYS
     if bad:
         raise WorkerError(f"poses: unknown ladder keys {sorted(bad)} (known: {sorted(RUNG_KEYS)})")
     s = dict(BASE, **{k: params[k] for k in PARAM_KEYS})
     s.update({k: v for k, v in rung.items() if v is not None})
     s.setdefault("name", "attempt")
+    if lens_factor is not None:
+        s.update(focal_factor=lens_factor, refine_focal=False)
     return s
+
+
+def _settings_key(s):
+    """What a rung runs with (its settings but its name): two rungs with one key run alike."""
+    return tuple(sorted((k, repr(v)) for k, v in s.items() if k != "name"))
+
+
+def focal_factor_35mm(f_mm, w, h):
+    """The focal as a factor of the longer image side, from a 35 mm-equivalent focal length: the
+    equivalence is by the diagonal (a 35 mm frame's is 43.27 mm)."""
+    return float(f_mm) / math.hypot(36.0, 24.0) * math.hypot(w, h) / max(w, h)
 
 
 def _camera_setup(pycolmap, params, scale, w, h):
@@ -354,14 +369,27 @@ def _run_sfm(request, pycolmap):
     try:
         first = _load_image(os.path.join(frames_dir, frames[0]["file"]))
         h0, w0 = first.shape[:2]
+        lens = params.get("focal_35mm")
+        lens_factor = None if lens is None else focal_factor_35mm(lens, w0, h0)
+        if lens_factor is not None:
+            log(f"poses: the lens's {float(lens):g} mm (35 mm equivalent) is a focal of "
+                f"{lens_factor:.3f} x the longer side, held in every attempt")
         prepared = {}  # feature_min_size -> (scale, img_dir, mask_dir)
         extracted = {}  # (scale, features, peak) or (scale, "tracks") -> db path
         tracked = {}  # (scale, "tracks") -> the tracks' keypoints and ids per frame
         matched = {}  # (extraction key, matching, overlap, min matches) -> db path
         attempts, attempt_s, best, parallax = [], [], None, None
+        tried = {}  # a rung's settings (without its name) -> the name of the rung that tried them
         min_parallax = float(params["min_parallax_px"])
         for ai, rung in enumerate(ladder):
-            s = _rung_settings(rung, params)
+            s = _rung_settings(rung, params, lens_factor)
+            key = _settings_key(s)
+            if key in tried:  # e.g. the focal rungs with the lens held: the same run again
+                attempts.append({"name": s["name"], "registered": 0, "of": n, "ok": False,
+                                 "failure": f"the same settings as '{tried[key]}'"})
+                attempt_s.append(0.0)
+                continue
+            tried[key] = s["name"]
             ta = time.monotonic()
             if budget is not None and ai > 0 and ta - t0 > float(budget):
                 log(f"poses: time budget of {float(budget):g} s spent after {ai} attempts; "
@@ -436,7 +464,8 @@ def _run_sfm(request, pycolmap):
                 raise
             except Exception as e:  # a mapper failure is a failed attempt, not a crash
                 rec, failure = None, f"{type(e).__name__}: {e}"
-            ev = _evaluate(rec, names, max(w0, h0) * scale, gate, lens_known=fixed)
+            ev = _evaluate(rec, names, max(w0, h0) * scale, gate, lens_known=fixed,
+                           focal_known=lens_factor is not None)
             ok = (ev["registered"] >= min_reg * n and (ev["baseline_ratio"] or 0.0) >= min_ratio
                   and not ev["quality"])
             att = {"name": s["name"], "settings": {k: s[k] for k in sorted(s) if k != "name"},
@@ -467,6 +496,17 @@ def _run_sfm(request, pycolmap):
                                                min_parallax))
         _, rec, scale, ai, outliers = best
         result = _result_from_reconstruction(rec, frames, scale, out_dir, params, drop=outliers)
+        chosen = attempts[ai]["settings"]
+        if fixed:
+            focal_source = "given (sfm.intrinsics)"
+        elif lens_factor is not None:
+            focal_source = f"given (sfm.focal_35mm = {float(lens):g} mm)"
+        elif chosen["refine_focal"]:
+            focal_source = "refined by bundle adjustment"
+        else:
+            focal_source = f"the prior, {float(chosen['focal_factor']):g} x the longer side, held"
+            log(f"poses: the focal is {focal_source}: a short clip cannot tell its lens; if yours "
+                "differs, give it (--set sfm.focal_35mm=MM, the 35 mm-equivalent focal length)")
         result["summary"].update({
             "source": "colmap",
             "masked": mask_dir is not None,
@@ -476,6 +516,7 @@ def _run_sfm(request, pycolmap):
             "seed": seed,
             "baseline_ratio": attempts[ai]["baseline_ratio"],
             "focal_factor": attempts[ai]["focal_factor"],
+            "focal_source": focal_source,
             "path_outliers": sorted(outliers),
             "parallax": parallax,
         })
