@@ -9,6 +9,7 @@ use std::sync::OnceLock;
 use d2rf_pipeline::{Progress, PythonEnv, Stage, StageError};
 use d2rf_measure::bench_poses::pose_errors;
 use d2rf_stages::common::cameras::Cameras;
+use d2rf_stages::frames::Frames;
 use d2rf_stages::poses::Poses;
 use d2rf_stages::sfm::{import_nsff, Sfm};
 use serde_json::{json, Value};
@@ -116,7 +117,7 @@ fn a_known_lens_is_held_in_every_rung() {
     let gt = Cameras::read_transforms(&sc.join("transforms.json")).unwrap();
     assert!((est.fx / gt.fx - 1.0).abs() < 1e-4, "focal {} against the lens's {}", est.fx, gt.fx);
     let s = summary(&out);
-    assert!(s["focal_source"].as_str().unwrap().starts_with("given (sfm.focal_35mm = 26.397"), "{s}");
+    assert!(s["focal_source"].as_str().unwrap().starts_with("given (sfm.focal_35mm: 26.397"), "{s}");
     let err = pose_errors(&est, &gt).unwrap();
     assert!(err.ate_rel < 0.03, "ATE/path {:.4} ({err:?})", err.ate_rel);
     // With the lens held, the rungs that only try another focal prior run nothing new.
@@ -127,6 +128,39 @@ fn a_known_lens_is_held_in_every_rung() {
         \x20   print([r['name'] for i, (r, k) in enumerate(zip(sfm.DEFAULT_LADDER, ks)) if k in ks[:i]])\n";
     let printed = workers_python(e, code);
     assert_eq!(printed, "[]\n['focal-1.2', 'focal-0.6']\n", "{printed}");
+}
+
+#[test]
+fn the_lens_a_photos_exif_states_is_held() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 12, "width": 160, "height": 90, "focal_factor": 0.7}));
+    // The frames as a camera's JPEGs, each with its lens in EXIF (FocalLengthIn35mmFilm, 26 mm).
+    let photos = dir.path().join("photos");
+    let code = "import sys, os; from PIL import Image\n\
+        src, out = sys.argv[2], sys.argv[3]; os.makedirs(out)\n\
+        for n in sorted(os.listdir(src)):\n\
+        \x20   ex = Image.Exif(); ex.get_ifd(0x8769)[0xA405] = 26\n\
+        \x20   Image.open(os.path.join(src, n)).convert('RGB').save(os.path.join(out, n[:-4] + '.jpg'), quality=95, exif=ex)\n";
+    let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
+    let ran = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).arg(sc.join("frames")).arg(&photos).output().unwrap();
+    assert!(ran.status.success(), "{}", String::from_utf8_lossy(&ran.stderr));
+    let frames = dir.path().join("frames");
+    run_stage(e, &Frames, json!({"long_side": 0, "duplicate_below": 0.0}), &[], &[("video", &photos)], &frames).expect("frames");
+    let meta: Value = serde_json::from_str(&std::fs::read_to_string(frames.join("frames.json")).unwrap()).unwrap();
+    assert_eq!(meta["lens"], json!({"focal_35mm": 26.0, "source": "the EXIF of 000000.jpg"}), "{meta}");
+    let out = dir.path().join("sfm");
+    run_stage(e, &Sfm, json!({"num_threads": 1}), &[("frames", &frames)], &[], &out).expect("sfm");
+    let est = Cameras::read_transforms(&out.join("transforms.json")).unwrap();
+    let want = 26.0 / 36.0f64.hypot(24.0) * 160.0f64.hypot(90.0);
+    assert!((est.fx / want - 1.0).abs() < 1e-4, "focal {} against the EXIF lens's {want}", est.fx);
+    assert_eq!(summary(&out)["focal_source"], json!("given (the EXIF of 000000.jpg: 26 mm)"));
+    // A photo without the tag leaves the lens unknown.
+    std::fs::remove_dir_all(&frames).unwrap();
+    run_stage(e, &Frames, json!({}), &[], &[("video", &sc.join("frames"))], &frames).expect("frames");
+    let meta: Value = serde_json::from_str(&std::fs::read_to_string(frames.join("frames.json")).unwrap()).unwrap();
+    assert_eq!(meta["lens"], Value::Null, "{meta}");
 }
 
 #[test]

@@ -1,7 +1,9 @@
 //! frames: the input video or image folder → evenly spaced exact frames at the working resolution.
 //!
 //! Artifact: `frames/000000.png…` and `frames.json`
-//! (`{"width", "height", "frames": [{"file", "source_index", "timestamp", "time"}], "notes"}`).
+//! (`{"width", "height", "frames": [{"file", "source_index", "timestamp", "time"}], "lens", "notes"}`;
+//! `lens`: the 35 mm-equivalent focal length the first image's EXIF states, `{"focal_35mm",
+//! "source"}`, or null).
 //! Decoding is OpenCV's (its wheel bundles FFmpeg), in the `frames` worker.
 
 use d2rf_pipeline::{Stage, StageContext, StageError};

@@ -6,6 +6,8 @@ range, seconds), long_side (downscale so the longer side is at most this; 0 keep
 duplicate_below (a frame in which no pixel differs from the last kept one by this many grey levels
 is dropped: a frozen or repeated frame gives SfM no baseline and training nothing new; 0 keeps all).
 When a poses file is given (files.poses), exactly the frames it describes are kept, with its times.
+frames.json's ``lens`` is the lens the first image's EXIF states (FocalLengthIn35mmFilm, a
+folder of photographs), ``{"focal_35mm": mm, "source": ...}``, or null: the sfm stage holds it.
 """
 import json
 import os
@@ -61,14 +63,32 @@ def run(request):
         records.append({"file": name, "source_index": f["source_index"], "source": f.get("source"),
                         "timestamp": f["timestamp"], "time": float(t)})
         progress(i + 1, n, "writing frames")
+    lens = exif_lens(os.path.join(src, frames[0]["source"])) if os.path.isdir(src) else None
+    if lens:
+        notes.append(f"the lens: {lens['focal_35mm']:g} mm (35 mm equivalent), from {lens['source']}")
     meta = {"width": w, "height": h, "source": os.path.abspath(src), "source_size": [w0, h0],
-            "frames": records, "notes": notes}
+            "frames": records, "lens": lens, "notes": notes}
     with open(os.path.join(out_dir, "frames.json"), "w") as fh:
         json.dump(meta, fh, indent=1)
     summary = {"frames": n, "width": w, "height": h, "source_size": [w0, h0], "notes": notes}
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=1)
     return summary
+
+
+def exif_lens(path):
+    """The 35 mm-equivalent focal length an image's EXIF states (tag FocalLengthIn35mmFilm), as
+    ``{"focal_35mm", "source"}``; None without one (or without readable EXIF)."""
+    try:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            mm = im.getexif().get_ifd(0x8769).get(0xA405)
+    except Exception:  # no EXIF, or not an image Pillow reads: the lens is just unknown
+        return None
+    if not mm or not 4 <= float(mm) <= 2000:
+        return None
+    return {"focal_35mm": float(mm), "source": f"the EXIF of {os.path.basename(path)}"}
 
 
 def drop_duplicates(frames, below, notes):

@@ -33,6 +33,16 @@ def _read_frames(frames_dir):
     return frames
 
 
+def _read_lens(frames_dir):
+    """The lens frames.json states (its ``lens``: the images' EXIF), or None."""
+    try:
+        with open(os.path.join(frames_dir, "frames.json")) as fh:
+            lens = json.load(fh).get("lens")
+        return (float(lens["focal_35mm"]), lens["source"]) if lens else None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
 def _load_image(path):
     import cv2
 

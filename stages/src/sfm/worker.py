@@ -31,7 +31,7 @@ import numpy as np
 import cv2  # noqa: F401  (import order matters, see above)
 
 from .protocol import WorkerError, log, progress
-from .sfm_inputs import _load_image, _prepare_images, _read_frames
+from .sfm_inputs import _load_image, _prepare_images, _read_frames, _read_lens
 from .sfm_quality import _diagnose, _evaluate, _failure_message
 from .sfm_result import _result_from_reconstruction
 from . import sfm_tracks
@@ -369,11 +369,14 @@ def _run_sfm(request, pycolmap):
     try:
         first = _load_image(os.path.join(frames_dir, frames[0]["file"]))
         h0, w0 = first.shape[:2]
-        lens = params.get("focal_35mm")
+        # The lens: the user's (sfm.focal_35mm), else the one the images' EXIF states.
+        lens, lens_from = params.get("focal_35mm"), "sfm.focal_35mm"
+        if lens is None and params["intrinsics"] is None and _read_lens(frames_dir):
+            lens, lens_from = _read_lens(frames_dir)
         lens_factor = None if lens is None else focal_factor_35mm(lens, w0, h0)
         if lens_factor is not None:
-            log(f"poses: the lens's {float(lens):g} mm (35 mm equivalent) is a focal of "
-                f"{lens_factor:.3f} x the longer side, held in every attempt")
+            log(f"poses: the lens's {float(lens):g} mm (35 mm equivalent, {lens_from}) is a focal "
+                f"of {lens_factor:.3f} x the longer side, held in every attempt")
         prepared = {}  # feature_min_size -> (scale, img_dir, mask_dir)
         extracted = {}  # (scale, features, peak) or (scale, "tracks") -> db path
         tracked = {}  # (scale, "tracks") -> the tracks' keypoints and ids per frame
@@ -500,7 +503,7 @@ def _run_sfm(request, pycolmap):
         if fixed:
             focal_source = "given (sfm.intrinsics)"
         elif lens_factor is not None:
-            focal_source = f"given (sfm.focal_35mm = {float(lens):g} mm)"
+            focal_source = f"given ({lens_from}: {float(lens):g} mm)"
         elif chosen["refine_focal"]:
             focal_source = "refined by bundle adjustment"
         else:
