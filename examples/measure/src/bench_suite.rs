@@ -218,7 +218,18 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
                 .unwrap_or_default();
             md.push_str(&format!("\n**{half} half** ({} scenes): d2rf mean {:.digits$}", hr.len(), mean(&|r| r["ours"].as_f64())));
             for n in &names {
-                md.push_str(&format!(", {n} {:.digits$}", mean(&|r| r["baselines"][n]["value"].as_f64())));
+                let has = hr.iter().filter(|r| r["baselines"][n]["value"].is_number()).count();
+                let of = if has < hr.len() { format!(" (on {has} of them)") } else { String::new() };
+                md.push_str(&format!(", {n} {:.digits$}{of}", mean(&|r| r["baselines"][n]["value"].as_f64())));
+            }
+            // Means over different scenes do not compare: also the mean where every method has a result.
+            let common: Vec<&&Value> = hr.iter().copied().filter(|r| names.iter().all(|n| r["baselines"][n]["value"].is_number())).collect();
+            if common.len() < hr.len() {
+                let cmean = |f: &dyn Fn(&Value) -> Option<f64>| common.iter().filter_map(|r| f(r)).sum::<f64>() / common.len().max(1) as f64;
+                md.push_str(&format!("; on the {} scenes every method has a result: d2rf {:.digits$}", common.len(), cmean(&|r| r["ours"].as_f64())));
+                for n in &names {
+                    md.push_str(&format!(", {n} {:.digits$}", cmean(&|r| r["baselines"][n]["value"].as_f64())));
+                }
             }
             let worse: Vec<String> = hr
                 .iter()
@@ -443,6 +454,8 @@ mod tests {
         let md = pose_outcomes(&rows.iter().collect::<Vec<_>>(), &["lib".to_string()]);
         assert!(md.contains("d2rf within 5 % on 2 of 3, worst b -20 %; lib within 5 % on 2 of 3, worst a -30 %"), "{md}");
         let table: String = report(&rows, "header").into_iter().map(|(_, m)| m).collect();
+        // the means: each method's over its own results, and over the scenes both have (a, b)
+        assert!(table.contains("(3 scenes): d2rf mean 10.333, lib 6.250 (on 2 of them); on the 2 scenes every method has a result: d2rf 0.500, lib 6.250;"), "{table}");
         assert!(table.contains("| b | check | ×null | 0.500 (90 % reg.), f -20 % | — | 12.000, f +1 % |"), "{table}");
     }
 
