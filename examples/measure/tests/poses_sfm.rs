@@ -164,6 +164,41 @@ fn the_lens_a_photos_exif_states_is_held() {
 }
 
 #[test]
+fn the_tracks_verify_alike_on_every_run() {
+    let Some(e) = env() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let sc = dir.path().join("scene");
+    scene(e, &sc, json!({"n": 12, "width": 160, "height": 90, "moving": true}));
+    let dis = serde_json::to_string(&d2rf_stages::flow::flow_dis_default()).unwrap();
+    // Three verifications of one set of track matches: RANSAC is seeded, so each keeps the same
+    // inliers of every pair (unseeded, its draws depend on which thread verifies which pair).
+    let code = format!(
+        "import sys, os, json, shutil, tempfile; sys.path.insert(0, sys.argv[1]); from d2rf_workers import sfm; import pycolmap\n\
+         img = os.path.join(sys.argv[2], 'frames'); names = sorted(n for n in os.listdir(img) if n.endswith('.png')); work = tempfile.mkdtemp()\n\
+         reader, _ = sfm._camera_setup(pycolmap, dict(camera_model='SIMPLE_RADIAL', intrinsics=None), 1, 160, 90)\n\
+         db = os.path.join(work, 'f.db'); pycolmap.Database.open(db).close()\n\
+         pycolmap.import_images(db, img, camera_mode=pycolmap.CameraMode.SINGLE, image_names=names, options=reader)\n\
+         tracked = sfm._tracks(img, None, names, json.loads(sys.argv[3]))\n\
+         P = dict(overlap=15, max_num_features=8192, peak_threshold=0.001, feature_min_size=0, focal_factor=0.9, refine_focal=False)\n\
+         s = sfm._rung_settings(sfm.DEFAULT_LADDER[0], P)\n\
+         runs = []\n\
+         for k in range(3):\n\
+         \x20   d = os.path.join(work, f'm{{k}}.db'); shutil.copyfile(db, d); sfm._set_focal_prior(pycolmap, d, 144.0)\n\
+         \x20   sfm._match_tracks(pycolmap, d, names, tracked, s, work, 0)\n\
+         \x20   o = pycolmap.Database.open(d); ids, geoms = o.read_two_view_geometries(); o.close()\n\
+         \x20   runs.append(sorted((int(i), len(g.inlier_matches)) for i, g in zip(ids, geoms)))\n\
+         print(len(runs[0]), sum(n for _, n in runs[0]), runs[0] == runs[1] == runs[2])\n"
+    );
+    let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
+    let ran = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).arg(&sc).arg(&dis).output().unwrap();
+    assert!(ran.status.success(), "{}", String::from_utf8_lossy(&ran.stderr));
+    let out = String::from_utf8_lossy(&ran.stdout);
+    let v: Vec<&str> = out.split_whitespace().collect();
+    assert!(v[0].parse::<usize>().unwrap() >= 40 && v[1].parse::<usize>().unwrap() > 1000, "too few verified pairs or inliers to tell: {out}");
+    assert_eq!(v[2], "True", "the verifications kept different inliers: {out}");
+}
+
+#[test]
 fn import_skips_sfm_and_mismatch_is_rejected() {
     let Some(e) = env() else { return };
     let dir = tempfile::tempdir().unwrap();

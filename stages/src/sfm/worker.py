@@ -217,12 +217,21 @@ def _extract(pycolmap, db_path, img_dir, names, reader, s, num_threads):
                               reader_options=reader, extraction_options=ext, device=pycolmap.Device.cpu)
 
 
-def _match(pycolmap, db_path, s, num_threads, n):
+def _verification(pycolmap, s, seed):
+    """Two-view verification options. RANSAC's draws are seeded: unseeded (pycolmap's -1), the
+    verifying threads draw from shared random state, and a rerun on the same matches keeps
+    other inliers."""
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.min_num_inliers = int(s["min_num_matches"])
+    vo.ransac.random_seed = int(seed)
+    return vo
+
+
+def _match(pycolmap, db_path, s, num_threads, n, seed):
     mo = pycolmap.FeatureMatchingOptions()
     mo.use_gpu = False
     mo.num_threads = num_threads
-    vo = pycolmap.TwoViewGeometryOptions()
-    vo.min_num_inliers = int(s["min_num_matches"])
+    vo = _verification(pycolmap, s, seed)
     if s["matching"] == "exhaustive":
         pycolmap.match_exhaustive(db_path, matching_options=mo, verification_options=vo,
                                   device=pycolmap.Device.cpu)
@@ -252,14 +261,13 @@ def _tracks(img_dir, mask_dir, names, dis):
     return sfm_tracks.track(greys, keeps, sfm_tracks.spacing_for(w, h), sfm_tracks.FB_PX, flow)
 
 
-def _match_tracks(pycolmap, db_path, names, tracked, s, work):
+def _match_tracks(pycolmap, db_path, names, tracked, s, work, seed):
     """The tracks' matches between frames up to `overlap` apart, geometrically verified."""
     points, ids = tracked
     pairs = sfm_tracks.matches(ids, int(s["overlap"]), int(s["min_num_matches"]))
     pairs_path = os.path.join(work, "track-pairs.txt")
     sfm_tracks.write_database(pycolmap, db_path, names, points, pairs, pairs_path)
-    vo = pycolmap.TwoViewGeometryOptions()
-    vo.min_num_inliers = int(s["min_num_matches"])
+    vo = _verification(pycolmap, s, seed)
     # Points tracked over a nearly still camera sit where they were, as a watermark's would.
     vo.detect_watermark = False
     pycolmap.verify_matches(db_path, pairs_path, vo)
@@ -440,9 +448,9 @@ def _run_sfm(request, pycolmap):
                     _set_focal_prior(pycolmap, db, float(s["focal_factor"]) * max(w0, h0) * scale)
                 progress(ai, len(ladder), f"attempt {ai + 1}/{len(ladder)} ({s['name']}): matching")
                 if s["features"] == "tracks":
-                    _match_tracks(pycolmap, db, names, tracked[ekey], s, work)
+                    _match_tracks(pycolmap, db, names, tracked[ekey], s, work, seed)
                 else:
-                    _match(pycolmap, db, s, num_threads, n)
+                    _match(pycolmap, db, s, num_threads, n, seed)
                 matched[mkey] = db
             db = matched[mkey]
             # Measured on the first rung whose matches verify (a textureless clip may give the
@@ -567,7 +575,7 @@ def _run_triangulate(request, pycolmap):
         db_path = os.path.join(work, "db.db")
         num_threads = _num_threads(params)
         _extract(pycolmap, db_path, img_dir, names, reader, s, num_threads)
-        _match(pycolmap, db_path, s, num_threads, len(names))
+        _match(pycolmap, db_path, s, num_threads, len(names), int(params["seed"]))
         # A reconstruction with the given poses, built from the database's camera and images.
         db = pycolmap.Database.open(db_path)
         rec = pycolmap.Reconstruction()
