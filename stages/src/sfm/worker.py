@@ -379,8 +379,9 @@ def _run_sfm(request, pycolmap):
         h0, w0 = first.shape[:2]
         # The lens: the user's (sfm.focal_35mm), else the one the images' EXIF states.
         lens, lens_from = params.get("focal_35mm"), "sfm.focal_35mm"
-        if lens is None and params["intrinsics"] is None and _read_lens(frames_dir):
-            lens, lens_from = _read_lens(frames_dir)
+        exif = _read_lens(frames_dir) if lens is None and params["intrinsics"] is None else None
+        if exif:
+            lens, lens_from = exif
         lens_factor = None if lens is None else focal_factor_35mm(lens, w0, h0)
         if lens_factor is not None:
             log(f"poses: the lens's {float(lens):g} mm (35 mm equivalent, {lens_from}) is a focal "
