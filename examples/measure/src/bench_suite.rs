@@ -204,8 +204,8 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
             if hr.is_empty() {
                 continue;
             }
-            let mean = |f: &dyn Fn(&Value) -> Option<f64>| {
-                let v: Vec<f64> = hr.iter().filter_map(|r| f(r)).collect();
+            let mean = |rows: &[&&Value], f: &dyn Fn(&Value) -> Option<f64>| {
+                let v: Vec<f64> = rows.iter().filter_map(|r| f(r)).collect();
                 if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
             };
             let worst = hr
@@ -216,19 +216,18 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
                 })
                 .map(|r| format!("{} {}", r["scene"].as_str().unwrap_or(""), fmt(&r["ours"], digits)))
                 .unwrap_or_default();
-            md.push_str(&format!("\n**{half} half** ({} scenes): d2rf mean {:.digits$}", hr.len(), mean(&|r| r["ours"].as_f64())));
+            md.push_str(&format!("\n**{half} half** ({} scenes): d2rf mean {:.digits$}", hr.len(), mean(&hr, &|r| r["ours"].as_f64())));
             for n in &names {
                 let has = hr.iter().filter(|r| r["baselines"][n]["value"].is_number()).count();
                 let of = if has < hr.len() { format!(" (on {has} of them)") } else { String::new() };
-                md.push_str(&format!(", {n} {:.digits$}{of}", mean(&|r| r["baselines"][n]["value"].as_f64())));
+                md.push_str(&format!(", {n} {:.digits$}{of}", mean(&hr, &|r| r["baselines"][n]["value"].as_f64())));
             }
             // Means over different scenes do not compare: also the mean where every method has a result.
             let common: Vec<&&Value> = hr.iter().copied().filter(|r| names.iter().all(|n| r["baselines"][n]["value"].is_number())).collect();
             if common.len() < hr.len() {
-                let cmean = |f: &dyn Fn(&Value) -> Option<f64>| common.iter().filter_map(|r| f(r)).sum::<f64>() / common.len().max(1) as f64;
-                md.push_str(&format!("; on the {} scenes every method has a result: d2rf {:.digits$}", common.len(), cmean(&|r| r["ours"].as_f64())));
+                md.push_str(&format!("; on the {} scenes every method has a result: d2rf {:.digits$}", common.len(), mean(&common, &|r| r["ours"].as_f64())));
                 for n in &names {
-                    md.push_str(&format!(", {n} {:.digits$}", cmean(&|r| r["baselines"][n]["value"].as_f64())));
+                    md.push_str(&format!(", {n} {:.digits$}", mean(&common, &|r| r["baselines"][n]["value"].as_f64())));
                 }
             }
             let worse: Vec<String> = hr

@@ -126,7 +126,7 @@ fn a_known_lens_is_held_in_every_rung() {
         for lens in (None, 0.7):\n\
         \x20   ks = [sfm._settings_key(sfm._rung_settings(r, P, lens)) for r in sfm.DEFAULT_LADDER]\n\
         \x20   print([r['name'] for i, (r, k) in enumerate(zip(sfm.DEFAULT_LADDER, ks)) if k in ks[:i]])\n";
-    let printed = workers_python(e, code);
+    let printed = workers_python(e, code, &[]);
     assert_eq!(printed, "[]\n['focal-1.2', 'focal-0.6']\n", "{printed}");
 }
 
@@ -143,13 +143,11 @@ fn the_lens_a_photos_exif_states_is_held() {
         for n in sorted(os.listdir(src)):\n\
         \x20   ex = Image.Exif(); ex.get_ifd(0x8769)[0xA405] = 26\n\
         \x20   Image.open(os.path.join(src, n)).convert('RGB').save(os.path.join(out, n[:-4] + '.jpg'), quality=95, exif=ex)\n";
-    let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
-    let ran = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).arg(sc.join("frames")).arg(&photos).output().unwrap();
-    assert!(ran.status.success(), "{}", String::from_utf8_lossy(&ran.stderr));
+    workers_python(e, code, &[&sc.join("frames"), &photos]);
     let frames = dir.path().join("frames");
     run_stage(e, &Frames, json!({"long_side": 0, "duplicate_below": 0.0}), &[], &[("video", &photos)], &frames).expect("frames");
-    let meta: Value = serde_json::from_str(&std::fs::read_to_string(frames.join("frames.json")).unwrap()).unwrap();
-    assert_eq!(meta["lens"], json!({"focal_35mm": 26.0, "source": "the EXIF of 000000.jpg"}), "{meta}");
+    let lens = |frames: &Path| -> Value { serde_json::from_str::<Value>(&std::fs::read_to_string(frames.join("frames.json")).unwrap()).unwrap()["lens"].clone() };
+    assert_eq!(lens(&frames), json!({"focal_35mm": 26.0, "source": "the EXIF of 000000.jpg"}));
     let out = dir.path().join("sfm");
     run_stage(e, &Sfm, json!({"num_threads": 1}), &[("frames", &frames)], &[], &out).expect("sfm");
     let est = Cameras::read_transforms(&out.join("transforms.json")).unwrap();
@@ -159,8 +157,7 @@ fn the_lens_a_photos_exif_states_is_held() {
     // A photo without the tag leaves the lens unknown.
     std::fs::remove_dir_all(&frames).unwrap();
     run_stage(e, &Frames, json!({}), &[], &[("video", &sc.join("frames"))], &frames).expect("frames");
-    let meta: Value = serde_json::from_str(&std::fs::read_to_string(frames.join("frames.json")).unwrap()).unwrap();
-    assert_eq!(meta["lens"], Value::Null, "{meta}");
+    assert_eq!(lens(&frames), Value::Null);
 }
 
 #[test]
@@ -189,10 +186,7 @@ fn the_tracks_verify_alike_on_every_run() {
          \x20   runs.append(sorted((int(i), len(g.inlier_matches)) for i, g in zip(ids, geoms)))\n\
          print(len(runs[0]), sum(n for _, n in runs[0]), runs[0] == runs[1] == runs[2])\n"
     );
-    let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
-    let ran = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).arg(&sc).arg(&dis).output().unwrap();
-    assert!(ran.status.success(), "{}", String::from_utf8_lossy(&ran.stderr));
-    let out = String::from_utf8_lossy(&ran.stdout);
+    let out = workers_python(e, &code, &[&sc, Path::new(&dis)]);
     let v: Vec<&str> = out.split_whitespace().collect();
     assert!(v[0].parse::<usize>().unwrap() >= 40 && v[1].parse::<usize>().unwrap() > 1000, "too few verified pairs or inliers to tell: {out}");
     assert_eq!(v[2], "True", "the verifications kept different inliers: {out}");
@@ -431,7 +425,7 @@ def near(long_tracks):
     return _bounds(Rec(pts), Image(range(len(pts))), [])[0]
 print(round(near(60), 3), round(near(10), 3))
 "#;
-    let v: Vec<f64> = workers_python(e, code).split_whitespace().map(|x| x.parse().unwrap()).collect();
+    let v: Vec<f64> = workers_python(e, code, &[]).split_whitespace().map(|x| x.parse().unwrap()).collect();
     assert!(v[0] > 3.0, "near bound {} from 60 long tracks beside 20 two-view points at 0.1", v[0]);
     assert!(v[1] < 0.2, "near bound {} with only 10 long tracks: every point counts", v[1]);
 }
@@ -458,7 +452,7 @@ dup = [14, 16, 17, 18, 19, 20, 22, 23]
 differ = lambda a, b: not (a in dup and b in dup)  # the duplicates are one image
 print(_coincident(path), _coincident(stops), _coincident(collapsed), _coincident(collapsed, differ), sep="|")
 "#;
-    let text = workers_python(e, code);
+    let text = workers_python(e, code, &[]);
     let parts: Vec<&str> = text.trim().split('|').collect();
     assert_eq!(parts, ["[]", "[]", "[14, 16, 17, 18, 19, 20, 22, 23]", "[]"], "{text}");
 }
@@ -491,7 +485,7 @@ masked = int((points[2][:, 0] >= 149.5).sum())
 pairs = sfm_tracks.matches(ids, 1, 10)
 print(len(i0), len(points[0]), f"{np.median(err):.4f}", masked, [(a, b, len(m)) for a, b, m in pairs] == [(0, 1, len(i0)), (1, 2, len(np.intersect1d(ids[1], ids[2])))])
 "#;
-    let out = workers_python(e, code);
+    let out = workers_python(e, code, &[]);
     let v: Vec<&str> = out.split_whitespace().collect();
     let (kept, seeded, err, masked) = (v[0].parse::<usize>().unwrap(), v[1].parse::<usize>().unwrap(), v[2].parse::<f64>().unwrap(), v[3]);
     assert!(seeded > 300 && kept as f64 > 0.8 * seeded as f64, "{kept} of {seeded} points tracked into frame 1: {out}");
@@ -500,11 +494,10 @@ print(len(i0), len(points[0]), f"{np.median(err):.4f}", masked, [(a, b, len(m)) 
     assert_eq!(v[4], "True", "the matches are the shared tracks of neighbouring frames: {out}");
 }
 
-/// Runs `code` in the worker environment's Python with the workers' folder as its first argument;
-/// its standard output.
-fn workers_python(e: &Env, code: &str) -> String {
-    let workers = e.env.layout().workers_dir.to_str().unwrap().to_string();
-    let out = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&workers).output().unwrap();
+/// Runs `code` in the worker environment's Python with the workers' folder as its first argument
+/// and `args` after it; its standard output.
+fn workers_python(e: &Env, code: &str, args: &[&Path]) -> String {
+    let out = std::process::Command::new(e.env.layout().python()).arg("-c").arg(code).arg(&e.env.layout().workers_dir).args(args).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8_lossy(&out.stdout).into_owned()
 }

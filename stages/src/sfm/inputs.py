@@ -8,13 +8,18 @@ from .protocol import WorkerError, progress
 
 
 def _read_frames(frames_dir):
-    """The frames artifact: frames.json when present, else the sorted PNG/JPG files of frames/."""
+    """The frames artifact: frames.json when present, else the sorted PNG/JPG files of frames/.
+    Returns the frames and the lens frames.json states (its ``lens``, the images' EXIF:
+    ``(focal_35mm, source)``), or None."""
     meta_path = os.path.join(frames_dir, "frames.json")
+    lens = None
     if os.path.exists(meta_path):
         try:
             with open(meta_path) as fh:
                 meta = json.load(fh)
             frames = [{"file": f["file"], "time": float(f.get("time", 0.0))} for f in meta["frames"]]
+            if meta.get("lens"):
+                lens = (float(meta["lens"]["focal_35mm"]), meta["lens"]["source"])
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise WorkerError(f"{meta_path}: not a frames.json ({e})", meta_path)
     else:
@@ -30,17 +35,7 @@ def _read_frames(frames_dir):
     names = [os.path.basename(f["file"]) for f in frames]
     if len(set(names)) != len(names):
         raise WorkerError(f"{frames_dir}: frame file names are not unique", frames_dir)
-    return frames
-
-
-def _read_lens(frames_dir):
-    """The lens frames.json states (its ``lens``: the images' EXIF), or None."""
-    try:
-        with open(os.path.join(frames_dir, "frames.json")) as fh:
-            lens = json.load(fh).get("lens")
-        return (float(lens["focal_35mm"]), lens["source"]) if lens else None
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        return None
+    return frames, lens
 
 
 def _load_image(path):

@@ -239,7 +239,6 @@ impl SfmParams {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

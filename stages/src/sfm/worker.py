@@ -31,7 +31,7 @@ import numpy as np
 import cv2  # noqa: F401  (import order matters, see above)
 
 from .protocol import WorkerError, log, progress
-from .sfm_inputs import _load_image, _prepare_images, _read_frames, _read_lens
+from .sfm_inputs import _load_image, _prepare_images, _read_frames
 from .sfm_quality import _diagnose, _evaluate, _failure_message
 from .sfm_result import _result_from_reconstruction
 from . import sfm_tracks
@@ -357,7 +357,7 @@ def _run_sfm(request, pycolmap):
     frames_dir = inputs.get("frames")
     if not frames_dir:
         raise WorkerError("poses: the request has no frames input")
-    frames = _read_frames(frames_dir)
+    frames, exif = _read_frames(frames_dir)
     names = [os.path.basename(f["file"]) for f in frames]
     n = len(frames)
     masks_dir = inputs.get("masks") if params["use_masks"] else None
@@ -379,8 +379,7 @@ def _run_sfm(request, pycolmap):
         h0, w0 = first.shape[:2]
         # The lens: the user's (sfm.focal_35mm), else the one the images' EXIF states.
         lens, lens_from = params.get("focal_35mm"), "sfm.focal_35mm"
-        exif = _read_lens(frames_dir) if lens is None and params["intrinsics"] is None else None
-        if exif:
+        if lens is None and params["intrinsics"] is None and exif:
             lens, lens_from = exif
         lens_factor = None if lens is None else focal_factor_35mm(lens, w0, h0)
         if lens_factor is not None:
