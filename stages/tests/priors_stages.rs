@@ -178,6 +178,45 @@ fn bad_models_fail_clearly() {
     assert!(msg.contains("method"), "{msg}");
 }
 
+/// Frames of a weakly textured wall (smooth blobs at 4 % contrast) sliding 2.5 px right per frame,
+/// with frames.json: DIS's patches find no unique match there, DeepFlow's smoothness does.
+const WEAK_WALL: &str = r#"
+import sys, os, json, numpy as np, cv2
+out = sys.argv[1]; os.makedirs(os.path.join(out, "frames"))
+H, W = 96, 128
+rng = np.random.default_rng(0)
+waves = rng.uniform([0.02, 0.02, 0], [0.08, 0.08, 6], (4, 3))
+files = []
+for i in range(4):
+    y, x = np.mgrid[0:H, 0:W].astype(np.float32); x -= 2.5 * i
+    img = np.clip((0.5 + 0.04 * sum(np.sin(x * a + y * b + c) for a, b, c in waves)) * 255, 0, 255).astype(np.uint8)
+    files.append(f"frames/{i:06d}.png"); cv2.imwrite(os.path.join(out, files[-1]), cv2.merge([img] * 3))
+json.dump({"width": W, "height": H, "frames": [{"file": f} for f in files]}, open(os.path.join(out, "frames.json"), "w"))
+"#;
+
+/// EPE of the flow artifact's forward flows against a uniform (2.5, 0), inside an 8 px border.
+const SLIDE_EPE: &str = "import sys,numpy as np; print(float(np.mean([np.sqrt(((np.load(f'{sys.argv[1]}/flow/{i:06d}_fwd.npy')[8:-8, 8:-8] - [2.5, 0]) ** 2).sum(-1)).mean() for i in range(3)])))";
+
+#[test]
+fn a_clip_where_dis_disagrees_with_itself_takes_deepflow() {
+    let Some(e) = env() else { return };
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("wall");
+    py(&e, WEAK_WALL, &[sc.to_str().unwrap()]);
+    let summary = |dir: &Path| -> Value { serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap() };
+    let (probed, plain) = (t.path().join("probed"), t.path().join("plain"));
+    run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[], &probed).expect("flow");
+    run_stage(&e, &Flow, json!({"fallback_ratio": 0}), &[("frames", &sc)], &[], &plain).expect("flow without the probe");
+    let (s, s0) = (summary(&probed), summary(&plain));
+    assert_eq!(s["method"], "deepflow", "{s}");
+    assert!(s["probe"]["ratio"].as_f64().unwrap() >= 1.7, "{s}");
+    assert!(s["probe"]["reason"].as_str().unwrap().contains("DeepFlow"), "{s}");
+    assert_eq!((s0["method"].as_str(), s0.get("probe")), (Some("dis"), None), "{s0}");
+    let epe: f64 = py(&e, SLIDE_EPE, &[probed.to_str().unwrap()]).parse().unwrap();
+    let epe0: f64 = py(&e, SLIDE_EPE, &[plain.to_str().unwrap()]).parse().unwrap();
+    assert!(epe < 0.15 && epe0 > 2.0 * epe, "EPE with the probe {epe}, DIS alone {epe0}");
+}
+
 #[test]
 fn classical_flow_depth_masks_on_a_synthetic_scene() {
     let Some(e) = env() else { return };
@@ -186,6 +225,8 @@ fn classical_flow_depth_masks_on_a_synthetic_scene() {
     scene(&e, &sc, 128, 72, 4);
     let flow = t.path().join("flow");
     run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[], &flow).expect("flow");
+    let summary: Value = serde_json::from_str(&std::fs::read_to_string(flow.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["method"], "dis", "a textured scene keeps DIS: {}", summary["probe"]);
     for f in ["flow/000000_fwd.npy", "flow/000003_bwd.npy", "flow/000002_fwd_mask.png", "flow_preview/000000_fwd.png"] {
         assert!(flow.join(f).exists(), "{f}");
     }

@@ -174,7 +174,7 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
             _ => 4,
         };
         md.push_str(&format!(
-            "### {stage}: {metric} ({better})\n\n{header} The d2rf column is the stage's own worker with its resolved params; the baselines are computed in the same run on the same frames; s = seconds per flow field, per frame, or per scene (poses).\n\n| scene | half | size×frames | d2rf | s |"
+            "### {stage}: {metric} ({better})\n\n{header} The d2rf column is the stage's own worker with its resolved params (a flow cell names the method where the stage's probe took DeepFlow for the clip); the baselines are computed in the same run on the same frames; s = seconds per flow field, per frame, or per scene (poses).\n\n| scene | half | size×frames | d2rf | s |"
         ));
         for n in &names {
             md.push_str(&format!(" {n} | s |"));
@@ -189,7 +189,8 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
                 r["half"].as_str().unwrap_or(""),
                 r["size"].as_str().unwrap_or(""),
                 r["frames"],
-                still_cell(r, &r["moving_fraction"]).unwrap_or_else(|| cell(&r["ours"], &r["ours_registered"], &r["ours_focal_rel"], digits)),
+                still_cell(r, &r["moving_fraction"]).unwrap_or_else(|| cell(&r["ours"], &r["ours_registered"], &r["ours_focal_rel"], digits))
+                    + &method_note(r),
                 fmt(&r["ours_s"], 4)
             ));
             for n in &names {
@@ -253,6 +254,14 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
         sections.push((stage, md));
     }
     sections
+}
+
+/// A flow row whose clip took another method than DIS (the flow stage's probe): " (deepflow)".
+fn method_note(r: &Value) -> String {
+    match r["ours_method"].as_str() {
+        Some(m) if m != "dis" => format!(" ({m})"),
+        _ => String::new(),
+    }
 }
 
 /// A masks row of a scene where nothing moves has no IoU: its cell is the share of pixels marked
@@ -409,12 +418,15 @@ mod tests {
 
     #[test]
     fn the_report_gives_means_the_worst_scene_and_the_scenes_a_baseline_beats() {
-        let rows = vec![
+        let mut rows = vec![
             row("a", "check", "flow", 1.0, 2.0),
             row("b", "check", "flow", 3.0, 2.0), // 50 % worse than the baseline, and the worst
             row("c", "check", "masks", 0.5, 0.9), // masks: higher is better, so c is worse
         ];
+        rows[0]["ours_method"] = json!("dis");
+        rows[1]["ours_method"] = json!("deepflow");
         let md: String = report(&rows, "header").into_iter().map(|(_, m)| m).collect();
+        assert!(md.contains("| b | check | 8x8×2 | 3.000 (deepflow) | 0.1000 |"), "{md}");
         assert!(md.contains("d2rf mean 2.000, lib 2.000; worst scene b 3.000; more than 10 % worse than a baseline on 1 of 2 (b); time against lib: median 2.0×, most 2.0× (b)"), "{md}");
         assert!(md.contains("worst scene c 0.5000; more than 10 % worse than a baseline on 1 of 1 (c)"), "{md}");
         assert!(md.contains("| a | check | 8x8×2 | 1.000 | 0.1000 | 2.000 | 0.0500 | 0.50 |"), "{md}");

@@ -91,7 +91,7 @@ def suite_scene(sd, name, p, work):
     label = {"scene": name, "size": f"{w}x{h}", "frames": n}
     need_flow = bool({"flow", "masks"} & set(stages))
     if need_flow:
-        _, tf = _run_worker("flow", p["flow"], {"frames": fd}, os.path.join(work, "flow"))
+        flow_summary, tf = _run_worker("flow", p["flow"], {"frames": fd}, os.path.join(work, "flow"))
     if "flow" in stages:
         gts = _gt_flows(sd, n)
         ours, ours_m, base = [], [], {k: ([], [], []) for k in ("dis-medium", "deepflow")}
@@ -113,7 +113,7 @@ def suite_scene(sd, name, p, work):
                     em.append(am)
         mean = lambda v: float(np.mean(v)) if v else None  # noqa: E731
         rows.append(dict(label, stage="flow", metric="EPE px", ours=mean(ours), ours_moving=mean(ours_m),
-                         ours_s=tf / max(2 * (n - 1), 1),
+                         ours_s=tf / max(2 * (n - 1), 1), ours_method=flow_summary["method"],
                          baselines={k: {"value": mean(e), "moving": mean(em), "s": float(np.median(ts))}
                                     for k, (e, em, ts) in base.items()}))
         log(f"bench suite: {name} flow EPE {rows[-1]['ours']:.3f} (DIS medium {rows[-1]['baselines']['dis-medium']['value']:.3f})")

@@ -30,6 +30,14 @@ pub struct FlowParams {
     /// DIS settings; the keys given override `flow_dis_default()`.
     #[serde(default = "flow_dis_default", deserialize_with = "flow_dis")]
     pub dis: DisParams,
+    /// With `dis`, the clip is first probed: DIS and DeepFlow on `fallback_probe_pairs` pairs spread
+    /// over it, each scored by the share of pixels whose forward and backward flows disagree by ≥
+    /// `fill_max_error_px`. Where DIS disagrees on ≥ `fallback_ratio` × DeepFlow's share (its patches
+    /// find no unique match: weak or repetitive texture), the whole clip takes DeepFlow, about 20 ×
+    /// DIS's time, and the summary says why. 0 = never probe. Chosen on the benchmark suite's tuning
+    /// half and Middlebury (`d2rf bench suite`): its Motorcycle pair, where DeepFlow loses, is at 1.42.
+    pub fallback_ratio: f64,
+    pub fallback_probe_pairs: u32,
     /// NSFF's consistency check: |f + b(x+f)| < alpha·(|f| + |b(x+f)|) + beta.
     pub consistency_alpha: f64,
     pub consistency_beta: f64,
@@ -84,6 +92,8 @@ impl Default for FlowParams {
             method: "auto".into(),
             scale: 1.0,
             dis: flow_dis_default(),
+            fallback_ratio: 1.7,
+            fallback_probe_pairs: 3,
             consistency_alpha: 0.5,
             consistency_beta: 0.5,
             onnx: OnnxParams::default(),
@@ -110,6 +120,12 @@ impl StageParams for FlowParams {
         }
         if !(self.consistency_alpha.is_finite() && self.consistency_alpha >= 0.0 && self.consistency_beta.is_finite() && self.consistency_beta >= 0.0) {
             return Err(StageError::Params("flow: consistency_alpha and consistency_beta must be ≥ 0".into()));
+        }
+        if !(self.fallback_ratio == 0.0 || (self.fallback_ratio.is_finite() && self.fallback_ratio >= 1.0)) {
+            return Err(StageError::Params(format!("flow: fallback_ratio must be 0 (no probe) or ≥ 1, got {}", self.fallback_ratio)));
+        }
+        if !(1..=32).contains(&self.fallback_probe_pairs) {
+            return Err(StageError::Params(format!("flow: fallback_probe_pairs must be in 1..=32, got {}", self.fallback_probe_pairs)));
         }
         if self.providers.is_empty() {
             return Err(StageError::Params("flow: providers must name at least one onnxruntime execution provider".into()));
@@ -158,7 +174,7 @@ impl Stage for Flow {
         "flow"
     }
     fn version(&self) -> u32 {
-        5
+        6
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames"]

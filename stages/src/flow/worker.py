@@ -4,6 +4,9 @@ Request params: the flow stage's FlowParams (mod.rs), resolved: every key presen
   method   "onnx" | "dis" | "farneback" | "deepflow" | "rlof" | "tvl1"
   scale    compute classical flow at scale × the frames' size (vectors are rescaled back)
   dis      DIS settings (common.flow.ClassicalFlow)
+  fallback_ratio, fallback_probe_pairs   with dis: DIS and DeepFlow on a few pairs spread over the
+           clip; DeepFlow for the whole clip where DIS's forward and backward flows disagree (by ≥
+           fill_max_error_px) on ≥ fallback_ratio × DeepFlow's share of the pixels (0 = no probe)
   consistency_alpha, consistency_beta   NSFF's check |f + b(x+f)| < α(|f| + |b(x+f)|) + β
   onnx     {input_size, multiple_of, mean, std, scale, color, layout, output_name}: null = from the
            model's metadata, else RAFT-style defaults (see common.onnx)
@@ -26,7 +29,7 @@ import numpy as np
 
 from .protocol import WorkerError, log, progress
 from .common.artifacts import flow_file, flow_mask_file
-from .common.flow import ClassicalFlow, check_and_fill
+from .common.flow import ClassicalFlow, check_and_fill, consistency_masks
 from .common.io import (check_finite, flow_to_rgb, load_frames, save_npy, save_png,
                         set_cv_threads, parallel_map, stem, write_json, write_run_facts, n_threads)
 
@@ -58,6 +61,40 @@ def make_flow_fn(params, files, threads):
     return fn, {"method": method, "scale": scale}, n_threads(threads)
 
 
+def probe_methods(imgs, p, threads):
+    """The method for the whole clip: "dis", unless DIS's forward and backward flows disagree on
+    ≥ fallback_ratio × DeepFlow's share of the pixels over a few pairs spread along it (weak or
+    repetitive texture, where DIS's patches find no unique match). Returns (method, the probe's facts)."""
+    ratio, k = float(p["fallback_ratio"]), int(p["fallback_probe_pairs"])
+    n = len(imgs)
+    pairs = sorted({int(round(x)) for x in np.linspace(0, n - 2, min(k, n - 1))})
+    tol = float(p["fill_max_error_px"])
+
+    def disagreement(job):
+        method, i = job
+        algo = ClassicalFlow(method, p["dis"], float(p["scale"]))
+        f, b = algo(imgs[i], imgs[i + 1]), algo(imgs[i + 1], imgs[i])
+        _, agree = consistency_masks(f, b, 0.5, 0.5, tol)
+        return 1.0 - float(agree.mean())
+
+    t0 = time.perf_counter()
+    jobs = [(m, i) for m in ("dis", "deepflow") for i in pairs]
+    share = parallel_map(disagreement, jobs, threads)
+    dis, deep = float(np.mean(share[:len(pairs)])), float(np.mean(share[len(pairs):]))
+    fallback = dis >= ratio * max(deep, 1e-4)
+    facts = {"pairs": pairs, "dis_disagreement": round(dis, 4), "deepflow_disagreement": round(deep, 4),
+             "ratio": round(dis / max(deep, 1e-4), 2), "fallback_ratio": ratio,
+             "seconds": round(time.perf_counter() - t0, 3)}
+    verdict = (f"DIS's forward and backward flows disagree by ≥ {tol:g} px on {dis:.1%} of the pixels, "
+               f"DeepFlow's on {deep:.1%} ({facts['ratio']}×, over {len(pairs)} pair(s))")
+    if fallback:
+        facts["reason"] = verdict + f": ≥ {ratio:g}×, so the clip takes DeepFlow (about 20 × DIS's time)"
+    else:
+        facts["reason"] = verdict + f": under {ratio:g}×, so DIS"
+    log(f"{STAGE}: {facts['reason']}")
+    return ("deepflow" if fallback else "dis"), facts
+
+
 def run(request):
     p = request["params"]
     frames_dir = request["inputs"].get("frames")
@@ -69,7 +106,14 @@ def run(request):
     n = len(imgs)
     if n < 2:
         raise WorkerError(f"{STAGE}: needs at least 2 frames, got {n}")
+    probe = None
+    if p["method"] == "dis" and float(p["fallback_ratio"]) > 0:
+        set_cv_threads(threads)
+        method, probe = probe_methods(imgs, p, threads)
+        p = dict(p, method=method)
     fn, desc, pool = make_flow_fn(p, request.get("files") or {}, threads)
+    if probe is not None:
+        desc["probe"] = probe
     alpha, beta = float(p["consistency_alpha"]), float(p["consistency_beta"])
     previews, fill = bool(p["previews"]), bool(p["fill_inconsistent"])
     fill_lam, fill_sig = float(p["fill_lambda"]), float(p["fill_sigma"])
