@@ -109,14 +109,17 @@ def _gt_mask(d, i):
     return None if m is None else m > 127
 
 def abs_rel_aligned(disp_pred, depth_gt, valid=None):
-    """AbsRel of depth after a least-squares scale and shift of the predicted disparity to 1/depth_gt."""
+    """AbsRel of depth after a least-squares scale and shift of the predicted disparity to 1/depth_gt,
+    the aligned depth held to the frame's true depth range (as MiDaS's evaluation caps it): a fit
+    whose disparity crosses zero somewhere would otherwise put a depth of 10⁶ there and let a few
+    pixels decide the mean."""
     gt_disp = 1.0 / depth_gt
     v = np.isfinite(gt_disp) & (depth_gt > 0) & np.isfinite(disp_pred)
     if valid is not None:
         v &= valid
     A = np.stack([disp_pred[v], np.ones(v.sum())], 1)
     (s, t), *_ = np.linalg.lstsq(A, gt_disp[v], rcond=None)
-    al = np.clip(s * disp_pred + t, 1e-6, None)
+    al = np.clip(s * disp_pred + t, gt_disp[v].min(), gt_disp[v].max())
     return float(np.mean(np.abs(1.0 / al[v] - depth_gt[v]) / depth_gt[v])), (s, t), al
 
 def _run_worker(mod, params, inputs, out_dir):
