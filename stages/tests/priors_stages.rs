@@ -217,6 +217,23 @@ fn a_clip_where_dis_disagrees_with_itself_takes_deepflow() {
     assert!(epe < 0.15 && epe0 > 2.0 * epe, "EPE with the probe {epe}, DIS alone {epe0}");
 }
 
+/// The benches' depth score: one pixel whose scale-shift-aligned disparity comes out near zero
+/// (1/x: a depth of 200) must not decide the mean; the aligned depth is held to the true range.
+#[test]
+fn depth_abs_rel_holds_the_aligned_depth_to_the_true_range() {
+    let Some(e) = env() else { return };
+    let t = tempfile::tempdir().unwrap();
+    scene(&e, &t.path().join("scene"), 32, 18, 2); // materialises the worker package
+    let code = "import numpy as np\nfrom d2rf_workers.bench_priors_base import abs_rel_aligned\n\
+        z = np.linspace(1.0, 10.0, 100).reshape(10, 10); d = 1.0 / z; d[0, 0] = -0.03\n\
+        a, _, al = abs_rel_aligned(d, z)\nprint(a, float((1.0 / al).max()))";
+    let out = Command::new(&e.py).env("PYTHONPATH", &e.env.layout().workers_dir).arg("-c").arg(code).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Vec<f64> = String::from_utf8_lossy(&out.stdout).split_whitespace().map(|x| x.parse().unwrap()).collect();
+    // Without the hold the one pixel makes the mean 2.10 (0.18 with it).
+    assert!(v[0] < 0.25 && v[1] <= 10.0 + 1e-9, "AbsRel {} with the deepest aligned depth {}", v[0], v[1]);
+}
+
 #[test]
 fn classical_flow_depth_masks_on_a_synthetic_scene() {
     let Some(e) = env() else { return };
