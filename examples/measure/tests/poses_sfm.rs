@@ -457,6 +457,27 @@ print(_coincident(path), _coincident(stops), _coincident(collapsed), _coincident
     assert_eq!(parts, ["[]", "[]", "[14, 16, 17, 18, 19, 20, 22, 23]", "[]"], "{text}");
 }
 
+/// A path whose baseline would show as parallax the frames do not have is not trusted: weak-still's
+/// wrong path (baseline 0.46 of the depth at a 166 px focal, a rotation residual of 1.2 px) fails
+/// the gate; main's (0.09, 2.8 px) and a dolly's (0.40, 6.1 px) pass; without the check's residual
+/// nothing is said.
+#[test]
+fn a_camera_path_the_frames_do_not_show_is_not_trusted() {
+    let Some(e) = env() else { return };
+    let code = r#"
+import sys
+sys.path.insert(0, sys.argv[1])
+from d2rf_workers.sfm_quality import _unsupported_path
+cases = [({"rotation_residual_px": 1.2}, 0.458), ({"rotation_residual_px": 2.82}, 0.092),
+         ({"rotation_residual_px": 6.05}, 0.400), ({}, 0.458)]
+print("|".join(str(_unsupported_path(p, b, 166.0, 0.035)) for p, b in cases))
+"#;
+    let text = workers_python(e, code, &[]);
+    let parts: Vec<&str> = text.trim().split('|').collect();
+    assert!(parts[0].contains("do not show") && parts[0].contains("76 px") && parts[0].contains("1.20 px"), "{text}");
+    assert_eq!(&parts[1..], ["None", "None", "None"], "{text}");
+}
+
 /// Tracks follow a textured image that slides by a known sub-pixel step to within 0.05 px, keep
 /// their ids from frame to frame, start no point where the mask says moving and end where one
 /// enters it; the matches of two frames are their shared tracks.

@@ -111,6 +111,13 @@ pub struct SfmParams {
     pub min_focal_factor: f64,
     pub max_focal_factor: f64,
     pub max_abs_k1: f64,
+    /// …and the camera path must show in the frames: a baseline of b × the scene's depth shows as
+    /// about b × focal px of parallax; where a pure rotation explains the frames' motion to less than
+    /// this share of that (the parallax check's residual), the path is one the frames do not support
+    /// (a camera that turns, over a flat or weakly textured scene, mistaken for one that moves).
+    /// The suite's tuning half (`d2rf bench suite --stages poses`): weak-still's wrong path
+    /// (baseline 0.46 of the depth, truth 0.003) at 0.015, every other scene at ≥ 0.08.
+    pub min_parallax_share: f64,
     /// No further rung starts after this many seconds of the ladder (None: no limit). The one
     /// input besides the frames and params that can change the result: a rerun on a slower machine
     /// may stop the ladder at another rung (the summary's attempts say where it stopped).
@@ -151,6 +158,7 @@ impl Default for SfmParams {
             min_focal_factor: 0.4,
             max_focal_factor: 3.0,
             max_abs_k1: 0.25,
+            min_parallax_share: 0.035,
             time_budget_s: Some(300.0),
             num_threads: -1,
             reproducible: true,
@@ -192,6 +200,9 @@ impl StageParams for SfmParams {
         }
         if !(self.max_abs_k1 >= 0.0) {
             return bad(format!("max_abs_k1 {} must be ≥ 0", self.max_abs_k1));
+        }
+        if !(0.0..=1.0).contains(&self.min_parallax_share) {
+            return bad(format!("min_parallax_share {} must be in [0, 1] (0: unchecked)", self.min_parallax_share));
         }
         if let Some(t) = self.time_budget_s {
             if !(t.is_finite() && t > 0.0) {

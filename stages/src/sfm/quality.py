@@ -168,6 +168,22 @@ def _rotation_residual(p1, p2, f, cx, cy):
     return float(np.median(res))
 
 
+def _unsupported_path(parallax, baseline_ratio, focal_px, min_share):
+    """The quality problem of a camera path the frames do not show, or None: a baseline of
+    ``baseline_ratio`` × the scene's depth shows as about ``baseline_ratio`` × ``focal_px`` px of
+    parallax, yet a pure rotation explains the frames' motion to ``parallax["rotation_residual_px"]``
+    (below ``min_share`` of it). Unchecked without the parallax check's residual or a baseline."""
+    resid = (parallax or {}).get("rotation_residual_px")
+    if resid is None or not baseline_ratio or not focal_px or min_share <= 0:
+        return None
+    implied = baseline_ratio * focal_px
+    if resid >= min_share * implied:
+        return None
+    return (f"a camera path the frames do not show (its baseline, {baseline_ratio:.2f} of the scene's "
+            f"depth, means about {implied:.0f} px of parallax; a pure rotation explains the frames' "
+            f"motion to {resid:.2f} px)")
+
+
 def _failure_message(n, attempts, diag, min_reg, min_ratio, min_parallax):
     best = max(attempts, key=lambda a: a["registered"]) if attempts else None
     got = best["registered"] if best else 0
@@ -187,6 +203,10 @@ def _failure_message(n, attempts, diag, min_reg, min_ratio, min_parallax):
                      + "; ".join(f"{a['name']}: {', '.join(a['quality'])}" for a in untrusted)
                      + ". The frames match, but not as one rigid scene seen by one smooth camera: "
                      "repetitive texture, strong blur or a large moving object can cause this.")
+        if any("do not show" in q for a in untrusted for q in a["quality"]):
+            lines.append("A camera that turns, over a flat or weakly textured scene, can be mistaken "
+                         "for one that moves: film with a sideways move of the camera, or give known "
+                         "cameras with --poses.")
         if any("focal" in q for a in untrusted for q in a["quality"]):
             lines.append("If the lens really is that long or that wide, say so with "
                          "sfm.focal_factor (focal / longer side) or sfm.intrinsics.")

@@ -32,7 +32,7 @@ import cv2  # noqa: F401  (import order matters, see above)
 
 from .protocol import WorkerError, log, progress
 from .sfm_inputs import _load_image, _prepare_images, _read_frames
-from .sfm_quality import _diagnose, _evaluate, _failure_message
+from .sfm_quality import _diagnose, _evaluate, _failure_message, _unsupported_path
 from .sfm_result import _result_from_reconstruction
 from . import sfm_tracks
 
@@ -477,6 +477,11 @@ def _run_sfm(request, pycolmap):
                 rec, failure = None, f"{type(e).__name__}: {e}"
             ev = _evaluate(rec, names, max(w0, h0) * scale, gate, lens_known=fixed,
                            focal_known=lens_factor is not None)
+            unseen = _unsupported_path(parallax, ev["baseline_ratio"],
+                                       (ev.get("focal_factor") or 0.0) * max(w0, h0),
+                                       float(params["min_parallax_share"]))
+            if unseen:
+                ev["quality"].append(unseen)
             ok = (ev["registered"] >= min_reg * n and (ev["baseline_ratio"] or 0.0) >= min_ratio
                   and not ev["quality"])
             att = {"name": s["name"], "settings": {k: s[k] for k in sorted(s) if k != "name"},
