@@ -116,7 +116,7 @@ pub struct SfmParams {
     /// this share of that (the parallax check's residual), the path is one the frames do not support
     /// (a camera that turns, over a flat or weakly textured scene, mistaken for one that moves).
     /// The suite's tuning half (`d2rf bench suite --stages poses`): weak-still's wrong path
-    /// (baseline 0.46 of the depth, truth 0.003) at 0.015, every other scene at ≥ 0.08.
+    /// (baseline 0.46 of the depth, truth 0.003) at 0.015, the 21 others measured at ≥ 0.08.
     pub min_parallax_share: f64,
     /// No further rung starts after this many seconds of the ladder (None: no limit). The one
     /// input besides the frames and params that can change the result: a rerun on a slower machine
