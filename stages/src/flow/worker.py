@@ -77,14 +77,12 @@ def probe_methods(imgs, p, threads):
         _, agree = consistency_masks(f, b, 0.5, 0.5, tol)
         return 1.0 - float(agree.mean())
 
-    t0 = time.perf_counter()
     jobs = [(m, i) for m in ("dis", "deepflow") for i in pairs]
     share = parallel_map(disagreement, jobs, threads)
     dis, deep = float(np.mean(share[:len(pairs)])), float(np.mean(share[len(pairs):]))
     fallback = dis >= ratio * max(deep, 1e-4)
     facts = {"pairs": pairs, "dis_disagreement": round(dis, 4), "deepflow_disagreement": round(deep, 4),
-             "ratio": round(dis / max(deep, 1e-4), 2), "fallback_ratio": ratio,
-             "seconds": round(time.perf_counter() - t0, 3)}
+             "ratio": round(dis / max(deep, 1e-4), 2), "fallback_ratio": ratio}
     verdict = (f"DIS's forward and backward flows disagree by ≥ {tol:g} px on {dis:.1%} of the pixels, "
                f"DeepFlow's on {deep:.1%} ({facts['ratio']}×, over {len(pairs)} pair(s))")
     if fallback:
@@ -106,10 +104,12 @@ def run(request):
     n = len(imgs)
     if n < 2:
         raise WorkerError(f"{STAGE}: needs at least 2 frames, got {n}")
-    probe = None
+    probe, probe_s = None, 0.0
     if p["method"] == "dis" and float(p["fallback_ratio"]) > 0:
         set_cv_threads(threads)
+        t0 = time.perf_counter()
         method, probe = probe_methods(imgs, p, threads)
+        probe_s = time.perf_counter() - t0
         p = dict(p, method=method)
     fn, desc, pool = make_flow_fn(p, request.get("files") or {}, threads)
     if probe is not None:
@@ -157,7 +157,7 @@ def run(request):
                   "mask": "flow/{name}_mask.png (255 = consistent)"},
     })
     write_json(os.path.join(out, "summary.json"), summary)
-    timing = {"seconds": round(dt, 3), "seconds_per_pair": round(dt / (n - 1), 4)}
+    timing = {"seconds": round(dt, 3), "seconds_per_pair": round(dt / (n - 1), 4), "probe_seconds": round(probe_s, 3)}
     write_run_facts(out, timing)
     log(f"{STAGE}: {n - 1} pairs in {dt:.2f} s; consistent {summary['consistent_fraction_fwd']:.1%}")
     return {**summary, **timing}
