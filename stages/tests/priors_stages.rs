@@ -40,9 +40,10 @@ fn scene_with_step(e: &Env, dir: &Path, w: u32, h: u32, n: u32, cam_step: f64) {
     e.env.run_worker("bench_priors", &req, &Progress::hidden(), None).expect("make scene");
 }
 
-/// Runs a Python snippet with the worker interpreter (for building ONNX models and reading .npy).
+/// Runs a Python snippet with the worker interpreter, the worker package importable (for building
+/// ONNX models, reading .npy and calling the benches' helpers).
 fn py(e: &Env, code: &str, args: &[&str]) -> String {
-    let out = Command::new(&e.py).arg("-c").arg(code).args(args).output().expect("run python");
+    let out = Command::new(&e.py).env("PYTHONPATH", &e.env.layout().workers_dir).arg("-c").arg(code).args(args).output().expect("run python");
     assert!(out.status.success(), "python failed: {}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8_lossy(&out.stdout).trim().to_string()
 }
@@ -99,6 +100,11 @@ print(" ".join(str(s) for s in a.shape), a.dtype, float(np.nanmean(a[..., 0] if 
       float(np.nanmean(a[..., 1])) if a.ndim == 3 else 0.0, bool(np.isfinite(a).all()))
 "#;
 
+/// A stage output's summary.json.
+fn summary(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
 fn err_text(r: Result<(), StageError>) -> String {
     match r {
         Ok(()) => panic!("expected an error"),
@@ -124,9 +130,9 @@ fn onnx_depth_and_flow_models_run_end_to_end() {
     assert!(info.starts_with("48 80 float32"), "{info}");
     assert!(info.ends_with("True"), "{info}");
     assert!(out.join("confidence/000000.npy").exists() && out.join("preview/000000.png").exists());
-    let summary: Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(summary["method"], "onnx");
-    assert_eq!(summary["model"]["settings"]["multiple_of"], 16, "metadata read: {summary}");
+    let depth_summary = summary(&out);
+    assert_eq!(depth_summary["method"], "onnx");
+    assert_eq!(depth_summary["model"]["settings"]["multiple_of"], 16, "metadata read: {depth_summary}");
 
     // flow: two-input model at half resolution: values rescaled to the frames' size (u=2, v=-1)
     let out = t.path().join("flow");
@@ -143,7 +149,7 @@ fn onnx_depth_and_flow_models_run_end_to_end() {
     let masks = t.path().join("masks");
     run_stage(&e, &Masks, json!({"seg": {"classes": [1]}}), &[("frames", &sc), ("flow", &flow), ("sfm", &sc)],
         &[("seg_model", &models.join("seg.onnx"))], &masks).expect("masks with seg model");
-    let s: Value = serde_json::from_str(&std::fs::read_to_string(masks.join("summary.json")).unwrap()).unwrap();
+    let s = summary(&masks);
     assert!(s["moving_fraction"].as_f64().unwrap() > 0.99, "{s}");
 }
 
@@ -203,7 +209,6 @@ fn a_clip_where_dis_disagrees_with_itself_takes_deepflow() {
     let t = tempfile::tempdir().unwrap();
     let sc = t.path().join("wall");
     py(&e, WEAK_WALL, &[sc.to_str().unwrap()]);
-    let summary = |dir: &Path| -> Value { serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap() };
     let (probed, plain) = (t.path().join("probed"), t.path().join("plain"));
     run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[], &probed).expect("flow");
     run_stage(&e, &Flow, json!({"fallback_ratio": 0}), &[("frames", &sc)], &[], &plain).expect("flow without the probe");
@@ -227,9 +232,7 @@ fn depth_abs_rel_holds_the_aligned_depth_to_the_true_range() {
     let code = "import numpy as np\nfrom d2rf_workers.bench_priors_base import abs_rel_aligned\n\
         z = np.linspace(1.0, 10.0, 100).reshape(10, 10); d = 1.0 / z; d[0, 0] = -0.03\n\
         a, _, al = abs_rel_aligned(d, z)\nprint(a, float((1.0 / al).max()))";
-    let out = Command::new(&e.py).env("PYTHONPATH", &e.env.layout().workers_dir).arg("-c").arg(code).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: Vec<f64> = String::from_utf8_lossy(&out.stdout).split_whitespace().map(|x| x.parse().unwrap()).collect();
+    let v: Vec<f64> = py(&e, code, &[]).split_whitespace().map(|x| x.parse().unwrap()).collect();
     // Without the hold the one pixel makes the mean 2.10 (0.18 with it).
     assert!(v[0] < 0.25 && v[1] <= 10.0 + 1e-9, "AbsRel {} with the deepest aligned depth {}", v[0], v[1]);
 }
@@ -242,8 +245,8 @@ fn classical_flow_depth_masks_on_a_synthetic_scene() {
     scene(&e, &sc, 128, 72, 4);
     let flow = t.path().join("flow");
     run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[], &flow).expect("flow");
-    let summary: Value = serde_json::from_str(&std::fs::read_to_string(flow.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(summary["method"], "dis", "a textured scene keeps DIS: {}", summary["probe"]);
+    let s = summary(&flow);
+    assert_eq!(s["method"], "dis", "a textured scene keeps DIS: {}", s["probe"]);
     for f in ["flow/000000_fwd.npy", "flow/000003_bwd.npy", "flow/000002_fwd_mask.png", "flow_preview/000000_fwd.png"] {
         assert!(flow.join(f).exists(), "{f}");
     }
@@ -276,7 +279,7 @@ print(float(np.mean(np.abs(1/np.clip(s*d+t, 1e-6, None) - z) / z)))"#,
 
     let masks = t.path().join("masks");
     run_stage(&e, &Masks, json!({}), &[("frames", &sc), ("flow", &flow), ("sfm", &sc), ("depth", &depth)], &[], &masks).expect("masks");
-    let s: Value = serde_json::from_str(&std::fs::read_to_string(masks.join("summary.json")).unwrap()).unwrap();
+    let s = summary(&masks);
     let mf = s["moving_fraction"].as_f64().unwrap();
     assert!(mf > 0.0 && mf < 0.5, "moving fraction {mf}");
     let inv = py(&e, "import sys,cv2; a=cv2.imread(sys.argv[1],0); b=cv2.imread(sys.argv[2],0); print(bool(((a.astype(int)+b)==255).all()))",
@@ -331,7 +334,7 @@ fn classical_depth_leaves_out_the_neighbours_past_its_parallax_limit() {
     let left_out = |params: Value| -> Value {
         let out = t.path().join(format!("depth-{}", params["max_parallax_px"]));
         run_stage(&e, &Depth, params, &[("frames", &sc), ("sfm", &sc)], &[], &out).expect("classical depth");
-        let s: Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        let s = summary(&out);
         s["beyond_parallax"].clone()
     };
     let capped = left_out(json!({"max_parallax_px": 8.0}));
@@ -352,7 +355,7 @@ fn frames_of_different_sizes_and_missing_poses() {
         &[sc.join("transforms.json").to_str().unwrap()]);
     let d = t.path().join("depth");
     run_stage(&e, &Depth, json!({"neighbors": 1}), &[("frames", &sc), ("sfm", &sc)], &[], &d).expect("depth with a missing pose");
-    let s: Value = serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap()).unwrap();
+    let s = summary(&d);
     assert_eq!(s["registered_frames"], 2);
     // a frame of another size
     py(&e, "import sys,cv2; cv2.imwrite(sys.argv[1], cv2.resize(cv2.imread(sys.argv[1]), (32, 24)))",
