@@ -220,6 +220,12 @@ fn a_clip_where_dis_disagrees_with_itself_takes_deepflow() {
     let epe: f64 = py(&e, SLIDE_EPE, &[probed.to_str().unwrap()]).parse().unwrap();
     let epe0: f64 = py(&e, SLIDE_EPE, &[plain.to_str().unwrap()]).parse().unwrap();
     assert!(epe < 0.15 && epe0 > 2.0 * epe, "EPE with the probe {epe}, DIS alone {epe0}");
+    // The probe's pairs are reused, not recomputed: the clip comes out exactly as DeepFlow alone.
+    let deep = t.path().join("deep");
+    run_stage(&e, &Flow, json!({"method": "deepflow"}), &[("frames", &sc)], &[], &deep).expect("deepflow");
+    let same = "import sys,glob,os,numpy as np; fs=sorted(glob.glob(sys.argv[1] + '/flow/*.npy')); \
+        print(len(fs), all(np.array_equal(np.load(f), np.load(os.path.join(sys.argv[2], 'flow', os.path.basename(f)))) for f in fs))";
+    assert_eq!(py(&e, same, &[probed.to_str().unwrap(), deep.to_str().unwrap()]), "6 True");
 }
 
 /// The benches' depth score: one pixel whose scale-shift-aligned disparity comes out near zero

@@ -64,7 +64,8 @@ def make_flow_fn(params, files, threads):
 def probe_methods(imgs, p, threads):
     """The method for the whole clip: "dis", unless DIS's forward and backward flows disagree on
     ≥ fallback_ratio × DeepFlow's share of the pixels over a few pairs spread along it (weak or
-    repetitive texture, where DIS's patches find no unique match). Returns (method, the probe's facts)."""
+    repetitive texture, where DIS's patches find no unique match). Returns (method, the probe's facts,
+    {i: (forward, backward)} of the chosen method's probe pairs, which the clip's loop reuses)."""
     ratio, k = float(p["fallback_ratio"]), int(p["fallback_probe_pairs"])
     n = len(imgs)
     pairs = sorted({int(round(x)) for x in np.linspace(0, n - 2, min(k, n - 1))})
@@ -75,10 +76,11 @@ def probe_methods(imgs, p, threads):
         algo = ClassicalFlow(method, p["dis"], float(p["scale"]))
         f, b = algo(imgs[i], imgs[i + 1]), algo(imgs[i + 1], imgs[i])
         _, agree = consistency_masks(f, b, 0.5, 0.5, tol)
-        return 1.0 - float(agree.mean())
+        return 1.0 - float(agree.mean()), (f, b)
 
     jobs = [(m, i) for m in ("dis", "deepflow") for i in pairs]
-    share = parallel_map(disagreement, jobs, threads)
+    done = parallel_map(disagreement, jobs, threads)
+    share = [d[0] for d in done]
     dis, deep = float(np.mean(share[:len(pairs)])), float(np.mean(share[len(pairs):]))
     fallback = dis >= ratio * max(deep, 1e-4)
     facts = {"pairs": pairs, "dis_disagreement": round(dis, 4), "deepflow_disagreement": round(deep, 4),
@@ -90,7 +92,8 @@ def probe_methods(imgs, p, threads):
     else:
         facts["reason"] = verdict + f": under {ratio:g}×, so DIS"
     log(f"{STAGE}: {facts['reason']}")
-    return ("deepflow" if fallback else "dis"), facts
+    method = "deepflow" if fallback else "dis"
+    return method, facts, {i: d[1] for (m, i), d in zip(jobs, done) if m == method}
 
 
 def run(request):
@@ -104,11 +107,11 @@ def run(request):
     n = len(imgs)
     if n < 2:
         raise WorkerError(f"{STAGE}: needs at least 2 frames, got {n}")
-    probe, probe_s = None, 0.0
+    probe, probe_s, probed = None, 0.0, {}
     if p["method"] == "dis" and float(p["fallback_ratio"]) > 0:
         set_cv_threads(threads)
         t0 = time.perf_counter()
-        method, probe = probe_methods(imgs, p, threads)
+        method, probe, probed = probe_methods(imgs, p, threads)
         probe_s = time.perf_counter() - t0
         p = dict(p, method=method)
     fn, desc, pool = make_flow_fn(p, request.get("files") or {}, threads)
@@ -123,8 +126,11 @@ def run(request):
 
     def pair(i):
         what = f"frames {stem(files[i])}→{stem(files[i + 1])}"
-        f = fn(imgs[i], imgs[i + 1], what)
-        b = fn(imgs[i + 1], imgs[i], what + " (backward)")
+        if i in probed:  # the probe computed this pair with the same method and settings
+            f, b = probed[i]
+        else:
+            f = fn(imgs[i], imgs[i + 1], what)
+            b = fn(imgs[i + 1], imgs[i], what + " (backward)")
         check_finite(f, STAGE, f"forward flow of {what}")
         check_finite(b, STAGE, f"backward flow of {what}")
         f, b, mf, mb = check_and_fill(imgs[i], imgs[i + 1], f, b, alpha, beta,
