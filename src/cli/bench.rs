@@ -155,6 +155,11 @@ pub struct BenchSuiteArgs {
     /// Plan overrides for the measured stages (STAGE.KEY=VALUE), over the `fast` preset.
     #[arg(long = "set", value_name = "STAGE.KEY=VALUE")]
     pub set: Vec<String>,
+    /// The model's true-priors run: which of the estimated priors (depth, flow, masks) the scene's
+    /// ground truth replaces; the others are estimated as in the full run (masks from the flow and
+    /// depth it is given), so the gap splits by prior.
+    #[arg(long, value_delimiter = ',', default_value = "depth,flow,masks")]
+    pub true_priors: Vec<String>,
     /// Where the scenes and the stages' outputs go.
     #[arg(long, default_value = "runs/bench-suite")]
     pub dir: PathBuf,

@@ -154,6 +154,7 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     if model && model_scenes.is_empty() {
         return Err(UsageError(format!("--stages model: none of its default scenes ({}) is in this half; name the scenes to train with --scene", super::bench_suite_model::DEFAULT_SCENES.join(", "))).into());
     }
+    let true_priors = super::bench_suite_model::true_priors(&a.true_priors)?;
     let priors = a.stages.iter().any(|s| s != "model");
     let measured = if priors { scenes.clone() } else { model_scenes.clone() };
     let bar = progress.stage("synth");
@@ -167,7 +168,7 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     let mut model_rows = Vec::new();
     for (scene, twin) in model_scenes.iter().zip(&twins) {
         let dir = &dirs[measured.iter().position(|s| s.name == scene.name).expect("a model scene is measured")];
-        model_rows.push(super::bench_suite_model::scene_row(scene, dir, twin.as_deref(), &a.preset, &a.set, &a.dir.join("model")));
+        model_rows.push(super::bench_suite_model::scene_row(scene, dir, twin.as_deref(), &a.preset, &a.set, &true_priors, &a.dir.join("model")));
     }
     let mut cmd = format!("d2rf bench suite --half {} --stages {}", a.half, a.stages.join(","));
     if model && a.preset != "fast" {
@@ -175,6 +176,9 @@ pub fn suite(a: BenchSuiteArgs) -> Result<ExitCode> {
     }
     for s in &a.scenes {
         cmd.push_str(&format!(" --scene {s}"));
+    }
+    if model && true_priors.len() < super::bench_suite_model::PRIORS.len() {
+        cmd.push_str(&format!(" --true-priors {}", true_priors.join(",")));
     }
     for s in &a.set {
         cmd.push_str(&format!(" --set {s}"));

@@ -26,6 +26,17 @@ use d2rf_measure::synth::BenchScene;
 /// photographs, one with a fast mover) and one with strong blur (CoC ≥ 10 px), all from the check half.
 pub const DEFAULT_SCENES: [&str; 4] = ["photo-static-sharp", "photo-handheld", "bricks-pan-fast", "noise-towards-strong"];
 
+/// The priors a true-priors run can take from the scene's ground truth, in the order they are built.
+pub const PRIORS: [&str; 3] = ["flow", "depth", "masks"];
+
+/// `--true-priors`: the named priors, checked, in build order.
+pub fn true_priors(names: &[String]) -> Result<Vec<&'static str>> {
+    if let Some(bad) = names.iter().find(|n| !PRIORS.contains(&n.as_str())) {
+        return Err(super::UsageError(format!("--true-priors {bad}: expected some of {}", PRIORS.join(", "))).into());
+    }
+    Ok(PRIORS.into_iter().filter(|p| names.iter().any(|n| n == p)).collect())
+}
+
 /// The analyze switches forced on for the `forced-on` run.
 const SWITCHES: [&str; 2] = ["blur", "dynamic"];
 
@@ -44,7 +55,8 @@ pub fn sharp_twin(scene: &BenchScene) -> BenchScene {
 
 /// Trains and scores every variant on one scene: its row of the model section.
 /// `twin` is the sharp twin's folder for a defocused scene.
-pub fn scene_row(scene: &BenchScene, dir: &Path, twin: Option<&Path>, preset: &str, sets: &[String], out: &Path) -> Value {
+/// `true_priors` are the priors the gt-priors run takes from the ground truth.
+pub fn scene_row(scene: &BenchScene, dir: &Path, twin: Option<&Path>, preset: &str, sets: &[String], true_priors: &[&str], out: &Path) -> Value {
     let trivial = d2rf_measure::eval::evaluate_renders(&dir.join("frames"), &dir.join("gt/right_sharp"), Some(&dir.join("gt/masks_right")))
         .map(|r| json!({"psnr": r.mean.psnr, "ssim": r.mean.ssim}))
         .unwrap_or_else(|e| json!({"error": e.to_string()}));
@@ -52,7 +64,7 @@ pub fn scene_row(scene: &BenchScene, dir: &Path, twin: Option<&Path>, preset: &s
     let mut variant = |name: &str, src: &Path, extra: &[String]| {
         let ws = out.join(&scene.name).join(name);
         let extra = [sets, extra].concat();
-        let r = if name == GT_PRIORS { train_on_ground_truth(dir, &ws, preset, &extra) } else { train_and_score(src, dir, &ws, preset, &extra) };
+        let r = if name == GT_PRIORS { train_on_ground_truth(dir, &ws, preset, &extra, true_priors) } else { train_and_score(src, dir, &ws, preset, &extra) };
         let r = r.unwrap_or_else(|e| json!({"error": format!("{e:#}")}));
         eprintln!("model {} / {name}: {}", scene.name, r["psnr"].as_f64().map_or_else(|| format!("failed: {}", r["error"]), |p| format!("{p:.2} dB after {:.0} s", r["stage_s"].as_f64().unwrap_or(f64::NAN))));
         runs.push(json!({"variant": name, "result": r}));
@@ -83,25 +95,33 @@ fn train_and_score(src: &Path, scene: &Path, ws: &Path, preset: &str, extra: &[S
     score(scene, ws)
 }
 
-/// The pipeline up to the poses (the cameras imported), then the scene's true depth, flow and masks (at the frames the
-/// run chose) sealed as those stages' artifacts, then analyze and train on them, scored as
-/// [`train_and_score`]. A rerun rebuilds the priors and reuses the rest from the cache.
-fn train_on_ground_truth(scene: &Path, ws: &Path, preset: &str, extra: &[String]) -> Result<Value> {
+/// The pipeline up to the poses (the cameras imported), then the scene's true priors (`which` of
+/// depth, flow and masks, at the frames the run chose) sealed as those stages' artifacts, the other
+/// priors estimated on them, then analyze and train, scored as [`train_and_score`]. A rerun rebuilds
+/// the priors and reuses the rest from the cache.
+fn train_on_ground_truth(scene: &Path, ws: &Path, preset: &str, extra: &[String], which: &[&str]) -> Result<Value> {
     let until = [extra, &["--until".into(), "poses".into()]].concat();
     run_with_cameras(&scene.join("frames"), &scene.join("transforms.json"), ws, preset, &until, &[])?;
     let w = super::open_workspace(ws)?;
     let staging = w.store.tmp_path("gt-priors");
     let _ = std::fs::remove_dir_all(&staging);
     let dirs = d2rf_measure::gt_priors::write(scene, &super::tools::current_artifact(ws, "frames")?, &staging)?;
-    for (stage, dir) in ["depth", "flow", "masks"].into_iter().zip(&dirs) {
-        super::tools::seal(&w, stage, dir, json!({"ground_truth_from": scene}), json!({"ground_truth_from": scene}))?;
+    let ws_arg = ws.to_str().context("a UTF-8 path")?;
+    for stage in PRIORS {
+        if which.contains(&stage) {
+            let dir = &dirs[["depth", "flow", "masks"].iter().position(|s| *s == stage).expect("a prior")];
+            super::tools::seal(&w, stage, dir, json!({"ground_truth_from": scene}), json!({"ground_truth_from": scene}))?;
+        } else {
+            run_d2rf(&["stage", "run", stage, "-w", ws_arg], &[])?; // the plan (preset, --set) is the workspace's
+        }
     }
     let _ = std::fs::remove_dir_all(&staging);
-    let ws_arg = ws.to_str().context("a UTF-8 path")?;
     for stage in ["analyze", "train"] {
         run_d2rf(&["stage", "run", stage, "-w", ws_arg], &[])?;
     }
-    score(scene, ws)
+    let mut r = score(scene, ws)?;
+    r["true_priors"] = json!(which);
+    Ok(r)
 }
 
 /// A trained workspace's scores against `scene`, its decisions and its seconds.
@@ -136,6 +156,14 @@ fn num(row: &Value, variant: &str, key: &str) -> Option<f64> {
 
 fn cell(v: Option<f64>, digits: usize) -> String {
     v.map_or_else(|| "—".into(), |x| format!("{x:.digits$}"))
+}
+
+/// " (true flow)" where the true-priors run took only some of the priors from the ground truth.
+fn which_true(r: &Value) -> String {
+    match result(r, GT_PRIORS).and_then(|g| g["true_priors"].as_array()) {
+        Some(w) if w.len() < PRIORS.len() => format!(" (true {})", w.iter().filter_map(Value::as_str).collect::<Vec<_>>().join(", ")),
+        _ => String::new(),
+    }
 }
 
 fn signed(v: Option<f64>) -> String {
@@ -177,7 +205,7 @@ pub fn section(rows: &[Value], header: &str) -> String {
             r["trivial"]["psnr"].as_f64().map_or_else(|| "—".into(), |p| format!("{p:.2} / {:.3}", r["trivial"]["ssim"].as_f64().unwrap_or(f64::NAN))),
             both(r, "no-defocus"),
             both(r, "full"),
-            both(r, GT_PRIORS),
+            both(r, GT_PRIORS) + &which_true(r),
             both(r, "oracle"),
             signed(gain(r)),
             signed(priors_cost(r)),
@@ -247,6 +275,18 @@ pub fn prepare_twins(scenes: &[BenchScene], dir: &Path, progress: &d2rf_pipeline
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn true_priors_are_checked_and_put_in_build_order() {
+        let names = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert_eq!(true_priors(&names(&["masks", "flow"])).unwrap(), ["flow", "masks"]);
+        let e = true_priors(&names(&["depth", "poses"])).unwrap_err().to_string();
+        assert!(e.contains("--true-priors poses") && e.contains("flow, depth, masks"), "{e}");
+        let mut r = row("s", "check", 5.0, 20.0, &[("full", 22.0), (GT_PRIORS, 23.0)]);
+        assert_eq!(which_true(&r), "", "every prior true: nothing to say");
+        r["runs"][1]["result"]["true_priors"] = json!(["depth"]);
+        assert!(section(&[r], "h").contains("| 23.00 / 0.500 (true depth) |"));
+    }
 
     fn row(scene: &str, half: &str, blur: f64, trivial: f64, psnrs: &[(&str, f64)]) -> Value {
         let runs: Vec<Value> = psnrs

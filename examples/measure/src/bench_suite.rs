@@ -250,6 +250,7 @@ pub fn report(rows: &[Value], header: &str) -> Vec<(&'static str, String)> {
         }
         if stage == "masks" {
             md.push_str(&still_scenes(&rs, &names));
+            md.push_str(&mover_geometry(&rs));
         }
         sections.push((stage, md));
     }
@@ -271,6 +272,31 @@ fn still_cell(r: &Value, moving: &Value) -> Option<String> {
         Some(m) => format!("— ({:.2} % moving)", 100.0 * m),
         None => "—".into(),
     })
+}
+
+/// What a flow-and-pose check can see of each scene's movers (`mover_rho_ratio`: the true flow
+/// triangulated with the true cameras on the mover's pixels, apparent ρ over true ρ, median and range
+/// over the clip).
+fn mover_geometry(rs: &[&Value]) -> String {
+    let cells: Vec<String> = rs
+        .iter()
+        .filter_map(|r| {
+            let m = &r["mover_rho_ratio"];
+            Some(format!("{} {:.2} ({:.2}–{:.2})", r["scene"].as_str()?, m["median"].as_f64()?, m["min"].as_f64()?, m["max"].as_f64()?))
+        })
+        .collect();
+    if cells.is_empty() {
+        return String::new();
+    }
+    format!(
+        "\n**The movers as the cameras see them**: the true flow to the next frame triangulated with the true cameras on \
+         the mover's pixels, apparent inverse depth over the true one, median (range over the clip). Negative: the mover \
+         would have to be behind the camera, which the checks see; a range far from 1 or across 0: the mover's own motion \
+         outweighs the camera's; positive and steady away from 1 (a sideways mover at a steady speed under a sideways \
+         camera): the mover looks like a static object at another depth, which no check of flow against poses can tell \
+         apart — a segmentation model (`--seg-model`) or a monocular depth model (`--depth-model`) can: {}\n",
+        cells.join(", ")
+    )
 }
 
 /// Per half, the share of pixels marked moving on the scenes where nothing moves: mean and worst,
@@ -445,6 +471,16 @@ mod tests {
         assert!(md.contains("scenes where nothing moves** (2): pixels marked moving, d2rf mean 2.00 %, worst s2 3.00 %; lib mean 15.00 %, worst s1 20.00 %"), "{md}");
         // the IoU means leave the still scenes out
         assert!(md.contains("(1 scenes): d2rf mean 0.8000"), "{md}");
+        assert!(!md.contains("as the cameras see them"), "no scene measured its movers: {md}");
+    }
+
+    #[test]
+    fn the_movers_line_names_how_each_scene_s_movers_triangulate() {
+        let mut rows = vec![row("pan", "check", "masks", 0.8, 0.5), row("orbit", "check", "masks", 0.1, 0.2)];
+        rows[0]["mover_rho_ratio"] = json!({"median": 2.104, "min": 1.92, "max": 2.26});
+        rows[1]["mover_rho_ratio"] = Value::Null;
+        let md: String = report(&rows, "header").into_iter().map(|(_, m)| m).collect();
+        assert!(md.contains("apart — a segmentation model (`--seg-model`) or a monocular depth model (`--depth-model`) can: pan 2.10 (1.92–2.26)\n"), "{md}");
     }
 
     #[test]

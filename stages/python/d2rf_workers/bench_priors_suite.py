@@ -76,6 +76,29 @@ def triangulated_depth(imgs, cams):
     return out
 
 
+def mover_rho_ratio(sd, cams, gt_masks):
+    """How a static-scene check sees the movers: the true flow i→i+1 triangulated with the true
+    cameras, on the mover's pixels, as apparent ρ over true ρ (median per frame). Near 1: the mover's
+    motion is small beside the camera's. A value ≠ 1 that stays put over the clip: the mover looks like
+    a static object at another depth (a sideways mover at a steady speed under a sideways camera),
+    which no flow-and-pose check can tell apart. Returns {median, min, max} over the frames, or None."""
+    from .common.geom import triangulate
+    flows, per_frame = _gt_flows(sd, len(gt_masks)), []
+    for i, f in enumerate(flows):
+        m = gt_masks[i]
+        if f is None or m is None or not m.any():
+            continue
+        R, t = cams.relative(i, i + 1)
+        rho, _, _, ok = triangulate(f, cams.K[i], cams.K[i + 1], R, t)
+        z = np.load(os.path.join(sd, "gt", "depth", f"{i:06d}.npy")).astype(np.float64)
+        sel = m & ok & np.isfinite(rho) & np.isfinite(z) & (z > 0)
+        if sel.sum() >= 20:
+            per_frame.append(float(np.median(rho[sel] * z[sel])))
+    if not per_frame:
+        return None
+    return {"median": float(np.median(per_frame)), "min": float(min(per_frame)), "max": float(max(per_frame))}
+
+
 def suite_scene(sd, name, p, work):
     """Every requested prior of one suite scene: the stage's own worker with the resolved params
     (timed), scored against the scene's ground truth, beside the plain library baseline on the same
@@ -154,6 +177,7 @@ def suite_scene(sd, name, p, work):
         rows.append(dict(label, stage="masks", metric="IoU", ours=iou_or_none(ours_i, ours_u), ours_s=tm / n,
                          false_positive_fraction=float(np.mean(fp)) if fp else None, has_mover=has_mover,
                          moving_fraction=rm["moving_fraction"],
+                         mover_rho_ratio=mover_rho_ratio(sd, cams, gt_masks) if has_mover else None,
                          baselines={"homography residual": {"value": iou_or_none(th_i, th_u), "s": tb,
                                                             "moving_fraction": float(np.mean([b.mean() for b in base]))}}))
         log(f"bench suite: {name} masks IoU {rows[-1]['ours']}")
