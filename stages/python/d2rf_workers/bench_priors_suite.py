@@ -78,10 +78,11 @@ def triangulated_depth(imgs, cams):
 
 def mover_rho_ratio(sd, cams, gt_masks):
     """How a static-scene check sees the movers: the true flow i→i+1 triangulated with the true
-    cameras, on the mover's pixels, as apparent ρ over true ρ (median per frame). Near 1: the mover's
-    motion is small beside the camera's. A value ≠ 1 that stays put over the clip: the mover looks like
-    a static object at another depth (a sideways mover at a steady speed under a sideways camera),
-    which no flow-and-pose check can tell apart. Returns {median, min, max} over the frames, or None."""
+    cameras, on the mover's pixels, as apparent ρ over true ρ (median per frame). Negative: it would
+    have to be behind the camera (the checks see that); positive, steady and ≠ 1 over the clip: it
+    looks like a static object at another depth (a sideways mover at a steady speed under a sideways
+    camera), which no flow-and-pose check can tell apart. Returns {median, min, max} over the frames,
+    or None."""
     from .common.geom import triangulate
     flows, per_frame = _gt_flows(sd, len(gt_masks)), []
     for i, f in enumerate(flows):
