@@ -328,10 +328,11 @@ print(np.mean(fp), np.mean(rec))"#, &[sc.to_str().unwrap(), out.to_str().unwrap(
     assert!(msg.contains("multiview_rel"), "{msg}");
 }
 
-/// Classical depth leaves out the neighbours past `max_parallax_px` of median parallax, never the
-/// nearest on either side, and says which in its summary; 0 keeps every neighbour.
+/// Classical depth (`max_parallax_px`) and the masks' multi-view evidence
+/// (`multiview_max_parallax_px`) leave out the neighbours past that much median parallax, never the
+/// nearest on either side, and say which in their summaries; 0 keeps every neighbour.
 #[test]
-fn classical_depth_leaves_out_the_neighbours_past_its_parallax_limit() {
+fn depth_and_masks_leave_out_the_neighbours_past_their_parallax_limit() {
     let Some(e) = env() else { return };
     let t = tempfile::tempdir().unwrap();
     let sc = t.path().join("scene");
@@ -348,6 +349,20 @@ fn classical_depth_leaves_out_the_neighbours_past_its_parallax_limit() {
     assert_eq!(capped["000002"], json!([0, 4]), "{capped}");
     assert_eq!(capped["000001"], json!([3, 5]), "{capped}");
     assert_eq!(left_out(json!({"max_parallax_px": 0.0})), json!({}));
+    // The masks' multi-view evidence leaves out the same neighbours (offsets 1, 2, 4 here).
+    let (flow, depth) = (t.path().join("flow"), t.path().join("depth-8.0"));
+    run_stage(&e, &Flow, json!({}), &[("frames", &sc)], &[], &flow).expect("flow");
+    let masks_left_out = |cap: f64| -> Value {
+        let out = t.path().join(format!("masks-{cap}"));
+        let params = json!({"multiview_offsets": [1, 2, 4], "multiview_max_parallax_px": cap});
+        run_stage(&e, &Masks, params, &[("frames", &sc), ("flow", &flow), ("sfm", &sc), ("depth", &depth)], &[], &out).expect("masks");
+        summary(&out)["beyond_parallax"].clone()
+    };
+    let capped = masks_left_out(8.0);
+    assert_eq!((&capped["000002"], &capped["000001"]), (&json!([0, 4]), &json!([3, 5])), "{capped}");
+    assert_eq!(masks_left_out(0.0), json!({}));
+    let msg = err_text(run_stage(&e, &Masks, json!({"multiview_max_parallax_px": -1.0}), &[("frames", &sc)], &[], &t.path().join("bad")));
+    assert!(msg.contains("multiview_max_parallax_px"), "{msg}");
 }
 
 #[test]

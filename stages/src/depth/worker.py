@@ -39,7 +39,7 @@ from .protocol import WorkerError, log, progress
 from .common.artifacts import confidence_file, depth_file
 from .common.geom import fill_edge_aware, median_filter, sideways, stereo_rho
 from .common.multiview import (FlowCache, motion_score, neighbours, observe, refine_score, weighted_median,
-                               weighted_quantile)
+                               weighted_quantile, within_parallax)
 from .common.io import (check_finite, consistency_mask, disparity_to_rgb, load_bounds, load_cameras,
                         load_frames, n_threads, parallel_map, save_npy, save_png, set_cv_threads, stem,
                         write_json, write_run_facts)
@@ -108,25 +108,6 @@ def temporal_fuse(disps, movings, keeps, cams, offsets, tol):
             f = np.where(keeps[i], di, f)
         out.append(f.astype(np.float32))
     return out
-
-
-def within_parallax(i, obs, max_px):
-    """The neighbours whose median parallax is at most ``max_px``, and the frames of those left out.
-    A neighbour's parallax is predicted from geometry, not from its own flow (which may have failed):
-    its leverage (px of flow per unit inverse depth) times the inverse depth the nearest neighbour
-    on each side triangulates, its median over the frame. The nearest ones are always kept. Past a
-    few px the views see the scene from another side (occlusions, foreshortening, a rotation that
-    carries the texture off) and their flow fails more than their baseline gains: an orbiting
-    camera reaches tens of px within eight frames."""
-    nearest = {min((abs(o["j"] - i), k) for k, o in enumerate(obs) if o["future"] == side)[1]
-               for side in (True, False) if any(o["future"] == side for o in obs)}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # pixels no nearest neighbour triangulates
-        rho = np.nanmedian(np.stack([np.where(obs[k]["ok"] & (obs[k]["rho"] > 0), obs[k]["rho"], np.nan)
-                                     for k in nearest]), 0)
-        par = [float(np.nanmedian(o["lever"] * rho)) for o in obs]
-    keep = [k in nearest or not p > max_px for k, p in enumerate(par)]
-    return [o for o, k in zip(obs, keep) if k], sorted(o["j"] for o, k in zip(obs, keep) if not k)
 
 
 def classical_depth(imgs, cams, params, threads=0, on_done=None):

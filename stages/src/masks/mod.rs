@@ -10,7 +10,8 @@
 //! point must give one inverse depth from all of them; motion along the epipolar lines (a sideways
 //! object and a sideways camera), which the two-frame checks cannot see, shows up at the far
 //! neighbours (see `common/multiview.py`); its threshold grows with the parallax towards each
-//! neighbour (`multiview_rel`), as flow errors do. The score map is smoothed edge-aware with the frame as the
+//! neighbour (`multiview_rel`), as flow errors do, and neighbours past `multiview_max_parallax_px`
+//! are left out (an orbiting camera's far views, whose flow fails). The score map is smoothed edge-aware with the frame as the
 //! guide (`refine_lambda`, fast global smoother) before the threshold, which snaps the masks to edges.
 //! Writes `masks/000000.png` (255 = moving), `colmap_masks/<frame file>.png` (COLMAP's convention:
 //! 0 = ignore features, so moving = 0), `preview/000000.png`, `summary.json` (`moving_fraction` = mean
@@ -97,6 +98,10 @@ pub struct MasksParams {
     pub multiview_noise_k: f64,
     pub multiview_min_px: f64,
     pub multiview_rel: f64,
+    /// A neighbour whose median parallax (px at 192 px width, scaled with the width) exceeds this is
+    /// left out of the multi-view evidence, the nearest one on each side kept (as the depth stage's
+    /// `max_parallax_px`: the far views of an orbiting camera, whose flow fails). 0 = no limit.
+    pub multiview_max_parallax_px: f64,
     /// DIS settings of the multi-view flows.
     pub dis: DisParams,
     /// Also use the two-frame evidence on the flow artifact (Sampson, range, rigid residual).
@@ -128,6 +133,7 @@ impl Default for MasksParams {
             multiview_noise_k: 4.0,
             multiview_min_px: 0.3,
             multiview_rel: 0.1,
+            multiview_max_parallax_px: 0.0,
             dis: DisParams::default(),
             pair_evidence: true,
             refine_lambda: 200.0,
@@ -167,7 +173,7 @@ impl StageParams for MasksParams {
                 return bad(format!("{k} must be > 0, got {v}"));
             }
         }
-        for (k, v) in [("refine_lambda", self.refine_lambda), ("multiview_rel", self.multiview_rel)] {
+        for (k, v) in [("refine_lambda", self.refine_lambda), ("multiview_rel", self.multiview_rel), ("multiview_max_parallax_px", self.multiview_max_parallax_px)] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(format!("{k} must be ≥ 0, got {v}"));
             }

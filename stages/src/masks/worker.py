@@ -17,8 +17,11 @@ For frame i and each neighbour j = i±1 with a flow (flow artifact) and a pose (
    the flow to every such neighbour is triangulated against the poses; a static point gives one
    inverse depth from all of them (common.multiview.motion_score: disagreement with the weighted
    median, min over past/future sides, fused depth behind the camera; the threshold grows by
-   ``multiview_rel`` × the parallax towards each neighbour). It sees motion along the
-   epipolar lines that the two-frame checks cannot; max-combined with them (``pair_evidence``).
+   ``multiview_rel`` × the parallax towards each neighbour). It sees motion along the epipolar
+   lines that the two-frame checks cannot; max-combined with them (``pair_evidence``). Neighbours
+   past ``multiview_max_parallax_px`` of median parallax (at 192 px width) are left out, as the
+   depth stage does (common.multiview.within_parallax): an orbiting camera's far views, whose flow
+   fails.
    The score map is smoothed edge-aware with the frame as guide (``refine_lambda``, FGS).
 3. score > 1, then morphological cleaning: opening (disk ``open_radius``), components smaller than
    ``min_area`` (fraction of the image) dropped, holes filled, closing, dilation (disk ``dilate_radius``).
@@ -37,7 +40,7 @@ import numpy as np
 from .protocol import WorkerError, log, progress
 from .common.artifacts import depth_file, flow_file, flow_mask_file, mask_file
 from .common.geom import fundamental, project, sampson, triangulate
-from .common.multiview import FlowCache, motion_score, neighbours, observe, refine_score
+from .common.multiview import FlowCache, motion_score, neighbours, observe, refine_score, within_parallax
 from .common.io import (cv2, load_bounds, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
                         write_json, write_run_facts, n_threads)
 
@@ -242,6 +245,8 @@ def run(request):
     if cams is not None and offsets and n > 1:
         mv = FlowCache(imgs, "dis", p["dis"], 1.0)
     pair_evidence = bool(p["pair_evidence"]) or mv is None
+    max_par = float(p["multiview_max_parallax_px"]) * w / 192.0
+    capped = {}  # frame → the neighbours left out past max_par
 
     def one(i):
         name = f"{i:06d}"
@@ -260,6 +265,11 @@ def run(request):
         infos = []
         if mv is not None and cams.registered[i]:
             obs = [observe(i, j, mv, cams) for j in neighbours(i, n, offsets) if cams.registered[j]]
+            obs = [o for o in obs if o is not None]
+            if max_par > 0 and obs:
+                obs, far = within_parallax(i, obs, max_par)
+                if far:
+                    capped[i] = far
             s_mv, _ = motion_score(obs, (h, w), float(p["multiview_noise_k"]),
                                    float(p["multiview_min_px"]), rel=float(p["multiview_rel"]))
             score = np.maximum(score, s_mv)
@@ -304,6 +314,7 @@ def run(request):
         "registered_frames": int(sum(cams.registered)) if cams else None,
         "used_depth": bool(depth_dir), "seg_model": seg.describe() if seg else None,
         "fits": [r[1] for r in res],
+        "beyond_parallax": {f"{i:06d}": js for i, js in sorted(capped.items())},
         "files": {"masks": "masks/{i:06d}.png (255 = moving)",
                   "colmap_masks": "colmap_masks/<frame file>.png (COLMAP convention: 0 = moving, ignore)"},
     }

@@ -18,6 +18,7 @@ Correspondences leaving the image, failing the forward-backward check, or from u
 not used.
 """
 import threading
+import warnings
 
 import numpy as np
 
@@ -79,6 +80,25 @@ def observe(i, j, flows, cams, border=1.0, alpha=0.5, beta=0.5):
     inside = (qx >= border) & (qx <= w - 1 - border) & (qy >= border) & (qy <= h - 1 - border)
     ok = ok & valid & inside & np.isfinite(rho)
     return {"rho": rho, "lever": lever, "resid": resid, "ok": ok, "future": j > i, "j": j}
+
+
+def within_parallax(i, obs, max_px):
+    """The neighbours whose median parallax is at most ``max_px``, and the frames of those left out.
+    A neighbour's parallax is predicted from geometry, not from its own flow (which may have failed):
+    its leverage (px of flow per unit inverse depth) times the inverse depth the nearest neighbour
+    on each side triangulates, its median over the frame. The nearest ones are always kept. Past a
+    few px the views see the scene from another side (occlusions, foreshortening, a rotation that
+    carries the texture off) and their flow fails more than their baseline gains: an orbiting
+    camera reaches tens of px within eight frames."""
+    nearest = {min((abs(o["j"] - i), k) for k, o in enumerate(obs) if o["future"] == side)[1]
+               for side in (True, False) if any(o["future"] == side for o in obs)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # pixels no nearest neighbour triangulates
+        rho = np.nanmedian(np.stack([np.where(obs[k]["ok"] & (obs[k]["rho"] > 0), obs[k]["rho"], np.nan)
+                                     for k in nearest]), 0)
+        par = [float(np.nanmedian(o["lever"] * rho)) for o in obs]
+    keep = [k in nearest or not p > max_px for k, p in enumerate(par)]
+    return [o for o, k in zip(obs, keep) if k], sorted(o["j"] for o, k in zip(obs, keep) if not k)
 
 
 def weighted_quantile(vals, wts, q):
