@@ -328,6 +328,23 @@ print(np.mean(fp), np.mean(rec))"#, &[sc.to_str().unwrap(), out.to_str().unwrap(
     assert!(msg.contains("multiview_rel"), "{msg}");
 }
 
+/// The masks' multi-view flows are the flow stage's classical method: DeepFlow where its probe (or
+/// the user) took it, DIS otherwise; the summary says which.
+#[test]
+fn masks_multiview_flows_follow_the_flow_stage_s_method() {
+    let Some(e) = env() else { return };
+    let t = tempfile::tempdir().unwrap();
+    let sc = t.path().join("scene");
+    scene(&e, &sc, 96, 54, 4);
+    for method in ["dis", "deepflow"] {
+        let flow = t.path().join(format!("flow-{method}"));
+        run_stage(&e, &Flow, json!({"method": method}), &[("frames", &sc)], &[], &flow).expect("flow");
+        let out = t.path().join(format!("masks-{method}"));
+        run_stage(&e, &Masks, json!({}), &[("frames", &sc), ("flow", &flow), ("sfm", &sc)], &[], &out).expect("masks");
+        assert_eq!(summary(&out)["multiview_flow"], method);
+    }
+}
+
 /// Classical depth (`max_parallax_px`) and the masks' multi-view evidence
 /// (`multiview_max_parallax_px`) leave out the neighbours past that much median parallax, never the
 /// nearest on either side, and say which in their summaries; 0 keeps every neighbour.

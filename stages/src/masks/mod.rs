@@ -6,7 +6,7 @@
 //! disparity after a robust per-frame fit of its unknown scale and shift; thresholded, max-combined over
 //! both neighbours, cleaned morphologically, optionally OR-ed with segmentation classes.
 //! Multi-view evidence (`multiview_offsets`, default ±1, 2, 4, 8 frames; the stage computes these
-//! flows itself with DIS): the flow to each neighbour is triangulated against the poses and a static
+//! flows itself, with the flow stage's classical method: DIS, or the DeepFlow its probe chose): the flow to each neighbour is triangulated against the poses and a static
 //! point must give one inverse depth from all of them; motion along the epipolar lines (a sideways
 //! object and a sideways camera), which the two-frame checks cannot see, shows up at the far
 //! neighbours (see `common/multiview.py`); its threshold grows with the parallax towards each
@@ -209,7 +209,7 @@ impl Stage for Masks {
         "masks"
     }
     fn version(&self) -> u32 {
-        3
+        4
     }
     fn inputs(&self) -> &'static [&'static str] {
         &["frames", "flow", "sfm", "depth"]

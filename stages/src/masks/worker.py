@@ -13,7 +13,8 @@ For frame i and each neighbour j = i±1 with a flow (flow artifact) and a pose (
    the SfM's near bound (ρ > 2/near) cannot be static; its excess (px of flow) counts like a Sampson distance.
    score = max(sampson / epipolar_px, residual / (rigid_px + rigid_rel · parallax)), on pixels whose flow
    passed the forward-backward check; the scores of both neighbours are max-combined (as NSFF does).
-   Multi-view evidence (frames ±``multiview_offsets``; flows computed here with DIS):
+   Multi-view evidence (frames ±``multiview_offsets``; flows computed here with the flow stage's
+   classical method, DIS or the DeepFlow its probe chose, DIS after an ONNX model):
    the flow to every such neighbour is triangulated against the poses; a static point gives one
    inverse depth from all of them (common.multiview.motion_score: disagreement with the weighted
    median, min over past/future sides, fused depth behind the camera; the threshold grows by
@@ -32,6 +33,7 @@ itself (MAGSAC) and the epipolar evidence only.
 Output: masks/000000.png (255 = moving), colmap_masks/<frame file>.png (COLMAP: 0 = ignore, so moving →
 0), preview/000000.png (frame with the mask in red), summary.json with "moving_fraction".
 """
+import json
 import os
 import time
 
@@ -39,6 +41,7 @@ import numpy as np
 
 from .protocol import WorkerError, log, progress
 from .common.artifacts import depth_file, flow_file, flow_mask_file, mask_file
+from .common.flow import METHODS as CLASSICAL
 from .common.geom import fundamental, project, sampson, triangulate
 from .common.multiview import FlowCache, motion_score, neighbours, observe, refine_score, within_parallax
 from .common.io import (cv2, load_bounds, load_cameras, load_frames, parallel_map, save_png, set_cv_threads, stem,
@@ -137,6 +140,18 @@ def fundamental_from_flow(flow, ok, max_pts=3000, thr=0.5):
     if F is None or F.shape != (3, 3):
         return None
     return F
+
+
+def multiview_method(flow_dir):
+    """The classical method of the multi-view flows: the flow stage's own where it used one (its
+    probe takes DeepFlow for a clip of weak or repetitive texture, where DIS's flows fail, and
+    more so between far frames), else DIS (an ONNX flow model)."""
+    try:
+        with open(os.path.join(flow_dir, "summary.json")) as f:
+            method = json.load(f).get("method")
+    except (OSError, ValueError):
+        method = None
+    return method if method in CLASSICAL else "dis"
 
 
 def evidence(i, j, flow, ok, cams, disp, p, use_poses):
@@ -241,9 +256,10 @@ def run(request):
     t0 = time.perf_counter()
     set_cv_threads(threads)
     offsets = [int(k) for k in (p["multiview_offsets"] or [])]
-    mv = None
+    mv, mv_method = None, None
     if cams is not None and offsets and n > 1:
-        mv = FlowCache(imgs, "dis", p["dis"], 1.0)
+        mv_method = multiview_method(inputs["flow"])
+        mv = FlowCache(imgs, mv_method, p["dis"], 1.0)
     pair_evidence = bool(p["pair_evidence"]) or mv is None
     max_par = float(p["multiview_max_parallax_px"]) * w / 192.0
     capped = {}  # frame → the neighbours left out past max_par
@@ -313,6 +329,7 @@ def run(request):
         "frames": n, "width": w, "height": h, "geometry": geometry,
         "registered_frames": int(sum(cams.registered)) if cams else None,
         "used_depth": bool(depth_dir), "seg_model": seg.describe() if seg else None,
+        "multiview_flow": mv_method,
         "fits": [r[1] for r in res],
         "beyond_parallax": {f"{i:06d}": js for i, js in sorted(capped.items())},
         "files": {"masks": "masks/{i:06d}.png (255 = moving)",
