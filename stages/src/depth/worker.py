@@ -144,10 +144,9 @@ def classical_depth(imgs, cams, params, threads=0, on_done=None):
     def one(i):
         obs = [observe(i, j, flows, cams) for j in neighbours(i, n, offsets)]
         obs = [o for o in obs if o is not None]
-        if max_par > 0 and obs:
-            obs, far = within_parallax(i, obs, max_par)
-            if far:
-                capped[i] = far
+        obs, far = within_parallax(i, obs, max_par)
+        if far:
+            capped[i] = far
         if not obs:
             flows.done(i)
             return None, None, 0.0, None, None

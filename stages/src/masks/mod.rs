@@ -6,13 +6,15 @@
 //! disparity after a robust per-frame fit of its unknown scale and shift; thresholded, max-combined over
 //! both neighbours, cleaned morphologically, optionally OR-ed with segmentation classes.
 //! Multi-view evidence (`multiview_offsets`, default ±1, 2, 4, 8 frames; the stage computes these
-//! flows itself, with the flow stage's classical method: DIS, or the DeepFlow its probe chose): the flow to each neighbour is triangulated against the poses and a static
-//! point must give one inverse depth from all of them; motion along the epipolar lines (a sideways
-//! object and a sideways camera), which the two-frame checks cannot see, shows up at the far
-//! neighbours (see `common/multiview.py`); its threshold grows with the parallax towards each
-//! neighbour (`multiview_rel`), as flow errors do, and neighbours past `multiview_max_parallax_px`
-//! are left out (an orbiting camera's far views, whose flow fails). The score map is smoothed edge-aware with the frame as the
-//! guide (`refine_lambda`, fast global smoother) before the threshold, which snaps the masks to edges.
+//! flows itself, with the flow stage's classical method: DIS, or the DeepFlow its probe chose): the
+//! flow to each neighbour is triangulated against the poses and a static point must give one
+//! inverse depth from all of them; motion along the epipolar lines (a sideways object and a
+//! sideways camera), which the two-frame checks cannot see, shows up at the far neighbours (see
+//! `common/multiview.py`); its threshold grows with the parallax towards each neighbour
+//! (`multiview_rel`), as flow errors do, and neighbours past `multiview_max_parallax_px` are left
+//! out (an orbiting camera's far views, whose flow fails). The score map is smoothed edge-aware
+//! with the frame as the guide (`refine_lambda`, fast global smoother) before the threshold, which
+//! snaps the masks to edges.
 //! Writes `masks/000000.png` (255 = moving), `colmap_masks/<frame file>.png` (COLMAP's convention:
 //! 0 = ignore features, so moving = 0), `preview/000000.png`, `summary.json` (`moving_fraction` = mean
 //! fraction of moving pixels).

@@ -282,10 +282,9 @@ def run(request):
         if mv is not None and cams.registered[i]:
             obs = [observe(i, j, mv, cams) for j in neighbours(i, n, offsets) if cams.registered[j]]
             obs = [o for o in obs if o is not None]
-            if max_par > 0 and obs:
-                obs, far = within_parallax(i, obs, max_par)
-                if far:
-                    capped[i] = far
+            obs, far = within_parallax(i, obs, max_par)
+            if far:
+                capped[i] = far
             s_mv, _ = motion_score(obs, (h, w), float(p["multiview_noise_k"]),
                                    float(p["multiview_min_px"]), rel=float(p["multiview_rel"]))
             score = np.maximum(score, s_mv)

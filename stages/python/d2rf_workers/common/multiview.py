@@ -89,7 +89,9 @@ def within_parallax(i, obs, max_px):
     on each side triangulates, its median over the frame. The nearest ones are always kept. Past a
     few px the views see the scene from another side (occlusions, foreshortening, a rotation that
     carries the texture off) and their flow fails more than their baseline gains: an orbiting
-    camera reaches tens of px within eight frames."""
+    camera reaches tens of px within eight frames. ``max_px`` ≤ 0 keeps every neighbour."""
+    if max_px <= 0 or not obs:
+        return obs, []
     nearest = {min((abs(o["j"] - i), k) for k, o in enumerate(obs) if o["future"] == side)[1]
                for side in (True, False) if any(o["future"] == side for o in obs)}
     with warnings.catch_warnings():
